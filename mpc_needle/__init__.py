@@ -1,0 +1,29 @@
+"""mpc_needle: flexible needles in moving soft tissue.
+
+Model of Chevrie, Krupa & Babel (IROS 2016): the needle is a C2 spline
+(Euler-Bernoulli beam) in a spring bed pulling it toward the rest cut path.
+The energy is written in CasADi; the shape solve and the exact tip Jacobian
+run as generated, compiled C code.  SI units throughout.
+
+Typical use::
+
+    import mpc_needle as mn
+    model = mn.NeedleModel(mn.load_needle("chiba-22g"), mn.load_tissue("gelatin-phantom"))
+    p, R = model.initial_pose()
+    state = model.update(p + 0.01 * R[:, 2], R)   # insert 1 cm
+    J = model.tip_jacobian()                      # 6x6, base screw -> tip twist
+"""
+
+from .errors import ParameterError
+from .fit import KtFit, fit_kt
+from .insertion import InsertionRecord, Step, parse_steps, run_steps
+from .model import NeedleModel, ShapeState
+from .params import Discretisation, NeedleParams, TissueLayer, TissueParams, available, load_needle, load_tissue
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Discretisation", "InsertionRecord", "KtFit", "NeedleModel", "NeedleParams", "ParameterError", "ShapeState",
+    "Step", "TissueLayer", "TissueParams", "available", "fit_kt", "load_needle", "load_tissue", "parse_steps",
+    "run_steps", "__version__",
+]

@@ -1,0 +1,163 @@
+"""``mpc-needle bench``: medians of the model's hot paths, measured in one run.
+
+Timings are wall-clock medians of individually timed calls from Python
+(``time.perf_counter``), on whatever machine runs them; ratios are computed
+from figures measured in the same run.  Nothing here asserts a target.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Callable
+
+import numpy as np
+
+from .codegen import cache_dir, load_functions
+from .insertion import run_steps
+from .layout import ShapeLayout
+from .model import NeedleModel
+from .params import Discretisation, load_needle, load_tissue
+from .reference_kkt import solve_kkt
+
+NEEDLE = "chiba-22g"
+TISSUE = "gelatin-phantom"
+DEPTH_M = 0.10
+#: Base advance per timed update (5 mm/s at 1 kHz), m.
+STEP_M = 5e-6
+SEGMENT_COUNTS = (13, 26, 52, 104)
+
+TARGETS = {
+    "model_update_ms": "<= 0.1",
+    "tip_jacobian_ms": "<= 0.2",
+    "vm_speedup_update": ">= 5",
+    "vm_speedup_jacobian": ">= 5",
+    "segments_ratio_104_13": "<= 10",
+    "codegen_cold_s": "<= 60",
+    "warm_start_s": "<= 1",
+}
+
+
+def _median_ms(fn: Callable[[], object], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def _inserted(disc: Discretisation | None = None, backend: str = "auto") -> NeedleModel:
+    model = NeedleModel(load_needle(NEEDLE), load_tissue(TISSUE), disc, backend=backend)
+    run_steps(model, f"insert:{DEPTH_M}")
+    return model
+
+
+def _update_ms(model: NeedleModel, repeats: int) -> float:
+    R = model.rotation
+    step = STEP_M * R[:, 2]
+    state = {"p": model.position}
+
+    def one() -> None:
+        state["p"] = state["p"] + step
+        model.update(state["p"], R)
+
+    one()
+    return _median_ms(one, repeats)
+
+
+def run_bench(quick: bool = False) -> dict:
+    """Run all benchmarks and return the ``--json`` object."""
+    reps = 200 if quick else 2000
+    out: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
+
+    # cold code generation + compile, into an empty cache
+    needle = load_needle(NEEDLE)
+    disc = Discretisation()
+    layout = ShapeLayout.for_needle(disc.segment_count(needle.length_m), disc.order, needle.length_m,
+                                    disc.cut_segment_length_m)
+    saved = os.environ.get("MPC_NEEDLE_CACHE")
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["MPC_NEEDLE_CACHE"] = tmp
+        try:
+            rep = load_functions(layout, "compiled").report
+            out["codegen_cold_s"] = rep.seconds
+        finally:
+            if saved is None:
+                os.environ.pop("MPC_NEEDLE_CACHE", None)
+            else:
+                os.environ["MPC_NEEDLE_CACHE"] = saved
+    # warm start: load from the (now populated) user cache
+    load_functions(layout, "compiled")
+    t0 = time.perf_counter()
+    NeedleModel(needle, load_tissue(TISSUE), disc, backend="compiled")
+    out["warm_start_s"] = time.perf_counter() - t0
+    code = ("import time; t = time.perf_counter(); import mpc_needle as m; "
+            "m.NeedleModel(m.load_needle('chiba-22g'), m.load_tissue('gelatin-phantom'), backend='compiled'); "
+            "print(time.perf_counter() - t)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    out["warm_start_process_s"] = float(proc.stdout.strip()) if proc.returncode == 0 else None
+
+    model = _inserted()
+    out["segments"] = model.layout.segments
+    out["model_update_ms"] = _update_ms(model, reps)
+    out["tip_jacobian_ms"] = _median_ms(model.tip_jacobian, reps)
+    out["shape_call_only_ms"] = _median_ms(model.functions.bind(model.inputs, np.zeros(model.layout.output_size),
+                                                                np.zeros(36)).shape, reps)
+
+    vm = _inserted(backend="vm")
+    vm_reps = max(50, reps // 10)
+    out["vm_model_update_ms"] = _update_ms(vm, vm_reps)
+    out["vm_tip_jacobian_ms"] = _median_ms(vm.tip_jacobian, vm_reps)
+    out["vm_speedup_update"] = out["vm_model_update_ms"] / out["model_update_ms"]
+    out["vm_speedup_jacobian"] = out["vm_tip_jacobian_ms"] / out["tip_jacobian_ms"]
+
+    z = model.inputs
+    out["numpy_kkt_update_ms"] = _median_ms(lambda: solve_kkt(model.layout, z), max(20, reps // 50))
+
+    seg = {}
+    seg_jac = {}
+    for n in SEGMENT_COUNTS:
+        m = _inserted(Discretisation(segments=n))
+        seg[str(n)] = _update_ms(m, max(100, reps // 4))
+        seg_jac[str(n)] = _median_ms(m.tip_jacobian, max(100, reps // 4))
+    out["segments_update_ms"] = seg
+    out["segments_jacobian_ms"] = seg_jac
+    out["segments_ratio_104_13"] = seg["104"] / seg["13"]
+    out["cache_dir"] = str(cache_dir())
+    out["targets"] = TARGETS
+    return out
+
+
+def format_table(res: dict) -> str:
+    """Human-readable table of :func:`run_bench` results."""
+    rows = [
+        ("model update (geometry + cut path + solve)", "model_update_ms", "ms"),
+        ("  of which the compiled shape call", "shape_call_only_ms", "ms"),
+        ("tip Jacobian (6x6, AD through the solve)", "tip_jacobian_ms", "ms"),
+        ("model update, CasADi VM", "vm_model_update_ms", "ms"),
+        ("tip Jacobian, CasADi VM", "vm_tip_jacobian_ms", "ms"),
+        ("speed-up over VM, update", "vm_speedup_update", "x"),
+        ("speed-up over VM, Jacobian", "vm_speedup_jacobian", "x"),
+        ("dense numpy KKT solve (eq. 8)", "numpy_kkt_update_ms", "ms"),
+        ("update 104 / 13 segments", "segments_ratio_104_13", "x"),
+        ("cold code generation + compile", "codegen_cold_s", "s"),
+        ("warm start (model from cache, in process)", "warm_start_s", "s"),
+        ("warm start (fresh process incl. imports)", "warm_start_process_s", "s"),
+    ]
+    lines = [f"mpc-needle bench: {NEEDLE} at {DEPTH_M * 100:.0f} cm, {res['segments']} segments "
+             f"(medians; {res['machine']['cpus']} CPUs)", ""]
+    lines.append(f"{'quantity':<46}{'value':>12}  {'target':<8}")
+    for label, key, unit in rows:
+        val = res.get(key)
+        txt = "n/a" if val is None else f"{val:.4g} {unit}"
+        lines.append(f"{label:<46}{txt:>12}  {TARGETS.get(key, '')}")
+    lines.append("")
+    lines.append("segments  update (ms)  Jacobian (ms)")
+    for n in SEGMENT_COUNTS:
+        lines.append(f"{n:>8}  {res['segments_update_ms'][str(n)]:>11.4f}  {res['segments_jacobian_ms'][str(n)]:>13.4f}")
+    return "\n".join(lines)

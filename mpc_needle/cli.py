@@ -1,0 +1,259 @@
+"""Command-line interface: ``mpc-needle {shape,codegen,bench,fit-kt}``."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+import warnings
+
+import numpy as np
+
+from .errors import ParameterError
+from .insertion import SCENARIOS, parse_steps, run_steps
+from .model import NeedleModel
+from .params import Discretisation, TissueParams, available, load_needle, load_tissue
+
+DEFAULT_NEEDLE = "chiba-22g"
+DEFAULT_TISSUE = "gelatin-phantom"
+
+
+def _finite_float(name: str):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{name} must be finite, got {text!r}")
+        return value
+    return parse
+
+
+def _add_model_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--needle", default=DEFAULT_NEEDLE,
+                   help=f"needle name ({', '.join(available('needles'))}) or TOML path [%(default)s]")
+    p.add_argument("--tip", choices=("bevel", "symmetric"), help="tip model [from the needle file]")
+    p.add_argument("--bevel-dir", default="+y", choices=("+x", "-x", "+y", "-y"),
+                   help="side of the shaft where the sharp tip lies at the start [%(default)s]")
+    p.add_argument("--tissue", default=DEFAULT_TISSUE,
+                   help=f"tissue name ({', '.join(available('tissues'))}) or TOML path [%(default)s]")
+    p.add_argument("--kt", type=_finite_float("--kt"),
+                   help="override K_T of every tissue layer, N/m² (> 0)")
+    p.add_argument("--segment-length", type=_finite_float("--segment-length"), default=0.01,
+                   help="needle segment length h, m [%(default)s]")
+    p.add_argument("--order", type=int, default=3, help="polynomial order r of the needle segments, >= 3 [%(default)s]")
+    p.add_argument("--cut-segment-length", type=_finite_float("--cut-segment-length"), default=0.001,
+                   help="rest cut path segment length, m [%(default)s]")
+    p.add_argument("--backend", choices=("auto", "compiled", "vm"), default="auto",
+                   help="generated C code or CasADi's VM [%(default)s]")
+
+
+def _model_from_args(args: argparse.Namespace) -> NeedleModel:
+    needle = load_needle(args.needle)
+    if args.tip:
+        needle = needle.with_tip(args.tip)
+    tissue = load_tissue(args.tissue)
+    if args.kt is not None:
+        if not args.kt > 0:
+            raise ParameterError("--kt", args.kt, "> 0 (N/m²)")
+        tissue = tissue.with_stiffness(args.kt)
+    disc = Discretisation(segment_length_m=args.segment_length, order=args.order,
+                          cut_segment_length_m=args.cut_segment_length)
+    return NeedleModel(needle, tissue, disc, bevel_direction=args.bevel_dir, backend=args.backend)
+
+
+def cmd_shape(args: argparse.Namespace) -> int:
+    steps = parse_steps(args.steps)
+    model = _model_from_args(args)
+    rec = run_steps(model, steps)
+    if args.plot:
+        from .plotting import plot_shape
+        fig = plot_shape(rec, label=model.needle.name)
+        fig.suptitle(f"{model.needle.name}, {model.needle.tip} tip, K_T = "
+                     f"{', '.join(f'{k:.0f}' for k in model.tissue.stiffnesses)} N/m², steps {args.steps}")
+        fig.savefig(args.plot, dpi=120)
+    if args.json:
+        print(json.dumps(rec.to_json()))
+    else:
+        tip = rec.tip_m[-1] * 1e3
+        print(f"needle {model.needle.name} ({model.needle.tip} tip, bevel {args.bevel_dir}), "
+              f"{model.layout.segments} segments of order {model.layout.order}, backend {model.functions.report.backend}")
+        print(f"steps: {args.steps}")
+        print(f"final tip: x = {tip[0]:.3f} mm, y = {tip[1]:.3f} mm, z = {tip[2]:.3f} mm; "
+              f"deflection {rec.tip_deflection_m[-1] * 1e3:.3f} mm")
+        print(f"inserted length {rec.inserted_length_m * 1e3:.2f} mm, free length {rec.free_length_m * 1e3:.2f} mm")
+        if args.plot:
+            print(f"figure: {args.plot}")
+    return 0
+
+
+def cmd_codegen(args: argparse.Namespace) -> int:
+    from .codegen import load_functions
+    from .layout import ShapeLayout
+
+    needles = args.needle or available("needles")
+    disc = Discretisation(segment_length_m=args.segment_length, order=args.order,
+                          cut_segment_length_m=args.cut_segment_length)
+    rows = []
+    seen = set()
+    for name in needles:
+        nd = load_needle(name)
+        n = disc.segment_count(nd.length_m)
+        lay = ShapeLayout.for_needle(n, disc.order, nd.length_m, disc.cut_segment_length_m)
+        if lay in seen:
+            continue
+        seen.add(lay)
+        funs = load_functions(lay, "auto")
+        rep = funs.report
+        rows.append({"needle": nd.name, "layout": lay.key(), "backend": rep.backend, "built": rep.built,
+                     "seconds": round(rep.seconds, 3), "library": rep.library, "reason": rep.reason})
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        for r in rows:
+            what = "built" if r["built"] else ("cached" if r["backend"] == "compiled" else "VM")
+            print(f"{r['needle']:<18} {r['layout']:<24} {what:<7} {r['seconds']:8.2f} s  {r['library'] or r['reason']}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import format_table, run_bench
+
+    results = run_bench(quick=args.quick)
+    if args.json:
+        print(json.dumps(results))
+    else:
+        print(format_table(results))
+    return 0
+
+
+def _read_csv(path: str) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise ParameterError("--data", path, f"a readable CSV file ({exc.strerror})") from None
+    if not rows or not {"depth_m", "deflection_m"} <= set(rows[0]):
+        raise ParameterError("--data", path, "a CSV with header columns depth_m, deflection_m")
+    try:
+        depth = np.array([float(r["depth_m"]) for r in rows])
+        defl = np.array([float(r["deflection_m"]) for r in rows])
+    except (TypeError, ValueError):
+        raise ParameterError("--data", path, "numeric depth_m and deflection_m values") from None
+    return depth, defl
+
+
+def cmd_fit_kt(args: argparse.Namespace) -> int:
+    from .fit import fit_kt, simulate_deflection
+
+    needle = load_needle(args.needle)
+    if args.tip:
+        needle = needle.with_tip(args.tip)
+    disc = Discretisation(segment_length_m=args.segment_length, order=args.order,
+                          cut_segment_length_m=args.cut_segment_length)
+    steps = parse_steps(args.steps)
+    if (args.data is None) == (args.synthetic is None):
+        raise ParameterError("--data/--synthetic", None, "exactly one of --data FILE.csv or --synthetic K_T")
+    truth = None
+    if args.data is not None:
+        depth, defl = _read_csv(args.data)
+    else:
+        if not args.synthetic > 0:
+            raise ParameterError("--synthetic", args.synthetic, "> 0 (N/m²)")
+        if not args.noise >= 0:
+            raise ParameterError("--noise", args.noise, ">= 0 (m)")
+        truth = args.synthetic
+        d, w = simulate_deflection(needle, TissueParams.uniform(truth), steps, disc, bevel_direction=args.bevel_dir,
+                                   backend=args.backend)
+        keep = np.r_[True, np.diff(d) > 1e-6]
+        rng = np.random.default_rng(args.seed)
+        depth, defl = d[keep], w[keep] + rng.normal(0.0, args.noise, keep.sum())
+    t0 = time.perf_counter()
+    fit = fit_kt(depth, defl, needle, steps, disc, bevel_direction=args.bevel_dir, backend=args.backend)
+    elapsed = time.perf_counter() - t0
+    out = {"kt_n_per_m2": fit.kt_n_per_m2, "kt_std_n_per_m2": fit.kt_std_n_per_m2,
+           "rms_residual_m": fit.rms_residual_m, "evaluations": fit.evaluations, "seconds": elapsed,
+           "samples": int(len(depth))}
+    if truth is not None:
+        out["true_kt_n_per_m2"] = truth
+        out["relative_error"] = fit.kt_n_per_m2 / truth - 1.0
+    if args.plot:
+        from .plotting import plot_deflection_fit
+        md, mw = simulate_deflection(needle, TissueParams.uniform(fit.kt_n_per_m2), steps, disc,
+                                     bevel_direction=args.bevel_dir, backend=args.backend)
+        plot_deflection_fit(depth, defl, mw, md, kt=fit.kt_n_per_m2).savefig(args.plot, dpi=120)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"K_T = {fit.kt_n_per_m2:.1f} ± {fit.kt_std_n_per_m2:.1f} N/m² "
+              f"(rms residual {fit.rms_residual_m * 1e3:.3f} mm, {len(depth)} samples, "
+              f"{fit.evaluations} simulations, {elapsed:.1f} s)")
+        if truth is not None:
+            print(f"true K_T = {truth:.1f} N/m², relative error {out['relative_error'] * 100:+.2f} %")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mpc-needle", description="Flexible needle in moving soft tissue: "
+                                     "shape prediction, tissue-motion estimation and steering (SI units).")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("shape", help="predict the needle shape for a scripted base motion")
+    _add_model_args(p)
+    p.add_argument("--steps", default=SCENARIOS[2],
+                   help="comma-separated base moves: insert:D, shift-x:D, shift-y:D (m), rotate:DEG "
+                        "[paper scenario 2: %(default)s]")
+    p.add_argument("--plot", metavar="FILE", help="save two views of the needle and the deflection curve")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_shape)
+
+    p = sub.add_parser("codegen", help="generate and compile the model functions into the cache")
+    p.add_argument("--needle", action="append", help="needle(s) to build for [all shipped needles]")
+    p.add_argument("--segment-length", type=_finite_float("--segment-length"), default=0.01)
+    p.add_argument("--order", type=int, default=3)
+    p.add_argument("--cut-segment-length", type=_finite_float("--cut-segment-length"), default=0.001)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_codegen)
+
+    p = sub.add_parser("bench", help="benchmark the model (medians)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("fit-kt", help="fit K_T to a measured tip deflection curve")
+    _add_model_args(p)
+    p.add_argument("--steps", default=SCENARIOS[1], help="base motion of the insertion [%(default)s]")
+    p.add_argument("--data", help="CSV file with columns depth_m, deflection_m")
+    p.add_argument("--synthetic", type=_finite_float("--synthetic"), metavar="KT",
+                   help="fit synthetic data made with this K_T (N/m²) instead of a file")
+    p.add_argument("--noise", type=_finite_float("--noise"), default=1e-4,
+                   help="std of the synthetic deflection noise, m [%(default)s]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic noise [%(default)s]")
+    p.add_argument("--plot", metavar="FILE")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_fit_kt)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``mpc-needle`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            return int(args.func(args))
+    except ParameterError as exc:
+        print(f"mpc-needle: error: {exc}", file=sys.stderr)
+        return 2
+    except FloatingPointError as exc:
+        print(f"mpc-needle: numerical failure: {exc}", file=sys.stderr)
+        return 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())

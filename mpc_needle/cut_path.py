@@ -1,0 +1,93 @@
+"""The rest cut path: the polyline the tip has cut, in the tissue's own frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class CutPath:
+    """Order-1 spline of the rest position of the cut path (paper Section II-A).
+
+    Nodes are (l_j, P_j): the curvilinear coordinate l (m, from the insertion
+    point) at which the tip cut the point P_j (m).  Positions are stored in the
+    tissue frame; the model adds the current tissue translation when it uses
+    them.  Nodes only ever get appended, so withdrawing the needle never
+    changes the path.
+
+    Parameters
+    ----------
+    capacity : int
+        Initial storage (grows as needed).
+    """
+
+    def __init__(self, capacity: int = 256) -> None:
+        self._l = np.empty(capacity)
+        self._p = np.empty((capacity, 3))
+        self._slope = np.zeros((capacity, 3))  # slope of the segment starting at each node
+        self.count = 0
+
+    def copy(self) -> "CutPath":
+        """Independent copy."""
+        new = CutPath(max(self.count, 16))
+        new._l[: self.count] = self._l[: self.count]
+        new._p[: self.count] = self._p[: self.count]
+        new._slope[: self.count] = self._slope[: self.count]
+        new.count = self.count
+        return new
+
+    def append(self, l_m: float, point_m: np.ndarray) -> None:
+        """Append node (l, P); l must exceed the last node's l."""
+        if self.count and not l_m > self._l[self.count - 1]:
+            raise ValueError(f"cut-path nodes must have increasing l (got {l_m} after {self._l[self.count - 1]})")
+        if self.count == len(self._l):
+            self._l = np.concatenate([self._l, np.empty(len(self._l))])
+            self._p = np.concatenate([self._p, np.empty_like(self._p)])
+            self._slope = np.concatenate([self._slope, np.zeros_like(self._slope)])
+        k = self.count
+        self._l[k] = l_m
+        self._p[k] = point_m
+        if k:
+            self._slope[k - 1] = (self._p[k] - self._p[k - 1]) / (l_m - self._l[k - 1])
+            self._slope[k] = self._slope[k - 1]  # extension beyond the end
+        self.count += 1
+
+    @property
+    def l(self) -> np.ndarray:
+        """Node coordinates l_j, m (read-only view)."""
+        v = self._l[: self.count]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def points(self) -> np.ndarray:
+        """Node positions P_j in the tissue frame, m (read-only view)."""
+        v = self._p[: self.count]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def length(self) -> float:
+        """l of the last node, m (0 when empty)."""
+        return float(self._l[self.count - 1]) if self.count else 0.0
+
+    def last(self) -> tuple[float, np.ndarray]:
+        """The last node (l, P)."""
+        return float(self._l[self.count - 1]), self._p[self.count - 1]
+
+    def sample(self, l_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions c_T(l) and slopes dc_T/dl at coordinates ``l_m`` (m).
+
+        Outside [0, length] the end segments are extended linearly.  With a
+        single node the slope is zero.
+        """
+        k = self.count
+        if k == 0:
+            return np.zeros((len(l_m), 3)), np.zeros((len(l_m), 3))
+        if k == 1:
+            return np.broadcast_to(self._p[0], (len(l_m), 3)).copy(), np.zeros((len(l_m), 3))
+        ls = self._l[:k]
+        j = np.searchsorted(ls, l_m, side="right")
+        j -= 1
+        np.minimum(np.maximum(j, 0, out=j), k - 2, out=j)
+        slope = self._slope[j]
+        return self._p[j] + slope * (l_m - ls[j])[:, None], slope

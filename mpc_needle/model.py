@@ -1,0 +1,365 @@
+"""The needle-tissue model: state, insertion mechanics and calls into generated code.
+
+A :class:`NeedleModel` holds the rest cut path and the last solved needle
+shape.  :meth:`NeedleModel.update` takes a new base pose (from robot
+odometry), grows the cut path where the tip advances, and solves the shape;
+:meth:`NeedleModel.tip_jacobian` returns the exact 6×6 tip Jacobian at the
+current state.
+
+Insertion mechanics
+-------------------
+* L_free / L_ins: see :mod:`mpc_needle.geometry`.
+* Cut path: nodes (l, P) in the tissue frame.  While the tip advances beyond
+  the last node, the piece from the last frozen node to the tip's cutting
+  point is solved for together with the needle (see
+  :mod:`mpc_needle.symbolic_model`); whenever that piece reaches the cut-path
+  segment length h_T a node is frozen on it, so frozen segments are h_T long.
+  An update that does not advance the tip (lateral motion, rotation,
+  withdrawal) first freezes the current end, so the already-cut path never
+  changes afterwards.  Updates are subdivided so that the tip advances at
+  most h_T per solve.
+* Cutting point: the tip position plus the bevel offset (OD/2 toward the
+  bevel side, in the base frame: the bevel turns with the base, no lag);
+  zero for a symmetric tip.
+* Tissue motion: :attr:`NeedleModel.tissue_offset` translates the whole rest
+  cut path and the surface (paper Section II-B).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .codegen import ModelFunctions, load_functions
+from .cut_path import CutPath
+from .errors import ParameterError
+from .geometry import axis_distance_to_surface, check_pose, frame_with_z, interpolate_poses
+from .layout import ShapeLayout
+from .params import Discretisation, NeedleParams, TissueParams
+from .quadrature import NUMPY, gauss_legendre, stations
+from .spline_basis import SplineBasis, spline_basis
+
+#: Advance (m) below which the tip is considered not to cut.
+ADVANCE_TOL = 1e-12
+
+_BEVEL_DIRECTIONS = {"+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0)}
+
+
+@dataclass(frozen=True)
+class ShapeState:
+    """Solved needle shape after an update.
+
+    Attributes
+    ----------
+    control : ndarray, shape (N, 3)
+        B-spline control points, m.
+    tip : ndarray, shape (3,)
+        Tip position, m.
+    tip_direction : ndarray, shape (3,)
+        Unit tangent at the tip.
+    free_length_m, inserted_length_m : float
+        L_free and L_ins, m.
+    cut_point : ndarray, shape (3,)
+        Where the tip cuts (tip + bevel offset), m.
+    """
+
+    control: np.ndarray
+    tip: np.ndarray
+    tip_direction: np.ndarray
+    free_length_m: float
+    inserted_length_m: float
+    cut_point: np.ndarray
+
+
+def bevel_vector(direction: str | np.ndarray) -> np.ndarray:
+    """Unit bevel direction in the base frame from ``"+x"``, ``"-y"``, ... or a vector ⟂ the shaft."""
+    if isinstance(direction, str):
+        if direction not in _BEVEL_DIRECTIONS:
+            raise ParameterError("bevel_dir", direction, " ".join(_BEVEL_DIRECTIONS))
+        return np.array(_BEVEL_DIRECTIONS[direction])
+    v = np.asarray(direction, float)
+    if v.shape != (3,) or not np.all(np.isfinite(v)) or abs(v[2]) > 1e-9 or np.linalg.norm(v) < 1e-9:
+        raise ParameterError("bevel_dir", direction, "a non-zero vector perpendicular to the base z axis")
+    return v / np.linalg.norm(v)
+
+
+class NeedleModel:
+    """Needle in tissue: Rayleigh-Ritz spline model (Chevrie, Krupa & Babel 2016, Section II-A).
+
+    Parameters
+    ----------
+    needle : NeedleParams
+    tissue : TissueParams
+    discretisation : Discretisation
+    bevel_direction : str or array_like
+        Side of the shaft where the sharp tip lies, in the base frame, at the
+        start ("+x", "-x", "+y", "-y" or a vector ⟂ base z).  Default "+y".
+    surface_point, surface_normal : array_like
+        Tissue surface plane (m) and its unit normal pointing into the tissue.
+    backend : {"auto", "compiled", "vm"}
+        How the generated functions are evaluated (see :mod:`mpc_needle.codegen`).
+    functions : ModelFunctions, optional
+        Pre-loaded functions for this discretisation (shared between models).
+
+    Notes
+    -----
+    The initial state has the needle straight along the surface normal with
+    its tip on the surface point.
+    """
+
+    def __init__(self, needle: NeedleParams, tissue: TissueParams, discretisation: Discretisation | None = None,
+                 *, bevel_direction: str | np.ndarray = "+y", surface_point=(0.0, 0.0, 0.0),
+                 surface_normal=(0.0, 0.0, 1.0), backend: str = "auto",
+                 functions: ModelFunctions | None = None) -> None:
+        self.needle = needle
+        self.tissue = tissue
+        self.discretisation = discretisation or Discretisation()
+        L = needle.length_m
+        n = self.discretisation.segment_count(L)
+        h = L / n
+        h_t = self.discretisation.cut_segment_length_m
+        if h_t > L:
+            raise ParameterError("cut_segment_length_m", h_t, f"<= needle length {L} m")
+        self.layout = ShapeLayout.for_needle(n, self.discretisation.order, L, h_t)
+        if functions is not None and functions.layout != self.layout:
+            raise ValueError("functions were built for another discretisation")
+        self.functions = functions or load_functions(self.layout, backend)
+        self.basis: SplineBasis = spline_basis(n, self.discretisation.order)
+        self._h = h
+        self._rules = (gauss_legendre(self.layout.regular_points), gauss_legendre(self.layout.open_points))
+        sp = np.asarray(surface_point, float)
+        sn = np.asarray(surface_normal, float)
+        if sp.shape != (3,) or not np.all(np.isfinite(sp)):
+            raise ParameterError("surface_point", surface_point, "3 finite numbers (m)")
+        if sn.shape != (3,) or not np.all(np.isfinite(sn)) or np.linalg.norm(sn) < 1e-12:
+            raise ParameterError("surface_normal", surface_normal, "a non-zero finite 3-vector")
+        self.surface_point = sp
+        self.surface_normal = sn / np.linalg.norm(sn)
+        self._bevel = bevel_vector(bevel_direction)
+        self._offset_local = needle.cut_offset_m * self._bevel
+
+        lay = self.layout
+        self._sl = {k: v for k, v in lay.inputs.items()}
+        self._osl = lay.outputs
+        self._z = np.zeros(lay.input_size)
+        self._out = np.zeros(lay.output_size)
+        self._jac = np.zeros(36)
+        self._z[self._sl["length"]] = L
+        self._z[self._sl["bending_stiffness"]] = needle.bending_stiffness_nm2
+        self._z[self._sl["cut_offset"]] = self._offset_local
+        self._z[self._sl["surface_normal"]] = self.surface_normal
+        self._calls = self.functions.bind(self._z, self._out, self._jac)
+        self._layer_bounds = tissue.boundaries_m
+        self._layer_k = tissue.stiffnesses
+        self._uniform_k = float(self._layer_k[0]) if len(self._layer_k) == 1 else None
+        self.tissue_offset = np.zeros(3)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def initial_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Base pose with the needle straight along the surface normal, tip on the surface point."""
+        R = frame_with_z(self.surface_normal)
+        return self.surface_point - self.needle.length_m * self.surface_normal, R
+
+    def reset(self, position: np.ndarray | None = None, rotation: np.ndarray | None = None) -> ShapeState:
+        """Forget the cut path and put the base at a pose (default :meth:`initial_pose`).
+
+        The pose must leave the needle out of the tissue (L_ins <= 0) unless
+        you want the needle to appear inserted along a straight cut path.
+        """
+        self.cut_path = CutPath(max(64, int(2 * self.needle.length_m / self.discretisation.cut_segment_length_m)))
+        self._pending: tuple[float, np.ndarray] | None = None
+        p0, R0 = self.initial_pose()
+        p, R = check_pose(p0 if position is None else position, R0 if rotation is None else rotation)
+        self._position, self._rotation = p, R
+        return self._solve(p, R, self.free_length(p, R))
+
+    @property
+    def position(self) -> np.ndarray:
+        """Current base position, m."""
+        return self._position.copy()
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """Current base rotation (third column: shaft direction)."""
+        return self._rotation.copy()
+
+    @property
+    def state(self) -> ShapeState:
+        """The last solved shape."""
+        return self._state
+
+    @property
+    def tissue_offset(self) -> np.ndarray:
+        """Translation of the rest cut path and the surface from where they were cut, m (world)."""
+        return self._tissue_offset.copy()
+
+    @tissue_offset.setter
+    def tissue_offset(self, value) -> None:
+        v = np.asarray(value, float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ParameterError("tissue_offset", value, "3 finite numbers (m)")
+        self._tissue_offset = v.copy()
+        self._z[self._sl["surface_point"]] = self.surface_point + v
+
+    # ----------------------------------------------------------------- update
+    def free_length(self, position: np.ndarray, rotation: np.ndarray) -> float:
+        """L_free (m) for a base pose, clamped to [0, L]; raises if the base is inside the tissue."""
+        lam = axis_distance_to_surface(position, rotation[:, 2], self.surface_point + self._tissue_offset,
+                                       self.surface_normal)
+        if lam < -1e-12:
+            raise ParameterError("base_position", position.tolist(),
+                                 f"outside the tissue (base {-lam:.4g} m below the surface)")
+        return min(max(lam, 0.0), self.needle.length_m)
+
+    def update(self, position: np.ndarray, rotation: np.ndarray) -> ShapeState:
+        """Move the base to a new pose and solve the needle shape.
+
+        Parameters
+        ----------
+        position : array_like, shape (3,)
+            Base position p_b, m (world frame).
+        rotation : array_like, shape (3, 3)
+            Base rotation R_b; its third column is the shaft direction d_b.
+
+        Returns
+        -------
+        ShapeState
+        """
+        p, R = check_pose(position, rotation)
+        L = self.needle.length_m
+        L_free = self.free_length(p, R)
+        advance = L - L_free - self._state.inserted_length_m
+        h_t = self.discretisation.cut_segment_length_m
+        if advance > h_t:
+            steps = int(math.ceil(advance / h_t - 1e-9))
+            poses = interpolate_poses(self._position, self._rotation, p, R, steps)
+            for pi, Ri in poses[:-1]:
+                self._position, self._rotation = pi, Ri
+                self._solve(pi, Ri, self.free_length(pi, Ri))
+        self._position, self._rotation = p, R
+        return self._solve(p, R, L_free)
+
+    def _stiffness(self, l_m: np.ndarray) -> np.ndarray | float:
+        if self._uniform_k is not None:
+            return self._uniform_k
+        return self._layer_k[np.searchsorted(self._layer_bounds, l_m, side="right")]
+
+    def _solve(self, p: np.ndarray, R: np.ndarray, L_free: float) -> ShapeState:
+        """Solve at a pose, growing the cut path (see the module notes)."""
+        L_ins = self.needle.length_m - L_free
+        off = self._tissue_offset
+        cp = self.cut_path
+        if cp.count == 0 and L_ins > ADVANCE_TOL:
+            cp.append(0.0, p + L_free * R[:, 2] + R @ self._offset_local - off)
+        l_end = self._pending[0] if self._pending is not None else (cp.length if cp.count else math.inf)
+        advancing = cp.count > 0 and L_ins > l_end + ADVANCE_TOL
+        if not advancing and self._pending is not None:
+            cp.append(*self._pending)
+            self._pending = None
+        if advancing:
+            l_open, node = cp.last()
+            self._z[self._sl["open_node"]] = node + off
+        else:
+            l_open = self.needle.length_m + 1.0
+            self._z[self._sl["open_node"]] = 0.0
+        self._z[self._sl["open_start"]] = l_open
+        self._fill(p, R, L_free, l_open)
+        state = self._evaluate()
+        if advancing:
+            self._grow(l_open, cp.last()[1].copy(), L_ins, state.cut_point - off)
+        self._state = state
+        return state
+
+    def _fill(self, p: np.ndarray, R: np.ndarray, L_free: float, l_open: float) -> None:
+        """Write the pose and the pose-dependent samples of the cut path into the input vector."""
+        z, sl = self._z, self._sl
+        z[sl["base_position"]] = p
+        z[sl["base_rotation"]] = R.ravel()
+        st = stations(self.needle.length_m, L_free, l_open, self.layout.segments, self.layout.open_segments,
+                      self._rules[0], self._rules[1], NUMPY)
+        l_reg = st.s_regular.ravel() - L_free
+        pts, tans = self.cut_path.sample(l_reg)
+        z[sl["cut_points"]] = (pts + self._tissue_offset).ravel()
+        z[sl["cut_tangents"]] = tans.ravel()
+        z[sl["stiffness_regular"]] = self._stiffness(l_reg)
+        z[sl["stiffness_open"]] = self._stiffness(st.s_open.ravel() - L_free)
+
+    def _evaluate(self) -> ShapeState:
+        self._calls.shape()
+        out, osl = self._out, self._osl
+        if not math.isfinite(out.sum()):
+            raise FloatingPointError("shape solve returned non-finite values")
+        return ShapeState(out[osl["control"]].reshape(-1, 3).copy(), out[osl["tip"]].copy(),
+                          out[osl["tip_direction"]].copy(), float(out[osl["free_length"]][0]),
+                          float(out[osl["inserted_length"]][0]), out[osl["cut_point"]].copy())
+
+    def peek(self, position: np.ndarray, rotation: np.ndarray) -> ShapeState:
+        """Shape at another base pose with the current cut path, without changing the model.
+
+        The open piece (if the tip is cutting) keeps its start, as in
+        :meth:`tip_jacobian`, so central differences of ``peek`` converge to
+        the Jacobian.
+        """
+        p, R = check_pose(position, rotation)
+        saved_z, saved_out = self._z.copy(), self._out.copy()
+        try:
+            self._fill(p, R, self.free_length(p, R), float(self._z[self._sl["open_start"]][0]))
+            return self._evaluate()
+        finally:
+            self._z[:] = saved_z
+            self._out[:] = saved_out
+
+    @property
+    def inputs(self) -> np.ndarray:
+        """Copy of the packed input vector of the last solve (see :class:`~mpc_needle.layout.ShapeLayout`)."""
+        return self._z.copy()
+
+    def _grow(self, l_open: float, node: np.ndarray, l_tip: float, cut: np.ndarray) -> None:
+        """Freeze nodes every h_T along the open piece (node at l_open → cut at l_tip)."""
+        h_t = self.discretisation.cut_segment_length_m
+        cp = self.cut_path
+        while l_tip - cp.length >= h_t - ADVANCE_TOL:
+            l_new = cp.length + h_t
+            frac = (l_new - l_open) / (l_tip - l_open)
+            cp.append(l_new, node + frac * (cut - node))
+        self._pending = (l_tip, cut) if l_tip - cp.length > ADVANCE_TOL else None
+
+    # ---------------------------------------------------------------- outputs
+    def tip_jacobian(self) -> np.ndarray:
+        """Exact 6×6 tip Jacobian at the current state.
+
+        Rows: tip linear velocity (m/s) and tip angular velocity (rad/s);
+        columns: base velocity screw (v, ω) in the world frame, ω about the
+        base point.  The angular part is d_t × ḋ_t plus the base roll rate
+        about its shaft, carried to the tip about d_t (no torsion).  It
+        includes the effect of the cut made while inserting.
+        """
+        self._calls.tip_jacobian()
+        if not math.isfinite(self._jac.sum()):
+            raise FloatingPointError("tip Jacobian has non-finite values")
+        return self._jac.reshape(6, 6).copy()
+
+    def points(self, s_m: np.ndarray) -> np.ndarray:
+        """Needle points at arc lengths ``s_m`` from the base (m), shape (k, 3)."""
+        return self.basis.evaluate(self._state.control, np.atleast_1d(s_m), self.needle.length_m)
+
+    def polynomial_coefficients(self) -> np.ndarray:
+        """Paper eq. 2 coefficients M_i, shape (n, 3, r + 1), in powers of (s - s_i) in metres."""
+        b, h = self.basis, self._h
+        C = self._state.control
+        out = np.empty((b.segments, 3, b.order + 1))
+        scale = h ** -np.arange(b.order + 1)
+        for i in range(b.segments):
+            out[i] = (b.local[i] @ C[b.start[i]: b.start[i] + b.order + 1]).T * scale
+        return out
+
+    def cut_path_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rest cut path (l, P) in the world frame (tissue offset applied), including the open end."""
+        l, P = self.cut_path.l.copy(), self.cut_path.points + self._tissue_offset
+        if self._pending is not None:
+            l = np.r_[l, self._pending[0]]
+            P = np.vstack([P, self._pending[1] + self._tissue_offset])
+        return l, P

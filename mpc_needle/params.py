@@ -1,0 +1,338 @@
+"""Needle, tissue and discretisation parameters, and their TOML files.
+
+All quantities are SI: metres, pascals, newtons per square metre (stiffness
+per unit length of needle), degrees only where the name says ``_deg``.
+
+Parameter files live in ``models/needles/*.toml`` and ``models/tissues/*.toml``
+(shipped inside the wheel as ``mpc_needle.models``).  A name such as
+``"chiba-22g"`` is looked up there; anything that looks like a path (contains a
+path separator or ends in ``.toml``) is read from disk instead.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ParameterError
+
+TIP_TYPES = ("bevel", "symmetric")
+
+
+@dataclass(frozen=True)
+class NeedleParams:
+    """Physical description of a needle.
+
+    Attributes
+    ----------
+    name : str
+        Identifier, e.g. ``"chiba-22g"``.
+    youngs_modulus_pa : float
+        Young's modulus E of the shaft material, Pa.
+    outer_diameter_m, inner_diameter_m : float
+        Shaft diameters, m (``inner_diameter_m = 0`` for a solid stylet).
+    length_m : float
+        Free length of needle between the holder and the tip, m.
+    tip : {"bevel", "symmetric"}
+        Tip model: a bevel cuts at its sharp point, offset from the axis;
+        a symmetric tip cuts on the axis.
+    tip_angle_deg : float
+        Bevel (or facet) angle, degrees, in (0, 90).
+    tip_style : str
+        Manufacturer's name for the tip ("chiba", "trocar", ...).
+    reference : str
+        Catalogue reference.
+    """
+
+    name: str
+    youngs_modulus_pa: float
+    outer_diameter_m: float
+    inner_diameter_m: float
+    length_m: float
+    tip: str
+    tip_angle_deg: float
+    tip_style: str = ""
+    reference: str = ""
+
+    def __post_init__(self) -> None:
+        src = f"needle {self.name!r}"
+        _positive("youngs_modulus_pa", self.youngs_modulus_pa, src)
+        _positive("outer_diameter_m", self.outer_diameter_m, src)
+        _finite("inner_diameter_m", self.inner_diameter_m, src)
+        if not 0.0 <= self.inner_diameter_m < self.outer_diameter_m:
+            raise ParameterError("inner_diameter_m", self.inner_diameter_m,
+                                 f"0 <= inner_diameter_m < outer_diameter_m ({self.outer_diameter_m})", src)
+        _positive("length_m", self.length_m, src)
+        if self.tip not in TIP_TYPES:
+            raise ParameterError("tip", self.tip, " or ".join(TIP_TYPES), src)
+        _finite("tip_angle_deg", self.tip_angle_deg, src)
+        if not 0.0 < self.tip_angle_deg < 90.0:
+            raise ParameterError("tip_angle_deg", self.tip_angle_deg, "0 < tip_angle_deg < 90", src)
+
+    @property
+    def second_moment_m4(self) -> float:
+        """Second moment of area I = π (OD⁴ − ID⁴) / 64, m⁴."""
+        return math.pi * (self.outer_diameter_m ** 4 - self.inner_diameter_m ** 4) / 64.0
+
+    @property
+    def bending_stiffness_nm2(self) -> float:
+        """Flexural rigidity E·I, N·m²."""
+        return self.youngs_modulus_pa * self.second_moment_m4
+
+    @property
+    def cut_offset_m(self) -> float:
+        """Lateral distance of the cutting point from the shaft axis, m.
+
+        A single-bevel tip ends in a sharp point on the outer wall, OD/2 from
+        the axis whatever the bevel angle; a symmetric tip cuts on the axis.
+        """
+        return 0.5 * self.outer_diameter_m if self.tip == "bevel" else 0.0
+
+    @property
+    def bevel_length_m(self) -> float:
+        """Axial length of the bevel face, OD / tan(tip angle), m (informative)."""
+        return self.outer_diameter_m / math.tan(math.radians(self.tip_angle_deg))
+
+    def with_tip(self, tip: str) -> "NeedleParams":
+        """Return a copy with another tip model."""
+        return NeedleParams(**{**self.__dict__, "tip": tip})
+
+
+@dataclass(frozen=True)
+class TissueLayer:
+    """One tissue layer along the needle path.
+
+    Attributes
+    ----------
+    stiffness_n_per_m2 : float
+        Interaction stiffness per unit length K_T, N/m².
+    thickness_m : float
+        Extent of the layer along the curvilinear coordinate l, m;
+        ``math.inf`` for the last (deepest) layer.
+    name : str
+        Label ("skin", "fat", ...).
+    stiffness_std_n_per_m2 : float
+        Reported spread of K_T (one standard deviation), N/m²; 0 if unknown.
+    """
+
+    stiffness_n_per_m2: float
+    thickness_m: float = math.inf
+    name: str = ""
+    stiffness_std_n_per_m2: float = 0.0
+
+
+@dataclass(frozen=True)
+class TissueParams:
+    """A tissue: a stack of layers along the insertion path.
+
+    Layers are ordered from the surface (l = 0) downwards along the needle's
+    curvilinear coordinate l; K_T is piecewise constant in l.
+    """
+
+    name: str
+    layers: tuple[TissueLayer, ...]
+    youngs_modulus_pa: float = math.nan
+
+    def __post_init__(self) -> None:
+        src = f"tissue {self.name!r}"
+        if not self.layers:
+            raise ParameterError("layers", [], "at least one layer", src)
+        for i, layer in enumerate(self.layers):
+            _positive(f"layers[{i}].stiffness_n_per_m2", layer.stiffness_n_per_m2, src)
+            if i < len(self.layers) - 1:
+                _positive(f"layers[{i}].thickness_m", layer.thickness_m, src)
+            elif not (layer.thickness_m > 0):
+                raise ParameterError(f"layers[{i}].thickness_m", layer.thickness_m, "> 0 or omitted (infinite)", src)
+            if not (math.isfinite(layer.stiffness_std_n_per_m2) and layer.stiffness_std_n_per_m2 >= 0):
+                raise ParameterError(f"layers[{i}].stiffness_std_n_per_m2", layer.stiffness_std_n_per_m2, ">= 0", src)
+
+    @classmethod
+    def uniform(cls, stiffness_n_per_m2: float, name: str = "uniform") -> "TissueParams":
+        """A single infinite layer of stiffness K_T (N/m²)."""
+        return cls(name=name, layers=(TissueLayer(float(stiffness_n_per_m2)),))
+
+    def with_stiffness(self, stiffness_n_per_m2: float) -> "TissueParams":
+        """Copy with every layer's K_T replaced by one value (N/m²)."""
+        layers = tuple(TissueLayer(float(stiffness_n_per_m2), la.thickness_m, la.name, la.stiffness_std_n_per_m2)
+                       for la in self.layers)
+        return TissueParams(self.name, layers, self.youngs_modulus_pa)
+
+    @property
+    def boundaries_m(self) -> np.ndarray:
+        """Depths l (m) at which a new layer starts, excluding l = 0."""
+        return np.cumsum([la.thickness_m for la in self.layers[:-1]])
+
+    @property
+    def stiffnesses(self) -> np.ndarray:
+        """K_T of each layer, N/m²."""
+        return np.array([la.stiffness_n_per_m2 for la in self.layers])
+
+    def stiffness_at(self, l_m: np.ndarray) -> np.ndarray:
+        """K_T (N/m²) at curvilinear depths ``l_m`` (m) below the insertion point."""
+        idx = np.searchsorted(self.boundaries_m, l_m, side="right")
+        return self.stiffnesses[idx]
+
+
+@dataclass(frozen=True)
+class Discretisation:
+    """Numerical resolution of the needle and cut-path splines.
+
+    Attributes
+    ----------
+    segment_length_m : float
+        Target needle segment length h, m; the needle gets
+        n = ceil(L / h) equal segments.  Ignored if ``segments`` is given.
+    order : int
+        Polynomial order r of each needle segment (r >= 3).
+    cut_segment_length_m : float
+        Length of the order-1 segments of the rest cut path, m.
+    segments : int or None
+        Explicit number of needle segments n (overrides ``segment_length_m``).
+    """
+
+    segment_length_m: float = 0.01
+    order: int = 3
+    cut_segment_length_m: float = 0.001
+    segments: int | None = None
+
+    def __post_init__(self) -> None:
+        src = "discretisation"
+        _positive("segment_length_m", self.segment_length_m, src)
+        _positive("cut_segment_length_m", self.cut_segment_length_m, src)
+        if not isinstance(self.order, (int, np.integer)) or self.order < 3:
+            raise ParameterError("order", self.order, "integer r >= 3", src)
+        if self.order > 9:
+            raise ParameterError("order", self.order, "integer 3 <= r <= 9", src)
+        if self.segments is not None and (not isinstance(self.segments, (int, np.integer)) or not 1 <= self.segments <= 400):
+            raise ParameterError("segments", self.segments, "integer 1 <= n <= 400", src)
+
+    def segment_count(self, length_m: float) -> int:
+        """Number of needle segments n for a needle of length ``length_m`` (m)."""
+        if self.segments is not None:
+            return int(self.segments)
+        n = int(math.ceil(length_m / self.segment_length_m - 1e-9))
+        if not 1 <= n <= 400:
+            raise ParameterError("segment_length_m", self.segment_length_m,
+                                 f"between {length_m / 400:.3g} and {length_m:.3g} m for this needle", "discretisation")
+        return n
+
+
+# ---------------------------------------------------------------------------
+# parameter files
+
+def _finite(name: str, value: Any, src: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value):
+        raise ParameterError(name, value, "a finite number", src)
+
+
+def _positive(name: str, value: Any, src: str) -> None:
+    _finite(name, value, src)
+    if not value > 0:
+        raise ParameterError(name, value, "> 0", src)
+
+
+def models_dir() -> Path:
+    """Directory holding the shipped parameter files (``needles/``, ``tissues/``)."""
+    try:
+        root = resources.files("mpc_needle.models")
+        path = Path(str(root))
+        if (path / "needles").is_dir():
+            return path
+    except ModuleNotFoundError:
+        pass
+    return Path(__file__).resolve().parent.parent / "models"
+
+
+def available(kind: str) -> list[str]:
+    """Names of the shipped models of a kind (``"needles"``, ``"tissues"``, ``"robots"``)."""
+    return sorted(p.stem for p in (models_dir() / kind).glob("*.toml"))
+
+
+def _resolve(kind: str, name_or_path: str | Path) -> Path:
+    text = str(name_or_path)
+    if isinstance(name_or_path, Path) or "/" in text or "\\" in text or text.endswith(".toml"):
+        path = Path(text)
+        if not path.is_file():
+            raise ParameterError(kind[:-1], text, "an existing TOML file", "file")
+        return path
+    path = models_dir() / kind / f"{text}.toml"
+    if not path.is_file():
+        raise ParameterError(kind[:-1], text, "one of " + ", ".join(available(kind)) + " or a path to a .toml file")
+    return path
+
+
+def _read(path: Path, table: str, allowed: set[str], required: set[str]) -> dict[str, Any]:
+    src = str(path)
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ParameterError("file", src, f"a readable TOML file ({exc})", src) from None
+    extra = set(data) - {table}
+    if extra or table not in data:
+        raise ParameterError("table", sorted(data), f"exactly one table [{table}]", src)
+    body = data[table]
+    unknown = set(body) - allowed
+    if unknown:
+        raise ParameterError(", ".join(sorted(unknown)), "unknown key", "keys among " + ", ".join(sorted(allowed)), src)
+    missing = required - set(body)
+    if missing:
+        raise ParameterError(", ".join(sorted(missing)), "missing", "required keys " + ", ".join(sorted(required)), src)
+    return body
+
+
+_NEEDLE_KEYS = {"name", "description", "youngs_modulus_pa", "outer_diameter_m", "inner_diameter_m",
+                "length_m", "tip", "tip_angle_deg", "tip_style", "reference"}
+
+
+def load_needle(name_or_path: str | Path) -> NeedleParams:
+    """Load a needle by shipped name (e.g. ``"chiba-22g"``) or from a TOML path."""
+    path = _resolve("needles", name_or_path)
+    body = _read(path, "needle", _NEEDLE_KEYS, _NEEDLE_KEYS - {"description", "tip_style", "reference"})
+    body.pop("description", None)
+    try:
+        return NeedleParams(**body)
+    except ParameterError as exc:
+        raise ParameterError(exc.field, exc.value, exc.allowed, str(path)) from None
+    except TypeError as exc:
+        raise ParameterError("needle", body, str(exc), str(path)) from None
+
+
+_TISSUE_KEYS = {"name", "description", "youngs_modulus_pa", "layers"}
+_LAYER_KEYS = {"name", "stiffness_n_per_m2", "thickness_m", "stiffness_std_n_per_m2", "note"}
+
+
+def load_tissue(name_or_path: str | Path) -> TissueParams:
+    """Load a tissue by shipped name (e.g. ``"gelatin-phantom"``) or from a TOML path."""
+    path = _resolve("tissues", name_or_path)
+    body = _read(path, "tissue", _TISSUE_KEYS, {"name", "layers"})
+    layers_raw = body["layers"]
+    if not isinstance(layers_raw, list) or not layers_raw:
+        raise ParameterError("layers", layers_raw, "a non-empty array of [[tissue.layers]] tables", str(path))
+    layers = []
+    for i, la in enumerate(layers_raw):
+        unknown = set(la) - _LAYER_KEYS
+        if unknown:
+            raise ParameterError(f"layers[{i}].{sorted(unknown)[0]}", "unknown key",
+                                 "keys among " + ", ".join(sorted(_LAYER_KEYS)), str(path))
+        if "stiffness_n_per_m2" not in la:
+            raise ParameterError(f"layers[{i}].stiffness_n_per_m2", "missing", "a positive number (N/m²)", str(path))
+        layers.append(TissueLayer(stiffness_n_per_m2=la["stiffness_n_per_m2"],
+                                  thickness_m=la.get("thickness_m", math.inf),
+                                  name=la.get("name", ""),
+                                  stiffness_std_n_per_m2=la.get("stiffness_std_n_per_m2", 0.0)))
+    try:
+        return TissueParams(name=body["name"], layers=tuple(layers),
+                            youngs_modulus_pa=body.get("youngs_modulus_pa", math.nan))
+    except ParameterError as exc:
+        raise ParameterError(exc.field, exc.value, exc.allowed, str(path)) from None
+
+
+__all__ = ["NeedleParams", "TissueLayer", "TissueParams", "Discretisation", "load_needle", "load_tissue",
+           "available", "models_dir", "TIP_TYPES"]

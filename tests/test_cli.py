@@ -1,0 +1,62 @@
+"""The command-line contract of ``mpc-needle shape`` and ``fit-kt``, and its errors."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mpc_needle.cli import main
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, "-m", "mpc_needle", *args], capture_output=True, text=True, timeout=600)
+
+
+def test_shape_json_contract(capsys):
+    assert main(["shape", "--needle", "chiba-22g", "--tip", "bevel", "--steps",
+                 "insert:0.02,shift-y:0.002,insert:0.08", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) >= {"depth_m", "tip_m", "tip_deflection_m", "final_points_m", "inserted_length_m",
+                        "free_length_m"}
+    depth = np.array(out["depth_m"])
+    assert len(depth) == len(out["tip_m"]) == len(out["tip_deflection_m"])
+    # every 1 mm of base travel (100 mm + 2 mm shift) plus the start, no duplicate samples
+    assert 100 <= len(depth) <= 106
+    assert depth[-1] == pytest.approx(0.10, abs=1e-9)
+    pts = np.array(out["final_points_m"])
+    assert np.linalg.norm(np.diff(pts, axis=0), axis=1).max() < 1.001e-3  # every 1 mm of arc
+    assert pts[-1] == pytest.approx(out["tip_m"][-1])
+    assert out["inserted_length_m"] + out["free_length_m"] == pytest.approx(0.126)
+
+
+def test_shape_plot(tmp_path):
+    f = tmp_path / "s.png"
+    assert main(["shape", "--steps", "insert:0.03", "--plot", str(f)]) == 0
+    assert f.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, needle_text", [
+    (["--steps", "insert:0.02,wiggle:3"], "steps"),
+    (["--steps", "insert:abc"], "steps"),
+    (["--steps", ""], "steps"),
+    (["--needle", "nope"], "needle"),
+    (["--tissue", "nope"], "tissue"),
+    (["--kt", "-3"], "--kt"),
+    (["--order", "2"], "order"),
+    (["--segment-length", "0"], "segment_length_m"),
+    (["--segment-length", "nan"], "--segment-length"),
+])
+def test_bad_input_clear_error_no_traceback(args, needle_text):
+    proc = _run("shape", *args)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    assert needle_text in proc.stderr
+    assert proc.stdout == ""
+
+
+def test_fit_kt_cli_synthetic(capsys):
+    assert main(["fit-kt", "--synthetic", "2500", "--noise", "1e-4", "--seed", "3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert abs(out["relative_error"]) < 0.05
