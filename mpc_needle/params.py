@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -238,15 +237,16 @@ def _positive(name: str, value: Any, src: str) -> None:
 
 
 def models_dir() -> Path:
-    """Directory holding the shipped parameter files (``needles/``, ``tissues/``)."""
-    try:
-        root = resources.files("mpc_needle.models")
-        path = Path(str(root))
+    """Directory holding the shipped parameter files (``needles/``, ``tissues/``).
+
+    In an installed wheel they are package data (``mpc_needle/models``); in a
+    source checkout they are the top-level ``models/`` directory.
+    """
+    here = Path(__file__).resolve().parent
+    for path in (here / "models", here.parent / "models"):
         if (path / "needles").is_dir():
             return path
-    except ModuleNotFoundError:
-        pass
-    return Path(__file__).resolve().parent.parent / "models"
+    raise FileNotFoundError(f"mpc_needle's parameter files are missing (looked in {here / 'models'})")
 
 
 def available(kind: str) -> list[str]:
