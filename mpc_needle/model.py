@@ -128,6 +128,7 @@ class NeedleModel:
         self.functions = functions or load_functions(self.layout, backend)
         self.basis: SplineBasis = spline_basis(n, self.discretisation.order)
         self._h = h
+        self._open_from = (n - self.layout.open_segments) * h  # arc length where the open rules start
         self._rules = (gauss_legendre(self.layout.regular_points), gauss_legendre(self.layout.open_points))
         sp = np.asarray(surface_point, float)
         sn = np.asarray(surface_normal, float)
@@ -164,17 +165,19 @@ class NeedleModel:
         return self.surface_point - self.needle.length_m * self.surface_normal, R
 
     def reset(self, position: np.ndarray | None = None, rotation: np.ndarray | None = None) -> ShapeState:
-        """Forget the cut path and put the base at a pose (default :meth:`initial_pose`).
+        """Forget the cut path and start again from :meth:`initial_pose`.
 
-        The pose must leave the needle out of the tissue (L_ins <= 0) unless
-        you want the needle to appear inserted along a straight cut path.
+        If a pose is given, the base then moves there as in :meth:`update`
+        (an inserted pose is reached by inserting along the way, cutting a path).
         """
         self.cut_path = CutPath(max(64, int(2 * self.needle.length_m / self.discretisation.cut_segment_length_m)))
         self._pending: tuple[float, np.ndarray] | None = None
         p0, R0 = self.initial_pose()
-        p, R = check_pose(p0 if position is None else position, R0 if rotation is None else rotation)
-        self._position, self._rotation = p, R
-        return self._solve(p, R, self.free_length(p, R))
+        self._position, self._rotation = p0, R0
+        self._state = self._solve(p0, R0, self.free_length(p0, R0))
+        if position is None and rotation is None:
+            return self._state
+        return self.update(p0 if position is None else position, R0 if rotation is None else rotation)
 
     @property
     def position(self) -> np.ndarray:
@@ -261,6 +264,9 @@ class NeedleModel:
             self._pending = None
         if advancing:
             l_open, node = cp.last()
+            if L_free + l_open < self._open_from - 1e-12:
+                raise RuntimeError(f"open cut piece of {L_ins - l_open:.4g} m is longer than the open rule covers; "
+                                   "updates should be subdivided")
             self._z[self._sl["open_node"]] = node + off
         else:
             l_open = self.needle.length_m + 1.0
