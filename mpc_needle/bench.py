@@ -36,6 +36,8 @@ TARGETS = {
     "tip_jacobian_ms": "<= 0.2",
     "vm_speedup_update": ">= 5",
     "vm_speedup_jacobian": ">= 5",
+    "vm_speedup_shape_call": ">= 5",
+    "vm_speedup_jacobian_call": ">= 5",
     "segments_ratio_104_13": "<= 10",
     "codegen_cold_s": "<= 60",
     "warm_start_s": "<= 1",
@@ -106,15 +108,25 @@ def run_bench(quick: bool = False) -> dict:
     out["segments"] = model.layout.segments
     out["model_update_ms"] = _update_ms(model, reps)
     out["tip_jacobian_ms"] = _median_ms(model.tip_jacobian, reps)
-    out["shape_call_only_ms"] = _median_ms(model.functions.bind(model.inputs, np.zeros(model.layout.output_size),
-                                                                np.zeros(36)).shape, reps)
+    z, res, jac = model.inputs, np.zeros(model.layout.output_size), np.zeros(36)  # must outlive the calls
+    calls = model.functions.bind(z, res, jac)
+    out["shape_call_only_ms"] = _median_ms(calls.shape, reps)
+    out["jacobian_call_only_ms"] = _median_ms(calls.tip_jacobian, reps)
+    del calls
 
     vm = _inserted(backend="vm")
     vm_reps = max(50, reps // 10)
     out["vm_model_update_ms"] = _update_ms(vm, vm_reps)
     out["vm_tip_jacobian_ms"] = _median_ms(vm.tip_jacobian, vm_reps)
+    zv, resv, jacv = vm.inputs, np.zeros(vm.layout.output_size), np.zeros(36)
+    vcalls = vm.functions.bind(zv, resv, jacv)
+    out["vm_shape_call_ms"] = _median_ms(vcalls.shape, vm_reps)
+    out["vm_jacobian_call_ms"] = _median_ms(vcalls.tip_jacobian, vm_reps)
+    del vcalls
     out["vm_speedup_update"] = out["vm_model_update_ms"] / out["model_update_ms"]
     out["vm_speedup_jacobian"] = out["vm_tip_jacobian_ms"] / out["tip_jacobian_ms"]
+    out["vm_speedup_shape_call"] = out["vm_shape_call_ms"] / out["shape_call_only_ms"]
+    out["vm_speedup_jacobian_call"] = out["vm_jacobian_call_ms"] / out["jacobian_call_only_ms"]
 
     z = model.inputs
     out["numpy_kkt_update_ms"] = _median_ms(lambda: solve_kkt(model.layout, z), max(20, reps // 50))
@@ -139,10 +151,15 @@ def format_table(res: dict) -> str:
         ("model update (geometry + cut path + solve)", "model_update_ms", "ms"),
         ("  of which the compiled shape call", "shape_call_only_ms", "ms"),
         ("tip Jacobian (6x6, AD through the solve)", "tip_jacobian_ms", "ms"),
+        ("  of which the compiled Jacobian call", "jacobian_call_only_ms", "ms"),
         ("model update, CasADi VM", "vm_model_update_ms", "ms"),
         ("tip Jacobian, CasADi VM", "vm_tip_jacobian_ms", "ms"),
-        ("speed-up over VM, update", "vm_speedup_update", "x"),
-        ("speed-up over VM, Jacobian", "vm_speedup_jacobian", "x"),
+        ("shape call alone, CasADi VM", "vm_shape_call_ms", "ms"),
+        ("Jacobian call alone, CasADi VM", "vm_jacobian_call_ms", "ms"),
+        ("speed-up over VM, whole update", "vm_speedup_update", "x"),
+        ("speed-up over VM, whole Jacobian", "vm_speedup_jacobian", "x"),
+        ("speed-up over VM, shape call alone", "vm_speedup_shape_call", "x"),
+        ("speed-up over VM, Jacobian call alone", "vm_speedup_jacobian_call", "x"),
         ("dense numpy KKT solve (eq. 8)", "numpy_kkt_update_ms", "ms"),
         ("update 104 / 13 segments", "segments_ratio_104_13", "x"),
         ("cold code generation + compile", "codegen_cold_s", "s"),

@@ -130,6 +130,7 @@ class NeedleModel:
         self._h = h
         self._open_from = (n - self.layout.open_segments) * h  # arc length where the open rules start
         self._rules = (gauss_legendre(self.layout.regular_points), gauss_legendre(self.layout.open_points))
+        self._bounds = (np.arange(n) * h, np.arange(1, n + 1) * h)  # segment ends in s, m
         sp = np.asarray(surface_point, float)
         sn = np.asarray(surface_normal, float)
         if sp.shape != (3,) or not np.all(np.isfinite(sp)):
@@ -285,7 +286,7 @@ class NeedleModel:
         z[sl["base_position"]] = p
         z[sl["base_rotation"]] = R.ravel()
         st = stations(self.needle.length_m, L_free, l_open, self.layout.segments, self.layout.open_segments,
-                      self._rules[0], self._rules[1], NUMPY)
+                      self._rules[0], self._rules[1], NUMPY, self._bounds)
         l_reg = st.s_regular.ravel() - L_free
         pts, tans = self.cut_path.sample(l_reg)
         z[sl["cut_points"]] = (pts + self._tissue_offset).ravel()
@@ -295,12 +296,13 @@ class NeedleModel:
 
     def _evaluate(self) -> ShapeState:
         self._calls.shape()
-        out, osl = self._out, self._osl
+        out, osl = self._out.copy(), self._osl  # one copy; the state holds views of it
         if not math.isfinite(out.sum()):
             raise FloatingPointError("shape solve returned non-finite values")
-        return ShapeState(out[osl["control"]].reshape(-1, 3).copy(), out[osl["tip"]].copy(),
-                          out[osl["tip_direction"]].copy(), float(out[osl["free_length"]][0]),
-                          float(out[osl["inserted_length"]][0]), out[osl["cut_point"]].copy())
+        out.flags.writeable = False
+        return ShapeState(out[osl["control"]].reshape(-1, 3), out[osl["tip"]], out[osl["tip_direction"]],
+                          float(out[osl["free_length"]][0]), float(out[osl["inserted_length"]][0]),
+                          out[osl["cut_point"]])
 
     def peek(self, position: np.ndarray, rotation: np.ndarray) -> ShapeState:
         """Shape at another base pose with the current cut path, without changing the model.

@@ -32,13 +32,15 @@ class Backend:
     fmin: Callable[[Any, Any], Any]
     fmax: Callable[[Any, Any], Any]
     affine: Callable[[Any, Any, np.ndarray], Any]  # (a, b, x) -> a_i + b_i x_k, shape (len a, len x)
+    scale: Callable[[Any, np.ndarray], Any]  # (b, x) -> b_i x_k
     arange: Callable[[int, int], Any]
 
 
 NUMPY = Backend(np.minimum, np.maximum, lambda a, b, x: a[:, None] + b[:, None] * x,
-                lambda a, b: np.arange(a, b, dtype=float))
+                np.multiply.outer, lambda a, b: np.arange(a, b, dtype=float))
 CASADI = Backend(ca.fmin, ca.fmax,
                  lambda a, b, x: ca.mtimes(a, ca.DM.ones(1, len(x))) + ca.mtimes(b, ca.DM(x).T),
+                 lambda b, x: ca.mtimes(b, ca.DM(x).T),
                  lambda a, b: ca.DM(np.arange(a, b, dtype=float)))
 
 
@@ -64,7 +66,7 @@ class Stations:
 
 def stations(length: Any, free_length: Any, open_start: Any, segments: int, open_segments: int,
              regular_rule: tuple[np.ndarray, np.ndarray], open_rule: tuple[np.ndarray, np.ndarray],
-             bk: Backend) -> Stations:
+             bk: Backend, bounds: tuple[Any, Any] | None = None) -> Stations:
     """Quadrature stations of the in-tissue part of the needle.
 
     Parameters
@@ -82,20 +84,23 @@ def stations(length: Any, free_length: Any, open_start: Any, segments: int, open
         Gauss rules on [0, 1].
     bk : Backend
         :data:`NUMPY` or :data:`CASADI`.
+    bounds : (s_lo, s_hi), optional
+        Precomputed segment ends i h and (i + 1) h, m (saves work on repeated calls).
     """
-    h = length / segments
-    s_lo = bk.arange(0, segments) * h
-    s_hi = bk.arange(1, segments + 1) * h
+    if bounds is None:
+        h = length / segments
+        bounds = (bk.arange(0, segments) * h, bk.arange(1, segments + 1) * h)
+    s_lo, s_hi = bounds
     lo = bk.fmin(bk.fmax(free_length, s_lo), s_hi)
     split = bk.fmin(bk.fmax(free_length + open_start, lo), s_hi)
     span = split - lo
     xi, w = regular_rule
     s_reg = bk.affine(lo, span, xi)
-    w_reg = bk.affine(0.0 * span, span, w)
+    w_reg = bk.scale(span, w)
     m = segments - open_segments
     lo_o = split[m:]
     span_o = s_hi[m:] - lo_o
     xo, wo = open_rule
     s_open = bk.affine(lo_o, span_o, xo)
-    w_open = bk.affine(0.0 * span_o, span_o, wo)
+    w_open = bk.scale(span_o, wo)
     return Stations(s_reg, w_reg, s_open, w_open)

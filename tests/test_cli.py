@@ -60,3 +60,10 @@ def test_fit_kt_cli_synthetic(capsys):
     assert main(["fit-kt", "--synthetic", "2500", "--noise", "1e-4", "--seed", "3", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert abs(out["relative_error"]) < 0.05
+
+
+def test_codegen_reports(capsys, chiba_functions):
+    assert main(["codegen", "--needle", "chiba-22g", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert rows[0]["needle"] == "chiba-22g" and rows[0]["backend"] == "compiled"
+    assert rows[0]["built"] is False  # the session fixture built it already
