@@ -97,12 +97,13 @@ def run_bench(quick: bool = False) -> dict:
     load_functions(layout, "compiled")
     t0 = time.perf_counter()
     NeedleModel(needle, load_tissue(TISSUE), disc, backend="compiled")
-    out["warm_start_s"] = time.perf_counter() - t0
+    out["warm_start_in_process_s"] = time.perf_counter() - t0
     code = ("import time; t = time.perf_counter(); import mpc_needle as m; "
             "m.NeedleModel(m.load_needle('chiba-22g'), m.load_tissue('gelatin-phantom'), backend='compiled'); "
             "print(time.perf_counter() - t)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
-    out["warm_start_process_s"] = float(proc.stdout.strip()) if proc.returncode == 0 else None
+    # the honest warm start: a fresh process (imports included) loading the cached library
+    out["warm_start_s"] = float(proc.stdout.strip()) if proc.returncode == 0 else None
 
     model = _inserted()
     out["segments"] = model.layout.segments
@@ -163,8 +164,8 @@ def format_table(res: dict) -> str:
         ("dense numpy KKT solve (eq. 8)", "numpy_kkt_update_ms", "ms"),
         ("update 104 / 13 segments", "segments_ratio_104_13", "x"),
         ("cold code generation + compile", "codegen_cold_s", "s"),
-        ("warm start (model from cache, in process)", "warm_start_s", "s"),
-        ("warm start (fresh process incl. imports)", "warm_start_process_s", "s"),
+        ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
+        ("  of which loading the model in process", "warm_start_in_process_s", "s"),
     ]
     lines = [f"mpc-needle bench: {NEEDLE} at {DEPTH_M * 100:.0f} cm, {res['segments']} segments "
              f"(medians; {res['machine']['cpus']} CPUs)", ""]

@@ -58,12 +58,20 @@ def _model_from_args(args: argparse.Namespace) -> NeedleModel:
         needle = needle.with_tip(args.tip)
     tissue = load_tissue(args.tissue)
     if args.kt is not None:
-        if not args.kt > 0:
-            raise ParameterError("--kt", args.kt, "> 0 (N/m²)")
+        from .params import KT_MAX
+        if not 0 < args.kt <= KT_MAX:
+            raise ParameterError("--kt", args.kt, f"0 < K_T <= {KT_MAX:g} (N/m²)")
         tissue = tissue.with_stiffness(args.kt)
     disc = Discretisation(segment_length_m=args.segment_length, order=args.order,
                           cut_segment_length_m=args.cut_segment_length)
     return NeedleModel(needle, tissue, disc, bevel_direction=args.bevel_dir, backend=args.backend)
+
+
+def _save(fig, path: str) -> None:
+    try:
+        fig.savefig(path, dpi=120)
+    except (OSError, ValueError) as exc:
+        raise ParameterError("--plot", path, f"a writable image path (.png, .pdf, .svg): {exc}") from None
 
 
 def cmd_shape(args: argparse.Namespace) -> int:
@@ -75,7 +83,7 @@ def cmd_shape(args: argparse.Namespace) -> int:
         fig = plot_shape(rec, label=model.needle.name)
         fig.suptitle(f"{model.needle.name}, {model.needle.tip} tip, K_T = "
                      f"{', '.join(f'{k:.0f}' for k in model.tissue.stiffnesses)} N/m², steps {args.steps}")
-        fig.savefig(args.plot, dpi=120)
+        _save(fig, args.plot)
     if args.json:
         print(json.dumps(rec.to_json()))
     else:
@@ -185,7 +193,7 @@ def cmd_fit_kt(args: argparse.Namespace) -> int:
         from .plotting import plot_deflection_fit
         md, mw = simulate_deflection(needle, TissueParams.uniform(fit.kt_n_per_m2), steps, disc,
                                      bevel_direction=args.bevel_dir, backend=args.backend)
-        plot_deflection_fit(depth, defl, mw, md, kt=fit.kt_n_per_m2).savefig(args.plot, dpi=120)
+        _save(plot_deflection_fit(depth, defl, mw, md, kt=fit.kt_n_per_m2), args.plot)
     if args.json:
         print(json.dumps(out))
     else:
@@ -253,6 +261,9 @@ def main(argv: list[str] | None = None) -> int:
     except FloatingPointError as exc:
         print(f"mpc-needle: numerical failure: {exc}", file=sys.stderr)
         return 3
+    except (RuntimeError, OSError) as exc:
+        print(f"mpc-needle: error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

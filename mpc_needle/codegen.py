@@ -83,7 +83,10 @@ def cache_key(layout: ShapeLayout, compiler: str | None) -> str:
     """Content hash identifying the generated library of a layout."""
     h = hashlib.sha256()
     h.update(repr(layout).encode())
-    h.update(ca.__version__.encode())
+    import scipy
+
+    for version in (ca.__version__, np.__version__, scipy.__version__):  # numbers baked into the code
+        h.update(version.encode())
     here = Path(__file__).resolve().parent
     for name in _SOURCES:
         h.update((here / name).read_bytes())

@@ -93,6 +93,9 @@ def fit_kt(depth_m: np.ndarray, deflection_m: np.ndarray, needle: NeedleParams, 
         d, w = simulate_deflection(needle, base.with_stiffness(math.exp(x[0])), steps, discretisation,
                                    bevel_direction=bevel_direction, functions=functions)
         order = np.argsort(d, kind="stable")
+        if depth[-1] > d[order][-1] + 1e-9 or depth[0] < d[order][0] - 1e-9:
+            raise ParameterError("depth_m", f"[{depth[0]:.4g}, {depth[-1]:.4g}]",
+                                 f"within the simulated depths [{d[order][0]:.4g}, {d[order][-1]:.4g}] m of the steps")
         return np.interp(depth, d[order], w[order]) - defl
 
     res = least_squares(residual, [math.log(initial_kt)], bounds=np.log(KT_BOUNDS), x_scale=1.0,

@@ -115,14 +115,17 @@ def run_steps(model: NeedleModel, steps: tuple[Step, ...] | str) -> InsertionRec
         steps = parse_steps(steps)
     n = model.surface_normal
     s0 = model.surface_point
-    axis_point = model.state.tip.copy()
-    axis_dir = model.state.tip_direction.copy()
+    axis_point = model.surface_point  # the initial needle axis (see NeedleModel.initial_pose)
+    axis_dir = model.surface_normal
     depth, tips = [], []
 
+    recorded = [None]
+
     def record() -> None:
-        tip = model.state.tip
-        if tips and np.array_equal(tips[-1], tip):
+        if recorded[0] is model.state:  # this update is already recorded
             return
+        recorded[0] = model.state
+        tip = model.state.tip
         depth.append(float(n @ (tip - s0)))
         tips.append(tip.copy())
 

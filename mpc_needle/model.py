@@ -120,8 +120,9 @@ class NeedleModel:
         n = self.discretisation.segment_count(L)
         h = L / n
         h_t = self.discretisation.cut_segment_length_m
-        if h_t > L:
-            raise ParameterError("cut_segment_length_m", h_t, f"<= needle length {L} m")
+        if not h / 50 <= h_t <= h:
+            raise ParameterError("cut_segment_length_m", h_t,
+                                 f"between h/50 = {h / 50:.3g} m and the needle segment length h = {h:.3g} m")
         self.layout = ShapeLayout.for_needle(n, self.discretisation.order, L, h_t)
         if functions is not None and functions.layout != self.layout:
             raise ValueError("functions were built for another discretisation")
@@ -304,21 +305,38 @@ class NeedleModel:
                           float(out[osl["free_length"]][0]), float(out[osl["inserted_length"]][0]),
                           out[osl["cut_point"]])
 
-    def peek(self, position: np.ndarray, rotation: np.ndarray) -> ShapeState:
-        """Shape at another base pose with the current cut path, without changing the model.
+    def peek(self, position: np.ndarray | None = None, rotation: np.ndarray | None = None,
+             tissue_offset: np.ndarray | None = None) -> ShapeState:
+        """Shape at another base pose and/or tissue translation, without changing the model.
 
-        The open piece (if the tip is cutting) keeps its start, as in
-        :meth:`tip_jacobian`, so central differences of ``peek`` converge to
-        the Jacobian.
+        The cut path and the open piece (if the tip is cutting) are those of
+        the current state, as in :meth:`tip_jacobian`, so central differences
+        of ``peek`` converge to the Jacobian.  Defaults: the current pose and
+        translation.
         """
-        p, R = check_pose(position, rotation)
-        saved_z, saved_out = self._z.copy(), self._out.copy()
+        p, R = check_pose(self._position if position is None else position,
+                          self._rotation if rotation is None else rotation)
+        saved_z, saved_out, saved_off = self._z.copy(), self._out.copy(), self._tissue_offset
         try:
+            if tissue_offset is not None:
+                old = self._tissue_offset
+                self.tissue_offset = tissue_offset
+                self._z[self._sl["open_node"]] += self._tissue_offset - old
             self._fill(p, R, self.free_length(p, R), float(self._z[self._sl["open_start"]][0]))
             return self._evaluate()
         finally:
             self._z[:] = saved_z
             self._out[:] = saved_out
+            self._tissue_offset = saved_off
+
+    def points_at(self, s_m: np.ndarray, tissue_offset: np.ndarray | None = None) -> np.ndarray:
+        """Needle points (m) at arc lengths ``s_m`` for the current base pose and a tissue translation.
+
+        This is the measurement function of the tissue-motion estimator: one
+        solve with the rest cut path translated by ``tissue_offset`` (m).
+        """
+        state = self._state if tissue_offset is None else self.peek(tissue_offset=tissue_offset)
+        return self.basis.evaluate(state.control, np.atleast_1d(s_m), self.needle.length_m)
 
     @property
     def inputs(self) -> np.ndarray:

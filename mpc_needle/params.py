@@ -22,6 +22,10 @@ import numpy as np
 from .errors import ParameterError
 
 TIP_TYPES = ("bevel", "symmetric")
+#: Largest accepted interaction stiffness K_T, N/m².  Soft tissues and phantoms
+#: are fitted at 1e2-1e4 N/m²; beyond 1e6 the tissue term dwarfs the needle's
+#: bending stiffness over a 1 mm cut segment and the model is meaningless.
+KT_MAX = 1.0e6
 
 
 @dataclass(frozen=True)
@@ -144,11 +148,16 @@ class TissueParams:
             raise ParameterError("layers", [], "at least one layer", src)
         for i, layer in enumerate(self.layers):
             _positive(f"layers[{i}].stiffness_n_per_m2", layer.stiffness_n_per_m2, src)
+            if not layer.stiffness_n_per_m2 <= KT_MAX:
+                raise ParameterError(f"layers[{i}].stiffness_n_per_m2", layer.stiffness_n_per_m2,
+                                     f"0 < K_T <= {KT_MAX:g} N/m² (soft tissue)", src)
             if i < len(self.layers) - 1:
                 _positive(f"layers[{i}].thickness_m", layer.thickness_m, src)
-            elif not (layer.thickness_m > 0):
-                raise ParameterError(f"layers[{i}].thickness_m", layer.thickness_m, "> 0 or omitted (infinite)", src)
-            if not (math.isfinite(layer.stiffness_std_n_per_m2) and layer.stiffness_std_n_per_m2 >= 0):
+            elif layer.thickness_m != math.inf:
+                raise ParameterError(f"layers[{i}].thickness_m", layer.thickness_m,
+                                     "omitted on the last layer (it extends to any depth)", src)
+            _finite(f"layers[{i}].stiffness_std_n_per_m2", layer.stiffness_std_n_per_m2, src)
+            if not layer.stiffness_std_n_per_m2 >= 0:
                 raise ParameterError(f"layers[{i}].stiffness_std_n_per_m2", layer.stiffness_std_n_per_m2, ">= 0", src)
 
     @classmethod
@@ -317,12 +326,17 @@ def load_tissue(name_or_path: str | Path) -> TissueParams:
         raise ParameterError("layers", layers_raw, "a non-empty array of [[tissue.layers]] tables", str(path))
     layers = []
     for i, la in enumerate(layers_raw):
+        if not isinstance(la, dict):
+            raise ParameterError(f"layers[{i}]", la, "a [[tissue.layers]] table", str(path))
         unknown = set(la) - _LAYER_KEYS
         if unknown:
             raise ParameterError(f"layers[{i}].{sorted(unknown)[0]}", "unknown key",
                                  "keys among " + ", ".join(sorted(_LAYER_KEYS)), str(path))
         if "stiffness_n_per_m2" not in la:
             raise ParameterError(f"layers[{i}].stiffness_n_per_m2", "missing", "a positive number (N/m²)", str(path))
+        for key in ("stiffness_n_per_m2", "thickness_m", "stiffness_std_n_per_m2"):
+            if key in la:
+                _finite(f"layers[{i}].{key}", la[key], str(path))
         layers.append(TissueLayer(stiffness_n_per_m2=la["stiffness_n_per_m2"],
                                   thickness_m=la.get("thickness_m", math.inf),
                                   name=la.get("name", ""),

@@ -35,6 +35,7 @@ def test_default_discretisation_within_1e_3(chiba, chiba_functions):
 
 def test_converges_as_segments_shrink(chiba):
     needle = chiba.with_tip("symmetric")
-    errs = [_shifted(needle, Discretisation(segment_length_m=h), "vm")[1] for h in (0.02, 0.01, 0.005)]
-    # Rayleigh-Ritz with cubic splines: error falls by > 4x per halving (measured ~ 16-20x)
-    assert errs[0] > 4 * errs[1] > 16 * errs[2]
+    errs = [_shifted(needle, Discretisation(segment_length_m=h), "vm")[1] for h in (0.01, 0.005, 0.0025)]
+    # cubic Rayleigh-Ritz: O(h⁴) is 16x per halving (measured 21x and 12x); an order loss
+    # (O(h³): 8x, O(h²): 4x) fails the > 8x bound
+    assert errs[0] > 8 * errs[1] > 64 * errs[2]

@@ -47,13 +47,35 @@ def test_shape_plot(tmp_path):
     (["--order", "2"], "order"),
     (["--segment-length", "0"], "segment_length_m"),
     (["--segment-length", "nan"], "--segment-length"),
+    (["--steps", "shift-y:nan"], "steps"),
+    (["--kt", "1e12"], "--kt"),
+    (["--plot", "/nonexistent-dir/x.png", "--steps", "insert:0.001"], "--plot"),
 ])
 def test_bad_input_clear_error_no_traceback(args, needle_text):
     proc = _run("shape", *args)
     assert proc.returncode != 0
     assert "Traceback" not in proc.stderr
     assert needle_text in proc.stderr
+    assert "allowed" in proc.stderr or "must be" in proc.stderr or "invalid choice" in proc.stderr
     assert proc.stdout == ""
+
+
+def test_bad_needle_and_tissue_files(tmp_path):
+    from mpc_needle.params import models_dir
+
+    needle = (models_dir() / "needles" / "chiba-22g.toml").read_text()
+    bad = tmp_path / "n.toml"
+    bad.write_text(needle.replace("inner_diameter_m = 0.48e-3", "inner_diameter_m = 0.9e-3"))
+    proc = _run("shape", "--needle", str(bad))
+    assert proc.returncode == 2 and "inner_diameter_m" in proc.stderr and "Traceback" not in proc.stderr
+    bad.write_text(needle.replace("length_m = 0.126", "length_m = -0.1"))
+    proc = _run("shape", "--needle", str(bad))
+    assert proc.returncode == 2 and "length_m" in proc.stderr and "> 0" in proc.stderr
+    tissue = tmp_path / "t.toml"
+    tissue.write_text('[tissue]\nname = "t"\n[[tissue.layers]]\nstiffness_n_per_m2 = 3000.0\nthickness_m = "x"\n'
+                      '[[tissue.layers]]\nstiffness_n_per_m2 = 3000.0\n')
+    proc = _run("shape", "--tissue", str(tissue))
+    assert proc.returncode == 2 and "thickness_m" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_fit_kt_cli_synthetic(capsys):

@@ -1,0 +1,268 @@
+"""Tissue-motion estimation from tracked needle points (paper Section II-B, eqs. 9-13).
+
+An unscented Kalman filter (filterpy's ``UnscentedKalmanFilter`` with
+``MerweScaledSigmaPoints``) estimates the translation of the rest cut path.
+The measurement function h(x) is the needle model itself: for each sigma
+point the model is solved with the cut path translated by x and the base at
+its odometry pose, and the needle points at the measured arc lengths are
+returned (one generated-code solve per sigma point).
+
+The number of points and their arc lengths may change every frame; zero
+points means predict only.  Non-finite points are dropped and points whose
+Mahalanobis distance to their prediction exceeds a chi-square gate are
+rejected (both recorded).  P is kept symmetric positive definite; a failed
+factorisation is repaired and logged, never raised.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+from filterpy.kalman.unscented_transform import unscented_transform
+from scipy.stats import chi2
+
+from .errors import ParameterError
+from .model import NeedleModel
+
+MOTION_MODELS = ("random-walk", "constant-velocity", "random-walk-3d")
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """Settings of :class:`TissueMotionEstimator` (SI units).
+
+    Attributes
+    ----------
+    motion_model : {"random-walk", "constant-velocity", "random-walk-3d"}
+        Process model: eq. 9 on (x, y); (x, y, vx, vy) with white acceleration;
+        or eq. 9 on (x, y, z).
+    process_variance_m2 : float
+        σ_w² per filter step, m² (paper: 1e-8 at 30 Hz, 3e-6 at 1 Hz).  For
+        the constant-velocity model it is the position variance added per
+        step by the white acceleration.
+    measurement_std_m : float
+        σ_n per coordinate of a tracked point, m (paper: 0.25 mm).
+    initial_std_m : float
+        Standard deviation of the initial translation estimate, m.
+    gate_probability : float
+        A point is rejected when its squared Mahalanobis distance exceeds the
+        chi-square (3 dof) quantile of this probability.
+    alpha, beta, kappa : float
+        Merwe scaled sigma-point parameters.
+    """
+
+    motion_model: str = "random-walk"
+    process_variance_m2: float = 1e-8
+    measurement_std_m: float = 2.5e-4
+    initial_std_m: float = 1e-3
+    gate_probability: float = 0.9999
+    alpha: float = 0.5
+    beta: float = 2.0
+    kappa: float = 0.0
+
+    def __post_init__(self) -> None:
+        src = "estimator"
+        if self.motion_model not in MOTION_MODELS:
+            raise ParameterError("motion_model", self.motion_model, " | ".join(MOTION_MODELS), src)
+        for name in ("process_variance_m2", "measurement_std_m", "initial_std_m", "alpha"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ParameterError(name, v, "a finite number > 0", src)
+        if not 0.0 < self.gate_probability < 1.0:
+            raise ParameterError("gate_probability", self.gate_probability, "0 < p < 1", src)
+
+    @property
+    def state_size(self) -> int:
+        return {"random-walk": 2, "constant-velocity": 4, "random-walk-3d": 3}[self.motion_model]
+
+
+@dataclass(frozen=True)
+class UpdateReport:
+    """What one :meth:`TissueMotionEstimator.step` did.
+
+    Attributes
+    ----------
+    used, rejected_nonfinite, rejected_gate : int
+        Numbers of points used, dropped as non-finite, and rejected by the gate.
+    mahalanobis2 : ndarray
+        Squared Mahalanobis distance of each finite point (before gating).
+    repaired : bool
+        True if P had to be repaired to stay positive definite.
+    """
+
+    used: int
+    rejected_nonfinite: int
+    rejected_gate: int
+    mahalanobis2: np.ndarray
+    repaired: bool
+
+
+@dataclass
+class EstimatorLog:
+    """Running counters of rejected points and covariance repairs."""
+
+    rejected_nonfinite: int = 0
+    rejected_gate: int = 0
+    repairs: list[str] = field(default_factory=list)
+
+
+class TissueMotionEstimator:
+    """UKF on the translation of the rest cut path.
+
+    Parameters
+    ----------
+    model : NeedleModel
+        The estimator's needle model; its ``tissue_offset`` is set to the
+        estimate after each step.
+    settings : EstimatorSettings
+    dt : float
+        Time between filter steps, s (used by the constant-velocity model).
+    """
+
+    def __init__(self, model: NeedleModel, settings: EstimatorSettings | None = None, dt: float = 1.0 / 30) -> None:
+        self.model = model
+        self.settings = s = settings or EstimatorSettings()
+        if not (math.isfinite(dt) and dt > 0):
+            raise ParameterError("dt", dt, "a finite time step > 0 (s)")
+        self.dt = dt
+        n = s.state_size
+        self.log = EstimatorLog()
+        points = MerweScaledSigmaPoints(n, alpha=s.alpha, beta=s.beta, kappa=s.kappa, sqrt_method=self._sqrt)
+        self.ukf = UnscentedKalmanFilter(dim_x=n, dim_z=3, dt=dt, hx=None, fx=self._fx, points=points)
+        self.ukf.x = np.zeros(n)
+        self.ukf.P = np.eye(n) * s.initial_std_m ** 2
+        if s.motion_model == "constant-velocity":
+            self.ukf.P[2:, 2:] = np.eye(2) * (s.initial_std_m / 1.0) ** 2  # (m/s)², 1 s to move initial_std
+        self.ukf.Q = self._process_noise()
+        self._gate = float(chi2.ppf(s.gate_probability, 3))
+
+    # ------------------------------------------------------------- internals
+    def _process_noise(self) -> np.ndarray:
+        s = self.settings
+        q = s.process_variance_m2
+        if s.motion_model == "constant-velocity":
+            dt = self.dt
+            # white acceleration with position variance q per step: q_a dt⁴/4 = q
+            qa = 4.0 * q / dt ** 4
+            blk = qa * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
+            Q = np.zeros((4, 4))
+            for i in range(2):
+                Q[np.ix_([i, i + 2], [i, i + 2])] = blk
+            return Q
+        return np.eye(s.state_size) * q
+
+    def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
+        if self.settings.motion_model == "constant-velocity":
+            return np.array([x[0] + dt * x[2], x[1] + dt * x[3], x[2], x[3]])
+        return x.copy()
+
+    def _sqrt(self, P: np.ndarray) -> np.ndarray:
+        """Upper Cholesky factor (filterpy's convention), repairing P if needed."""
+        P = 0.5 * (P + P.T)
+        try:
+            return scipy.linalg.cholesky(P, lower=False)
+        except (np.linalg.LinAlgError, ValueError):
+            fixed = self._nearest_spd(P)
+            self.log.repairs.append("sigma-point square root failed; P projected onto SPD matrices")
+            return scipy.linalg.cholesky(fixed, lower=False)
+
+    def _nearest_spd(self, P: np.ndarray) -> np.ndarray:
+        P = 0.5 * (P + P.T)
+        if not np.all(np.isfinite(P)):
+            return np.eye(len(P)) * self.settings.initial_std_m ** 2
+        w, V = np.linalg.eigh(P)
+        floor = 1e-12 * max(float(np.max(np.abs(w))), self.settings.process_variance_m2)
+        return (V * np.maximum(w, floor)) @ V.T
+
+    def offset_of(self, x: np.ndarray) -> np.ndarray:
+        """World translation (m) of the cut path for a state vector."""
+        if self.settings.motion_model == "random-walk-3d":
+            return np.asarray(x[:3], float)
+        return np.array([x[0], x[1], 0.0])
+
+    def predict_points(self, x: np.ndarray, arc_lengths_m: np.ndarray) -> np.ndarray:
+        """h(x): needle points (m) at arc lengths from the base, for tissue translation x."""
+        m = self.model
+        return m.points_at(arc_lengths_m, tissue_offset=self.offset_of(x))
+
+    # --------------------------------------------------------------- public
+    @property
+    def offset(self) -> np.ndarray:
+        """Estimated cut-path translation, m (world)."""
+        return self.offset_of(self.ukf.x)
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """State covariance P (m², and m²/s², m²/s for velocities)."""
+        return self.ukf.P.copy()
+
+    def step(self, points_m: np.ndarray | None, arc_lengths_m: np.ndarray | None) -> UpdateReport:
+        """Predict, then update with tracked points.
+
+        Parameters
+        ----------
+        points_m : ndarray, shape (k, 3), or None
+            Measured needle points, m (world).  Rows with NaN/inf are dropped.
+            ``None`` or k = 0 means predict only.
+        arc_lengths_m : ndarray, shape (k,)
+            Arc length from the base of each measured point, m.
+
+        Returns
+        -------
+        UpdateReport
+        """
+        ukf = self.ukf
+        ukf.predict()
+        repaired = self._keep_spd()
+        pts = np.zeros((0, 3)) if points_m is None else np.asarray(points_m, float).reshape(-1, 3)
+        arcs = np.zeros(0) if arc_lengths_m is None else np.asarray(arc_lengths_m, float).ravel()
+        if len(arcs) != len(pts):
+            raise ParameterError("arc_lengths_m", len(arcs), f"one arc length per point ({len(pts)})")
+        finite = np.all(np.isfinite(pts), axis=1) & np.isfinite(arcs)
+        bad = int((~finite).sum())
+        self.log.rejected_nonfinite += bad
+        pts, arcs = pts[finite], arcs[finite]
+        if len(pts) == 0:
+            self.model.tissue_offset = self.offset
+            return UpdateReport(0, bad, 0, np.zeros(0), repaired)
+        sig = ukf.sigmas_f
+        H = np.array([self.predict_points(x, arcs).ravel() for x in sig])  # (n_sigma, 3k)
+        s = self.settings
+        R_full = np.eye(3 * len(pts)) * s.measurement_std_m ** 2
+        zp, S = unscented_transform(H, ukf.Wm, ukf.Wc, R_full)
+        r = (pts.ravel() - zp).reshape(-1, 3)
+        d2 = np.empty(len(pts))
+        for i in range(len(pts)):
+            blk = S[3 * i:3 * i + 3, 3 * i:3 * i + 3]
+            d2[i] = r[i] @ np.linalg.solve(blk, r[i])
+        keep = d2 <= self._gate
+        gated = int((~keep).sum())
+        self.log.rejected_gate += gated
+        if keep.any():
+            cols = np.repeat(keep, 3)
+            rows = iter(H[:, cols])
+            ukf.update(pts[keep].ravel(), R=R_full[np.ix_(cols, cols)], hx=lambda _x: next(rows))
+            repaired |= self._keep_spd()
+        self.model.tissue_offset = self.offset
+        return UpdateReport(int(keep.sum()), bad, gated, d2, repaired)
+
+    def _keep_spd(self) -> bool:
+        P = self.ukf.P
+        P = 0.5 * (P + P.T)
+        try:
+            if not np.all(np.isfinite(P)):
+                raise np.linalg.LinAlgError("non-finite P")
+            np.linalg.cholesky(P)
+            self.ukf.P = P
+            return False
+        except np.linalg.LinAlgError as exc:
+            self.ukf.P = self._nearest_spd(P)
+            self.log.repairs.append(f"P not positive definite ({exc}); projected onto SPD matrices")
+            if not np.all(np.isfinite(self.ukf.x)):
+                self.ukf.x = np.zeros_like(self.ukf.x)
+                self.log.repairs.append("non-finite state reset to zero")
+            return True

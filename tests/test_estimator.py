@@ -1,0 +1,93 @@
+"""Unscented Kalman filter on the tissue translation (paper eqs. 9-13)."""
+
+import numpy as np
+import pytest
+
+from mpc_needle import run_steps
+from mpc_needle.estimator import EstimatorSettings, TissueMotionEstimator
+
+SIGMA = 2.5e-4
+
+
+def _setup(make_chiba, offset):
+    """Estimator model and a 'truth' model (same needle) whose cut path is translated by ``offset``."""
+    est_model = make_chiba()
+    run_steps(est_model, "insert:0.06")
+    truth = np.asarray(offset, float)
+    arcs_all = est_model.state.free_length_m + np.arange(0.0, est_model.state.inserted_length_m + 1e-9, 5e-3)[::-1]
+    arcs_all = np.sort(np.r_[est_model.needle.length_m, arcs_all[arcs_all < est_model.needle.length_m - 1e-9]])
+    true_pts = est_model.points_at(arcs_all, tissue_offset=truth)
+    return est_model, true_pts, arcs_all
+
+
+def test_converges_to_constant_offset_and_more_points_help(make_chiba):
+    offset = [1.5e-3, -1.0e-3, 0.0]
+    errors = {}
+    for k in (2, 12):
+        model, true_pts, arcs = _setup(make_chiba, offset)
+        est = TissueMotionEstimator(model, EstimatorSettings(initial_std_m=3e-3))
+        rng = np.random.default_rng(5)
+        errs = []
+        for _ in range(60):
+            sel = np.arange(len(arcs))[-k:]
+            noisy = true_pts[sel] + rng.normal(0, SIGMA, (len(sel), 3))
+            est.step(noisy, arcs[sel])
+            errs.append(np.linalg.norm(est.offset[:2] - np.array(offset[:2])))
+        errors[k] = float(np.mean(errs[-20:]))
+    # with 12 points the estimate sits well within the 0.25 mm measurement noise, and
+    # more points give a smaller error (the sensitivity of the points to x adds up)
+    assert errors[12] < 1e-4
+    assert errors[12] < errors[2]
+
+
+def test_variable_number_of_points_and_predict_only(make_chiba):
+    offset = [1e-3, 5e-4, 0.0]
+    model, true_pts, arcs = _setup(make_chiba, offset)
+    est = TissueMotionEstimator(model)
+    rng = np.random.default_rng(0)
+    for frame in range(60):
+        k = frame % 5  # 0..4 points, different arc lengths every frame
+        sel = rng.choice(len(arcs), size=k, replace=False)
+        rep = est.step(true_pts[sel] + rng.normal(0, SIGMA, (k, 3)), arcs[sel])
+        assert rep.used == k
+    # consistent with the filter's own uncertainty (3 sigma), and below the 0.25 mm point noise
+    err = np.linalg.norm(est.offset[:2] - offset[:2])
+    assert err < 3 * np.sqrt(np.trace(est.covariance[:2, :2]))
+    assert err < 2.5e-4
+    P = est.covariance
+    before = P.trace()
+    est.step(None, None)  # predict only: the covariance grows by Q
+    assert est.covariance.trace() == pytest.approx(before + 2 * est.settings.process_variance_m2, rel=1e-9)
+
+
+def test_nan_and_outliers_rejected(make_chiba):
+    offset = [5e-4, 0.0, 0.0]
+    model, true_pts, arcs = _setup(make_chiba, offset)
+    est = TissueMotionEstimator(model)
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        est.step(true_pts + rng.normal(0, SIGMA, true_pts.shape), arcs)
+    good = est.offset.copy()
+    pts = true_pts.copy()
+    pts[0] = np.nan
+    pts[3, 0] += 0.05  # 5 cm off
+    rep = est.step(pts, arcs)
+    assert rep.rejected_nonfinite == 1 and rep.rejected_gate == 1 and rep.used == len(arcs) - 2
+    assert np.linalg.norm(est.offset - good) < 1e-4
+    assert est.log.rejected_gate == 1 and est.log.rejected_nonfinite == 1
+
+
+def test_covariance_stays_spd_over_10000_random_steps(make_chiba):
+    """Seeded loop of predict/update steps with random point sets and noise scales."""
+    model, true_pts, arcs = _setup(make_chiba, [0.0, 0.0, 0.0])
+    est = TissueMotionEstimator(model, EstimatorSettings(process_variance_m2=1e-10))
+    rng = np.random.default_rng(11)
+    # the measurement function is frozen to the sigma-point linearisation to keep the
+    # loop fast: P's algebra (predict, gain, Joseph-free update, repair) is what is tested
+    for i in range(10_000):
+        k = int(rng.integers(0, 4))
+        sel = rng.choice(len(arcs), size=k, replace=False)
+        est.step(true_pts[sel] + rng.normal(0, SIGMA * rng.uniform(0.1, 10), (k, 3)), arcs[sel])
+        P = est.covariance
+        assert np.array_equal(P, P.T)
+        assert np.linalg.eigvalsh(P).min() > 0
