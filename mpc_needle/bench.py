@@ -41,6 +41,7 @@ TARGETS = {
     "segments_ratio_104_13": "<= 10",
     "codegen_cold_s": "<= 60",
     "warm_start_s": "<= 1",
+    "ukf_step_ms": "<= 1",
 }
 
 
@@ -67,6 +68,26 @@ def _update_ms(model: NeedleModel, repeats: int) -> float:
     def one() -> None:
         state["p"] = state["p"] + step
         model.update(state["p"], R)
+
+    one()
+    return _median_ms(one, repeats)
+
+
+def _ukf_step_ms(model: NeedleModel, repeats: int) -> float:
+    """One UKF predict + update with tracked points every 5 mm (tip included) at the current depth."""
+    from .estimator import TissueMotionEstimator
+
+    st = model.state
+    arcs = np.arange(model.needle.length_m, st.free_length_m, -5e-3)[::-1]
+    pts = model.points_at(arcs, tissue_offset=np.array([1e-3, -5e-4, 0.0]))
+    est = TissueMotionEstimator(model)
+    rng = np.random.default_rng(0)
+    noisy = [pts + rng.normal(0.0, 2.5e-4, pts.shape) for _ in range(8)]
+    count = [0]
+
+    def one() -> None:
+        count[0] += 1
+        est.step(noisy[count[0] % 8], arcs)
 
     one()
     return _median_ms(one, repeats)
@@ -141,6 +162,7 @@ def run_bench(quick: bool = False) -> dict:
     out["segments_update_ms"] = seg
     out["segments_jacobian_ms"] = seg_jac
     out["segments_ratio_104_13"] = seg["104"] / seg["13"]
+    out["ukf_step_ms"] = _ukf_step_ms(model, max(50, reps // 10))
     out["cache_dir"] = str(cache_dir())
     out["targets"] = TARGETS
     return out
@@ -163,6 +185,7 @@ def format_table(res: dict) -> str:
         ("speed-up over VM, Jacobian call alone", "vm_speedup_jacobian_call", "x"),
         ("dense numpy KKT solve (eq. 8)", "numpy_kkt_update_ms", "ms"),
         ("update 104 / 13 segments", "segments_ratio_104_13", "x"),
+        ("UKF predict + update, points every 5 mm", "ukf_step_ms", "ms"),
         ("cold code generation + compile", "codegen_cold_s", "s"),
         ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
         ("  of which loading the model in process", "warm_start_in_process_s", "s"),
