@@ -33,6 +33,19 @@ def _finite_float(name: str):
     return parse
 
 
+def _add_discretisation_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--segment-length", type=_finite_float("--segment-length"), default=0.01,
+                   help="needle segment length h, m [%(default)s]")
+    p.add_argument("--order", type=int, default=3, help="polynomial order r of the needle segments, >= 3 [%(default)s]")
+    p.add_argument("--cut-segment-length", type=_finite_float("--cut-segment-length"), default=0.001,
+                   help="rest cut path segment length, m [%(default)s]")
+
+
+def _discretisation(args: argparse.Namespace) -> Discretisation:
+    return Discretisation(segment_length_m=args.segment_length, order=args.order,
+                          cut_segment_length_m=args.cut_segment_length)
+
+
 def _add_model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--needle", default=DEFAULT_NEEDLE,
                    help=f"needle name ({', '.join(available('needles'))}) or TOML path [%(default)s]")
@@ -43,11 +56,7 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
                    help=f"tissue name ({', '.join(available('tissues'))}) or TOML path [%(default)s]")
     p.add_argument("--kt", type=_finite_float("--kt"),
                    help="override K_T of every tissue layer, N/m² (> 0)")
-    p.add_argument("--segment-length", type=_finite_float("--segment-length"), default=0.01,
-                   help="needle segment length h, m [%(default)s]")
-    p.add_argument("--order", type=int, default=3, help="polynomial order r of the needle segments, >= 3 [%(default)s]")
-    p.add_argument("--cut-segment-length", type=_finite_float("--cut-segment-length"), default=0.001,
-                   help="rest cut path segment length, m [%(default)s]")
+    _add_discretisation_args(p)
     p.add_argument("--backend", choices=("auto", "compiled", "vm"), default="auto",
                    help="generated C code or CasADi's VM [%(default)s]")
 
@@ -62,8 +71,7 @@ def _model_from_args(args: argparse.Namespace) -> NeedleModel:
         if not 0 < args.kt <= KT_MAX:
             raise ParameterError("--kt", args.kt, f"0 < K_T <= {KT_MAX:g} (N/m²)")
         tissue = tissue.with_stiffness(args.kt)
-    disc = Discretisation(segment_length_m=args.segment_length, order=args.order,
-                          cut_segment_length_m=args.cut_segment_length)
+    disc = _discretisation(args)
     return NeedleModel(needle, tissue, disc, bevel_direction=args.bevel_dir, backend=args.backend)
 
 
@@ -104,8 +112,7 @@ def cmd_codegen(args: argparse.Namespace) -> int:
     from .layout import ShapeLayout
 
     needles = args.needle or available("needles")
-    disc = Discretisation(segment_length_m=args.segment_length, order=args.order,
-                          cut_segment_length_m=args.cut_segment_length)
+    disc = _discretisation(args)
     rows = []
     seen = set()
     for name in needles:
@@ -161,8 +168,7 @@ def cmd_fit_kt(args: argparse.Namespace) -> int:
     needle = load_needle(args.needle)
     if args.tip:
         needle = needle.with_tip(args.tip)
-    disc = Discretisation(segment_length_m=args.segment_length, order=args.order,
-                          cut_segment_length_m=args.cut_segment_length)
+    disc = _discretisation(args)
     steps = parse_steps(args.steps)
     if (args.data is None) == (args.synthetic is None):
         raise ParameterError("--data/--synthetic", None, "exactly one of --data FILE.csv or --synthetic K_T")
@@ -221,9 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("codegen", help="generate and compile the model functions into the cache")
     p.add_argument("--needle", action="append", help="needle(s) to build for [all shipped needles]")
-    p.add_argument("--segment-length", type=_finite_float("--segment-length"), default=0.01)
-    p.add_argument("--order", type=int, default=3)
-    p.add_argument("--cut-segment-length", type=_finite_float("--cut-segment-length"), default=0.001)
+    _add_discretisation_args(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_codegen)
 

@@ -26,15 +26,6 @@ class CutPath:
         self._slope = np.zeros((capacity, 3))  # slope of the segment starting at each node
         self.count = 0
 
-    def copy(self) -> "CutPath":
-        """Independent copy."""
-        new = CutPath(max(self.count, 16))
-        new._l[: self.count] = self._l[: self.count]
-        new._p[: self.count] = self._p[: self.count]
-        new._slope[: self.count] = self._slope[: self.count]
-        new.count = self.count
-        return new
-
     def append(self, l_m: float, point_m: np.ndarray) -> None:
         """Append node (l, P); l must exceed the last node's l."""
         if self.count and not l_m > self._l[self.count - 1]:

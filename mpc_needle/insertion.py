@@ -160,6 +160,6 @@ def run_steps(model: NeedleModel, steps: tuple[Step, ...] | str) -> InsertionRec
     lateral = rel - np.outer(rel @ axis_dir, axis_dir)
     L = model.needle.length_m
     s = np.r_[np.arange(0.0, L, 1e-3), L]
-    l_cut, cut = model.cut_path_points()
+    _, cut = model.cut_path_points()
     return InsertionRecord(np.array(depth), tips_a, np.linalg.norm(lateral, axis=1), model.points(s), cut,
                            model.state.inserted_length_m, model.state.free_length_m)

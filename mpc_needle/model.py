@@ -144,7 +144,7 @@ class NeedleModel:
         self._offset_local = needle.cut_offset_m * self._bevel
 
         lay = self.layout
-        self._sl = {k: v for k, v in lay.inputs.items()}
+        self._sl = lay.inputs
         self._osl = lay.outputs
         self._z = np.zeros(lay.input_size)
         self._out = np.zeros(lay.output_size)
