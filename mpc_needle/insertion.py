@@ -113,10 +113,10 @@ def run_steps(model: NeedleModel, steps: tuple[Step, ...] | str) -> InsertionRec
     """Apply steps to the model's base, recording the tip every 1 mm of base travel and after each step."""
     if isinstance(steps, str):
         steps = parse_steps(steps)
+    # depth is measured along the surface normal; the initial needle axis (NeedleModel.initial_pose)
+    # is the normal through the surface point
     n = model.surface_normal
     s0 = model.surface_point
-    axis_point = model.surface_point  # the initial needle axis (see NeedleModel.initial_pose)
-    axis_dir = model.surface_normal
     depth, tips = [], []
 
     recorded = [None]
@@ -156,8 +156,8 @@ def run_steps(model: NeedleModel, steps: tuple[Step, ...] | str) -> InsertionRec
                     next_record += RECORD_EVERY_M
         record()
     tips_a = np.array(tips)
-    rel = tips_a - axis_point
-    lateral = rel - np.outer(rel @ axis_dir, axis_dir)
+    rel = tips_a - s0
+    lateral = rel - np.outer(rel @ n, n)
     L = model.needle.length_m
     s = np.r_[np.arange(0.0, L, 1e-3), L]
     _, cut = model.cut_path_points()

@@ -319,9 +319,8 @@ class NeedleModel:
         saved_z, saved_out, saved_off = self._z.copy(), self._out.copy(), self._tissue_offset
         try:
             if tissue_offset is not None:
-                old = self._tissue_offset
                 self.tissue_offset = tissue_offset
-                self._z[self._sl["open_node"]] += self._tissue_offset - old
+                self._z[self._sl["open_node"]] += self._tissue_offset - saved_off
             self._fill(p, R, self.free_length(p, R), float(self._z[self._sl["open_start"]][0]))
             return self._evaluate()
         finally:
