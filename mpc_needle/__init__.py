@@ -15,15 +15,18 @@ Typical use::
 """
 
 from .errors import ParameterError
+from .estimator import EstimatorSettings, TissueMotionEstimator
 from .fit import KtFit, fit_kt
 from .insertion import InsertionRecord, Step, parse_steps, run_steps
 from .model import NeedleModel, ShapeState
 from .params import Discretisation, NeedleParams, TissueLayer, TissueParams, available, load_needle, load_tissue
+from .tracking import TrackingSettings, run_tracking
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Discretisation", "InsertionRecord", "KtFit", "NeedleModel", "NeedleParams", "ParameterError", "ShapeState",
-    "Step", "TissueLayer", "TissueParams", "available", "fit_kt", "load_needle", "load_tissue", "parse_steps",
-    "run_steps", "__version__",
+    "Discretisation", "EstimatorSettings", "InsertionRecord", "KtFit", "NeedleModel", "NeedleParams",
+    "ParameterError", "ShapeState", "Step", "TissueLayer", "TissueMotionEstimator", "TissueParams",
+    "TrackingSettings", "available", "fit_kt", "load_needle", "load_tissue", "parse_steps", "run_steps",
+    "run_tracking", "__version__",
 ]

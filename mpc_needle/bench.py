@@ -42,6 +42,7 @@ TARGETS = {
     "codegen_cold_s": "<= 60",
     "warm_start_s": "<= 1",
     "ukf_step_ms": "<= 1",
+    "track_experiment_s": "<= 10",
 }
 
 
@@ -91,6 +92,22 @@ def _ukf_step_ms(model: NeedleModel, repeats: int) -> float:
 
     one()
     return _median_ms(one, repeats)
+
+
+def _track_experiment_s(repeats: int) -> dict:
+    """Wall time of one 20 s tracking experiment (600 frames, cases 1-5, 30 Hz images), functions loaded."""
+    from .tracking import TrackingSettings, load_experiment_functions, run_tracking
+
+    settings = TrackingSettings(rates_hz=(30.0,))
+    funs = load_experiment_functions(settings)
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        run_tracking(settings, functions=funs)
+        times.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    run_tracking(TrackingSettings(), functions=funs)
+    return {"track_experiment_s": statistics.median(times), "track_experiment_two_rates_s": time.perf_counter() - t0}
 
 
 def run_bench(quick: bool = False) -> dict:
@@ -163,6 +180,7 @@ def run_bench(quick: bool = False) -> dict:
     out["segments_jacobian_ms"] = seg_jac
     out["segments_ratio_104_13"] = seg["104"] / seg["13"]
     out["ukf_step_ms"] = _ukf_step_ms(model, max(50, reps // 10))
+    out.update(_track_experiment_s(1 if quick else 3))
     out["cache_dir"] = str(cache_dir())
     out["targets"] = TARGETS
     return out
@@ -186,6 +204,8 @@ def format_table(res: dict) -> str:
         ("dense numpy KKT solve (eq. 8)", "numpy_kkt_update_ms", "ms"),
         ("update 104 / 13 segments", "segments_ratio_104_13", "x"),
         ("UKF predict + update, points every 5 mm", "ukf_step_ms", "ms"),
+        ("tracking experiment, 600 frames, cases 1-5", "track_experiment_s", "s"),
+        ("  the same with 30 Hz and 1 Hz images", "track_experiment_two_rates_s", "s"),
         ("cold code generation + compile", "codegen_cold_s", "s"),
         ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
         ("  of which loading the model in process", "warm_start_in_process_s", "s"),

@@ -1,9 +1,10 @@
-"""Command-line interface: ``mpc-needle {shape,codegen,bench,fit-kt}``."""
+"""Command-line interface: ``mpc-needle {shape,codegen,bench,fit-kt,track}``."""
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import sys
@@ -13,8 +14,10 @@ import warnings
 import numpy as np
 
 from .errors import ParameterError
+from .estimator import MOTION_MODELS
 from .insertion import SCENARIOS, parse_steps, run_steps
 from .model import NeedleModel
+from .motion_profiles import PROFILES
 from .params import Discretisation, TissueParams, available, load_needle, load_tissue
 
 DEFAULT_NEEDLE = "chiba-22g"
@@ -211,6 +214,54 @@ def cmd_fit_kt(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rates(text: str) -> tuple[float, ...]:
+    try:
+        rates = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rates: {text!r} is not a comma-separated list of rates in Hz") from None
+    if not rates or not all(math.isfinite(r) and r > 0 for r in rates):
+        raise argparse.ArgumentTypeError(f"--rates: {text!r}: rates must be finite and > 0 Hz")
+    return rates
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    from .phantom import PhantomSettings
+    from .tracking import TrackingSettings, load_experiment_functions, run_tracking, summarise
+    from .tracking_output import format_table, save_tracking
+
+    if not 1 <= args.seeds <= 1000:
+        raise ParameterError("--seeds", args.seeds, "1 <= N <= 1000")
+    base = TrackingSettings(seed=args.seed, rates_hz=args.rates, motion_model=args.motion_model,
+                            insertion_depth_m=args.depth, phantom=PhantomSettings(motion=args.motion))
+    funs = load_experiment_functions(base)
+    results = []
+    for i in range(args.seeds):
+        s = dataclasses.replace(base, seed=args.seed + i)
+        results.append(run_tracking(s, functions=funs))
+        if not args.json and args.seeds > 1:
+            print(f"seed {s.seed}: K_T = {results[-1].phantom.stiffness_n_per_m2:.0f} N/m², "
+                  f"{results[-1].seconds:.1f} s", file=sys.stderr)
+    summary = summarise(results)
+    if args.out:
+        written = save_tracking(results, args.out)
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    r0 = results[0]
+    ph = summary["phantom"] if args.seeds == 1 else summary["phantom"][0]
+    seeds = f"seed {args.seed}" if args.seeds == 1 else f"seeds {args.seed}..{args.seed + args.seeds - 1}"
+    kt = (f"phantom K_T = {ph['stiffness_n_per_m2']:.0f} N/m²" if args.seeds == 1 else
+          "phantom K_T = " + ", ".join(f"{p['stiffness_n_per_m2']:.0f}" for p in summary["phantom"]) + " N/m²")
+    print(f"tracking: {r0.settings.phantom.needle} inserted {args.depth * 1e3:.0f} mm at "
+          f"{r0.settings.insertion_speed_m_s * 1e3:.0f} mm/s, motion {args.motion}, UKF {args.motion_model}, "
+          f"{seeds}; {kt}")
+    print(format_table(summary, args.rates))
+    print(f"wall time {summary['seconds']:.1f} s")
+    if args.out:
+        print(f"wrote {len(written)} files to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mpc-needle", description="Flexible needle in moving soft tissue: "
                                      "shape prediction, tissue-motion estimation and steering (SI units).")
@@ -235,6 +286,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("track", help="tissue-motion tracking experiment (paper Section III-B, Table II)")
+    p.add_argument("--motion", choices=PROFILES, default="manual", help="phantom motion [%(default)s]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the phantom and the camera noise [%(default)s]")
+    p.add_argument("--seeds", type=int, default=1, help="run N seeds from --seed and pool the frames [%(default)s]")
+    p.add_argument("--rates", type=_rates, default=(30.0, 1.0), help="imaging rates, Hz [30,1]")
+    p.add_argument("--motion-model", choices=MOTION_MODELS, default="random-walk",
+                   help="UKF process model [%(default)s]")
+    p.add_argument("--depth", type=_finite_float("--depth"), default=0.10, help="insertion depth, m [%(default)s]")
+    p.add_argument("--out", metavar="DIR", help="write figures (Fig. 3, Fig. 4), .npz time series and JSON")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_track)
 
     p = sub.add_parser("fit-kt", help="fit K_T to a measured tip deflection curve")
     _add_model_args(p)

@@ -41,8 +41,9 @@ import numpy as np
 
 from .layout import ShapeLayout
 
-#: Compiler flags; part of the cache key.
-CFLAGS = ("-O2", "-fPIC", "-shared", "-fno-fast-math")
+#: Compiler flags; part of the cache key.  -O1: the generated straight-line code
+#: runs as fast as with -O2 (measured on the order-5 layout) and compiles 4× faster.
+CFLAGS = ("-O1", "-fPIC", "-shared", "-fno-fast-math")
 
 _SOURCES = ("symbolic_model.py", "symbolic_lu.py", "quadrature.py", "spline_basis.py", "layout.py", "codegen.py")
 _warned: set[str] = set()

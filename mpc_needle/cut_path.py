@@ -42,6 +42,57 @@ class CutPath:
             self._slope[k] = self._slope[k - 1]  # extension beyond the end
         self.count += 1
 
+    def replace_last(self, l_m: float, point_m: np.ndarray) -> None:
+        """Move the last node to (l, P); l must exceed the previous node's l.
+
+        Used only by the measured-tip correction of the cut-path end
+        (:meth:`~mpc_needle.model.NeedleModel.correct_cut_end`).
+        """
+        if self.count == 0:
+            raise ValueError("the cut path has no node to replace")
+        self.count -= 1
+        try:
+            self.append(l_m, point_m)
+        except ValueError:
+            self.count += 1
+            raise
+
+    def straighten(self, l_from: float) -> None:
+        """Put the nodes between the node at ``l_from`` and the last node on the chord joining those two.
+
+        Used only by the measured-tip correction: the path cut between two
+        measured tips becomes the straight segment between them.
+        """
+        k = self.count
+        i = int(np.searchsorted(self._l[:k], l_from - 1e-12))
+        if i >= k - 2:
+            return
+        l0, l1 = self._l[i], self._l[k - 1]
+        p0, p1 = self._p[i].copy(), self._p[k - 1].copy()
+        w = (self._l[i + 1:k - 1] - l0) / (l1 - l0)
+        self._p[i + 1:k - 1] = p0 + w[:, None] * (p1 - p0)
+        self._slope[i:k - 1] = (p1 - p0) / (l1 - l0)
+        self._slope[k - 1] = self._slope[k - 2]
+
+    def truncate(self, count: int) -> None:
+        """Drop the nodes after the first ``count`` (undoes a temporary :meth:`append`)."""
+        if not 0 <= count <= self.count:
+            raise ValueError(f"cannot truncate {self.count} nodes to {count}")
+        self.count = count
+        if count >= 2:
+            self._slope[count - 1] = self._slope[count - 2]
+        elif count == 1:
+            self._slope[0] = 0.0
+
+    def copy(self) -> "CutPath":
+        """An independent copy."""
+        out = CutPath(max(1, len(self._l)))
+        out._l[:] = self._l
+        out._p[:] = self._p
+        out._slope[:] = self._slope
+        out.count = self.count
+        return out
+
     @property
     def l(self) -> np.ndarray:
         """Node coordinates l_j, m (read-only view)."""

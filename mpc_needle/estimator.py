@@ -28,7 +28,7 @@ from scipy.stats import chi2
 from .errors import ParameterError
 from .model import NeedleModel
 
-MOTION_MODELS = ("random-walk", "constant-velocity", "random-walk-3d")
+MOTION_MODELS = ("random-walk", "constant-velocity", "random-walk-3d", "periodic")
 
 
 @dataclass(frozen=True)
@@ -37,13 +37,22 @@ class EstimatorSettings:
 
     Attributes
     ----------
-    motion_model : {"random-walk", "constant-velocity", "random-walk-3d"}
-        Process model: eq. 9 on (x, y); (x, y, vx, vy) with white acceleration;
-        or eq. 9 on (x, y, z).
+    motion_model : {"random-walk", "constant-velocity", "random-walk-3d", "periodic"}
+        Process model:
+
+        * ``random-walk``: eq. 9 on (x, y);
+        * ``constant-velocity``: (x, y, vx, vy) with white acceleration;
+        * ``random-walk-3d``: eq. 9 on (x, y, z);
+        * ``periodic`` (breathing-like): the translation is a slowly drifting
+          centre plus a harmonic oscillation whose angular frequency is part
+          of the state, (cx, cy, ux, uy, wx, wy, ω) with translation c + u and
+          (u, w) rotating by ω dt each step.
     process_variance_m2 : float
-        σ_w² per filter step, m² (paper: 1e-8 at 30 Hz, 3e-6 at 1 Hz).  For
-        the constant-velocity model it is the position variance added per
-        step by the white acceleration.
+        σ_w² per filter step of ``dt``, m² (paper: 1e-8 at 30 Hz, 3e-6 at
+        1 Hz); scaled by the elapsed time when a step is longer or shorter.
+        For the constant-velocity model it is a position random walk added
+        to the white acceleration; for the periodic model it drives the
+        centre and the oscillation amplitude.
     measurement_std_m : float
         σ_n per coordinate of a tracked point, m (paper: 0.25 mm).
     initial_std_m : float
@@ -53,6 +62,16 @@ class EstimatorSettings:
         chi-square (3 dof) quantile of this probability.
     alpha, beta, kappa : float
         Merwe scaled sigma-point parameters.
+    acceleration_psd_m2_s3 : float
+        Constant-velocity model: spectral density of the white acceleration,
+        m²/s³ (default 5e-5: accelerations of about 7 mm/s² over a second,
+        those of a 3 mm, 0.25 Hz breathing motion).
+    frequency_hz, frequency_std_hz : float
+        Periodic model: initial motion frequency and its standard deviation, Hz.
+    oscillation_std_m : float
+        Periodic model: initial standard deviation of the oscillation, m.
+    frequency_drift_hz : float
+        Periodic model: standard deviation of the frequency change per second, Hz.
     """
 
     motion_model: str = "random-walk"
@@ -63,12 +82,18 @@ class EstimatorSettings:
     alpha: float = 0.5
     beta: float = 2.0
     kappa: float = 0.0
+    acceleration_psd_m2_s3: float = 5e-5
+    frequency_hz: float = 0.25
+    frequency_std_hz: float = 0.05
+    oscillation_std_m: float = 2e-3
+    frequency_drift_hz: float = 0.005
 
     def __post_init__(self) -> None:
         src = "estimator"
         if self.motion_model not in MOTION_MODELS:
             raise ParameterError("motion_model", self.motion_model, " | ".join(MOTION_MODELS), src)
-        for name in ("process_variance_m2", "measurement_std_m", "initial_std_m", "alpha"):
+        for name in ("process_variance_m2", "measurement_std_m", "initial_std_m", "alpha", "acceleration_psd_m2_s3",
+                     "frequency_hz", "frequency_std_hz", "oscillation_std_m", "frequency_drift_hz"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ParameterError(name, v, "a finite number > 0", src)
@@ -77,7 +102,8 @@ class EstimatorSettings:
 
     @property
     def state_size(self) -> int:
-        return {"random-walk": 2, "constant-velocity": 4, "random-walk-3d": 3}[self.motion_model]
+        """Length of the filter state."""
+        return {"random-walk": 2, "constant-velocity": 4, "random-walk-3d": 3, "periodic": 7}[self.motion_model]
 
 
 @dataclass(frozen=True)
@@ -136,28 +162,38 @@ class TissueMotionEstimator:
         self.ukf.x = np.zeros(n)
         self.ukf.P = np.eye(n) * s.initial_std_m ** 2
         if s.motion_model == "constant-velocity":
-            self.ukf.P[2:, 2:] = np.eye(2) * (s.initial_std_m / 1.0) ** 2  # (m/s)², 1 s to move initial_std
-        self.ukf.Q = self._process_noise()
+            self.ukf.P[2:, 2:] = np.eye(2) * (s.initial_std_m / 1.0) ** 2  # (m/s)²: initial_std per second
+        elif s.motion_model == "periodic":
+            self.ukf.x[6] = 2 * math.pi * s.frequency_hz
+            self.ukf.P[2:6, 2:6] = np.eye(4) * s.oscillation_std_m ** 2
+            self.ukf.P[6, 6] = (2 * math.pi * s.frequency_std_hz) ** 2
         self._gate = float(chi2.ppf(s.gate_probability, 3))
 
     # ------------------------------------------------------------- internals
-    def _process_noise(self) -> np.ndarray:
+    def _process_noise(self, dt: float) -> np.ndarray:
+        """Q for a step of ``dt`` seconds."""
         s = self.settings
-        q = s.process_variance_m2
+        q = s.process_variance_m2 * dt / self.dt
         if s.motion_model == "constant-velocity":
-            dt = self.dt
-            # white acceleration with position variance q per step: q_a dt⁴/4 = q
-            qa = 4.0 * q / dt ** 4
-            blk = qa * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
+            # position random walk plus continuous white acceleration of spectral density q_a
+            qa = s.acceleration_psd_m2_s3
+            blk = qa * np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]]) + np.diag([q, 0.0])
             Q = np.zeros((4, 4))
             for i in range(2):
                 Q[np.ix_([i, i + 2], [i, i + 2])] = blk
             return Q
+        if s.motion_model == "periodic":
+            return np.diag([q] * 6 + [(2 * math.pi * s.frequency_drift_hz) ** 2 * dt])
         return np.eye(s.state_size) * q
 
     def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
-        if self.settings.motion_model == "constant-velocity":
+        model = self.settings.motion_model
+        if model == "constant-velocity":
             return np.array([x[0] + dt * x[2], x[1] + dt * x[3], x[2], x[3]])
+        if model == "periodic":
+            c, sn = math.cos(x[6] * dt), math.sin(x[6] * dt)
+            u, w = x[2:4], x[4:6]
+            return np.r_[x[:2], c * u + sn * w, -sn * u + c * w, x[6]]
         return x.copy()
 
     def _sqrt(self, P: np.ndarray) -> np.ndarray:
@@ -180,14 +216,16 @@ class TissueMotionEstimator:
 
     def offset_of(self, x: np.ndarray) -> np.ndarray:
         """World translation (m) of the cut path for a state vector."""
-        if self.settings.motion_model == "random-walk-3d":
+        model = self.settings.motion_model
+        if model == "random-walk-3d":
             return np.asarray(x[:3], float)
+        if model == "periodic":
+            return np.array([x[0] + x[2], x[1] + x[3], 0.0])
         return np.array([x[0], x[1], 0.0])
 
     def predict_points(self, x: np.ndarray, arc_lengths_m: np.ndarray) -> np.ndarray:
         """h(x): needle points (m) at arc lengths from the base, for tissue translation x."""
-        m = self.model
-        return m.points_at(arc_lengths_m, tissue_offset=self.offset_of(x))
+        return self.model.points_for_offsets(arc_lengths_m, self.offset_of(x)[None, :])[0]
 
     # --------------------------------------------------------------- public
     @property
@@ -195,12 +233,17 @@ class TissueMotionEstimator:
         """Estimated cut-path translation, m (world)."""
         return self.offset_of(self.ukf.x)
 
+    def offset_after(self, seconds: float) -> np.ndarray:
+        """Translation (m) the motion model predicts ``seconds`` after the last step, without measurements."""
+        return self.offset_of(self._fx(self.ukf.x, float(seconds)))
+
     @property
     def covariance(self) -> np.ndarray:
         """State covariance P (m², and m²/s², m²/s for velocities)."""
         return self.ukf.P.copy()
 
-    def step(self, points_m: np.ndarray | None, arc_lengths_m: np.ndarray | None) -> UpdateReport:
+    def step(self, points_m: np.ndarray | None, arc_lengths_m: np.ndarray | None,
+             dt: float | None = None) -> UpdateReport:
         """Predict, then update with tracked points.
 
         Parameters
@@ -210,13 +253,19 @@ class TissueMotionEstimator:
             ``None`` or k = 0 means predict only.
         arc_lengths_m : ndarray, shape (k,)
             Arc length from the base of each measured point, m.
+        dt : float, optional
+            Time since the previous step, s (default: the filter's ``dt``).
 
         Returns
         -------
         UpdateReport
         """
         ukf = self.ukf
-        ukf.predict()
+        dt = self.dt if dt is None else float(dt)
+        if not (math.isfinite(dt) and dt > 0):
+            raise ParameterError("dt", dt, "a finite time step > 0 (s)")
+        ukf.Q = self._process_noise(dt)
+        ukf.predict(dt=dt)
         repaired = self._keep_spd()
         pts = np.zeros((0, 3)) if points_m is None else np.asarray(points_m, float).reshape(-1, 3)
         arcs = np.zeros(0) if arc_lengths_m is None else np.asarray(arc_lengths_m, float).ravel()
@@ -230,15 +279,15 @@ class TissueMotionEstimator:
             self.model.tissue_offset = self.offset
             return UpdateReport(0, bad, 0, np.zeros(0), repaired)
         sig = ukf.sigmas_f
-        H = np.array([self.predict_points(x, arcs).ravel() for x in sig])  # (n_sigma, 3k)
+        offsets = np.array([self.offset_of(x) for x in sig])
+        H = self.model.points_for_offsets(arcs, offsets).reshape(len(sig), -1)  # (n_sigma, 3k)
         s = self.settings
         R_full = np.eye(3 * len(pts)) * s.measurement_std_m ** 2
         zp, S = unscented_transform(H, ukf.Wm, ukf.Wc, R_full)
         r = (pts.ravel() - zp).reshape(-1, 3)
-        d2 = np.empty(len(pts))
-        for i in range(len(pts)):
-            blk = S[3 * i:3 * i + 3, 3 * i:3 * i + 3]
-            d2[i] = r[i] @ np.linalg.solve(blk, r[i])
+        k = len(pts)
+        blocks = S.reshape(k, 3, k, 3)[np.arange(k), :, np.arange(k), :]  # (k, 3, 3) diagonal blocks
+        d2 = np.einsum("ki,ki->k", r, np.linalg.solve(blocks, r[:, :, None])[:, :, 0])
         keep = d2 <= self._gate
         gated = int((~keep).sum())
         self.log.rejected_gate += gated

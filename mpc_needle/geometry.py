@@ -71,6 +71,8 @@ def interpolate_poses(p0: np.ndarray, R0: np.ndarray, p1: np.ndarray, R1: np.nda
                       count: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """``count`` poses from just after (p0, R0) to (p1, R1): linear position, slerp rotation."""
     fractions = np.arange(1, count + 1) / count
+    if np.array_equal(R0, R1):  # pure translation (the common case): no slerp
+        return [(p0 + f * (p1 - p0), R1) for f in fractions]
     slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([R0, R1])))
     rots = slerp(fractions).as_matrix()
     return [(p0 + f * (p1 - p0), R) for f, R in zip(fractions, rots)]

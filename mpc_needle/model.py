@@ -73,6 +73,23 @@ class ShapeState:
     cut_point: np.ndarray
 
 
+@dataclass(frozen=True)
+class ModelSnapshot:
+    """Everything :meth:`NeedleModel.restore` needs to return to an earlier state (see :meth:`NeedleModel.snapshot`)."""
+
+    cut_path: CutPath
+    pending: tuple[float, np.ndarray] | None
+    anchor_l: float
+    end_corrected: bool
+    position: np.ndarray
+    rotation: np.ndarray
+    state: ShapeState
+    tissue_offset: np.ndarray
+    filled_offset: np.ndarray
+    inputs: np.ndarray
+    outputs: np.ndarray
+
+
 def bevel_vector(direction: str | np.ndarray) -> np.ndarray:
     """Unit bevel direction in the base frame from ``"+x"``, ``"-y"``, ... or a vector ⟂ the shaft."""
     if isinstance(direction, str):
@@ -158,6 +175,7 @@ class NeedleModel:
         self._layer_k = tissue.stiffnesses
         self._uniform_k = float(self._layer_k[0]) if len(self._layer_k) == 1 else None
         self.tissue_offset = np.zeros(3)
+        self._filled_offset = np.zeros(3)  # tissue offset the cut-path inputs were filled with
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -174,6 +192,8 @@ class NeedleModel:
         """
         self.cut_path = CutPath(max(64, int(2 * self.needle.length_m / self.discretisation.cut_segment_length_m)))
         self._pending: tuple[float, np.ndarray] | None = None
+        self._anchor_l = 0.0  # l of the node placed by the last measured-tip correction, m
+        self._end_corrected = False  # the pending end was moved by correct_cut_end since the last solve
         p0, R0 = self.initial_pose()
         self._position, self._rotation = p0, R0
         self._state = self._solve(p0, R0, self.free_length(p0, R0))
@@ -275,6 +295,7 @@ class NeedleModel:
             self._z[self._sl["open_node"]] = 0.0
         self._z[self._sl["open_start"]] = l_open
         self._fill(p, R, L_free, l_open)
+        self._end_corrected = False
         state = self._evaluate()
         if advancing:
             self._grow(l_open, cp.last()[1].copy(), L_ins, state.cut_point - off)
@@ -291,6 +312,7 @@ class NeedleModel:
         l_reg = st.s_regular.ravel() - L_free
         pts, tans = self.cut_path.sample(l_reg)
         z[sl["cut_points"]] = (pts + self._tissue_offset).ravel()
+        self._filled_offset = self._tissue_offset.copy()
         z[sl["cut_tangents"]] = tans.ravel()
         z[sl["stiffness_regular"]] = self._stiffness(l_reg)
         z[sl["stiffness_open"]] = self._stiffness(st.s_open.ravel() - L_free)
@@ -316,17 +338,166 @@ class NeedleModel:
         """
         p, R = check_pose(self._position if position is None else position,
                           self._rotation if rotation is None else rotation)
-        saved_z, saved_out, saved_off = self._z.copy(), self._out.copy(), self._tissue_offset
+        saved_z, saved_out = self._z.copy(), self._out.copy()
+        saved_off, saved_filled = self._tissue_offset, self._filled_offset
         try:
             if tissue_offset is not None:
                 self.tissue_offset = tissue_offset
-                self._z[self._sl["open_node"]] += self._tissue_offset - saved_off
+            self._z[self._sl["open_node"]] += self._tissue_offset - self._filled_offset
             self._fill(p, R, self.free_length(p, R), float(self._z[self._sl["open_start"]][0]))
             return self._evaluate()
         finally:
             self._z[:] = saved_z
             self._out[:] = saved_out
-            self._tissue_offset = saved_off
+            self._tissue_offset, self._filled_offset = saved_off, saved_filled
+
+    def refresh(self) -> ShapeState:
+        """Solve again at the current pose after :attr:`tissue_offset` or the cut-path end changed.
+
+        Nothing is cut.  After :meth:`correct_cut_end` the needle is solved
+        against the corrected path up to the tip (as in a pause of the
+        insertion); otherwise the open piece of the last solve, if any, is
+        kept and translated with the tissue.
+        """
+        sl, L = self._sl, self.needle.length_m
+        p, R = self._position, self._rotation
+        cp = self.cut_path
+        count = cp.count
+        if self._pending is not None and not self._end_corrected:
+            self._z[sl["open_node"]] += self._tissue_offset - self._filled_offset
+        else:
+            if self._pending is not None:  # solve against the corrected end without freezing it
+                cp.append(*self._pending)
+            self._z[sl["open_start"]] = L + 1.0
+            self._z[sl["open_node"]] = 0.0
+        try:
+            self._fill(p, R, self.free_length(p, R), float(self._z[sl["open_start"]][0]))
+        finally:
+            cp.truncate(count)
+        self._state = self._evaluate()
+        return self._state
+
+    def correct_cut_end(self, tip_m: np.ndarray) -> bool:
+        """Move the end of the cut path to a measured tip position (paper Section III-B, case 3).
+
+        The new end is the measured tip plus the bevel offset at the current
+        pose.  It becomes a cut node (once it is at least h_T/2 beyond the
+        previous corrected node), and the path cut since that node, which the
+        model extended from its own tip, is replaced by the straight segment
+        between the two measured ends.  So the cut path follows the measured
+        tip trajectory, piecewise linearly between images, whatever the
+        imaging rate.  The shape is not re-solved: call :meth:`refresh` (or
+        the next :meth:`update`).
+
+        Parameters
+        ----------
+        tip_m : array_like, shape (3,)
+            Measured tip position, m (world).
+
+        Returns
+        -------
+        bool
+            False (and nothing changes) when the tip is not at the end of the
+            cut path: not yet in the tissue, or withdrawn.
+        """
+        t = np.asarray(tip_m, float)
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise ParameterError("tip_m", tip_m, "3 finite numbers (m)")
+        cp = self.cut_path
+        L_ins = self._state.inserted_length_m
+        if self._pending is not None:
+            l_end = self._pending[0]
+        elif cp.count:
+            l_end = cp.length
+        else:
+            return False
+        if L_ins <= ADVANCE_TOL or L_ins < l_end - ADVANCE_TOL or l_end <= ADVANCE_TOL:
+            return False
+        point = t + self._rotation @ self._offset_local - self._tissue_offset
+        half = 0.5 * self.discretisation.cut_segment_length_m
+        anchor = self._anchor_l
+        if self._pending is None:  # a node sits at the tip
+            cp.replace_last(l_end, point)
+        elif cp.length > anchor + ADVANCE_TOL and l_end - cp.length < half:
+            cp.replace_last(l_end, point)  # the model's last node moves forward to the measured end
+        elif l_end - cp.length >= half:
+            cp.append(l_end, point)
+        else:  # too close to the previous corrected node: keep the correction as the open end
+            self._pending = (l_end, point)
+            self._end_corrected = True
+            return True
+        cp.straighten(anchor)
+        self._pending = None
+        self._anchor_l = l_end
+        self._end_corrected = True
+        return True
+
+    def snapshot(self) -> ModelSnapshot:
+        """Save the model's state (cut path, pose, shape, tissue offset) for :meth:`restore`."""
+        return ModelSnapshot(self.cut_path.copy(), self._pending, self._anchor_l, self._end_corrected, self._position, self._rotation, self._state,
+                             self._tissue_offset.copy(), self._filled_offset.copy(), self._z.copy(),
+                             self._out.copy())
+
+    def restore(self, snap: ModelSnapshot) -> None:
+        """Return to a state saved by :meth:`snapshot` (e.g. after a look-ahead prediction)."""
+        self.cut_path = snap.cut_path.copy()
+        self._pending = snap.pending
+        self._anchor_l, self._end_corrected = snap.anchor_l, snap.end_corrected
+        self._position, self._rotation, self._state = snap.position, snap.rotation, snap.state
+        self._tissue_offset = snap.tissue_offset.copy()
+        self._filled_offset = snap.filled_offset.copy()
+        self._z[:] = snap.inputs
+        self._out[:] = snap.outputs
+
+    def points_for_offsets(self, s_m: np.ndarray, offsets_m: np.ndarray) -> np.ndarray:
+        """Needle points at arc lengths ``s_m`` for each of several tissue translations.
+
+        The measurement function of the tissue-motion estimator for all its
+        sigma points at once: one solve per translation, at the current base
+        pose and with the current open piece, as in :meth:`peek`.  The model
+        does not change.
+
+        Parameters
+        ----------
+        s_m : array_like, shape (k,)
+            Arc lengths from the base, m.
+        offsets_m : array_like, shape (m, 3)
+            Tissue translations, m (world).
+
+        Returns
+        -------
+        ndarray, shape (m, k, 3)
+        """
+        s = np.atleast_1d(np.asarray(s_m, float))
+        offs = np.asarray(offsets_m, float).reshape(-1, 3)
+        if not np.all(np.isfinite(offs)):
+            raise ParameterError("offsets_m", "non-finite", "finite tissue translations (m)")
+        B = self.basis.matrix(s, self.needle.length_m)
+        out = np.empty((len(offs), len(s), 3))
+        n = self.surface_normal
+        lateral = np.abs((offs - self._tissue_offset) @ n) < 1e-15
+        if not lateral.all():  # a translation along the normal changes L_free: solve each in full
+            for i, off in enumerate(offs):
+                out[i] = B @ self.peek(tissue_offset=off).control
+            return out
+        sl, z = self._sl, self._z
+        saved_z, saved_out = z.copy(), self._out.copy()
+        cut0 = saved_z[sl["cut_points"]].reshape(-1, 3) - self._filled_offset
+        node0 = saved_z[sl["open_node"]] - self._filled_offset
+        control = self._out[self._osl["control"]].reshape(-1, 3)  # view into the output buffer
+        try:
+            for i, off in enumerate(offs):
+                z[sl["cut_points"]] = (cut0 + off).ravel()
+                z[sl["open_node"]] = node0 + off
+                z[sl["surface_point"]] = self.surface_point + off
+                self._calls.shape()
+                out[i] = B @ control
+        finally:
+            z[:] = saved_z
+            self._out[:] = saved_out
+        if not np.all(np.isfinite(out)):
+            raise FloatingPointError("shape solve returned non-finite values")
+        return out
 
     def points_at(self, s_m: np.ndarray, tissue_offset: np.ndarray | None = None) -> np.ndarray:
         """Needle points (m) at arc lengths ``s_m`` for the current base pose and a tissue translation.

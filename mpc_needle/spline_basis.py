@@ -80,14 +80,24 @@ class SplineBasis:
         -------
         ndarray, shape (k, 3)
         """
+        seg, weights, h = self._weights(s, length_m, derivative)
+        idx = self.start[seg][:, None] + np.arange(self.order + 1)  # (k, r+1)
+        return np.einsum("kj,kjc->kc", weights, control[idx]) / h ** derivative
+
+    def matrix(self, s: np.ndarray, length_m: float, derivative: int = 0) -> np.ndarray:
+        """Dense evaluation matrix B, shape (k, N): ``B @ control`` equals :meth:`evaluate`."""
+        seg, weights, h = self._weights(np.atleast_1d(s), length_m, derivative)
+        B = np.zeros((len(seg), self.size))
+        rows = np.arange(len(seg))[:, None]
+        B[rows, self.start[seg][:, None] + np.arange(self.order + 1)] = weights
+        return B / h ** derivative
+
+    def _weights(self, s: np.ndarray, length_m: float, derivative: int) -> tuple[np.ndarray, np.ndarray, float]:
         h = length_m / self.segments
         x = np.clip(np.asarray(s, dtype=float) / h, 0.0, self.segments)
         seg = np.minimum(np.floor(x).astype(int), self.segments - 1)
-        u = x - seg
-        mono = self.monomials(u, derivative)                       # (k, r+1)
-        idx = self.start[seg][:, None] + np.arange(self.order + 1)  # (k, r+1)
-        weights = np.einsum("kp,kpj->kj", mono, self.local[seg])    # (k, r+1)
-        return np.einsum("kj,kjc->kc", weights, control[idx]) / h ** derivative
+        mono = self.monomials(x - seg, derivative)                  # (k, r+1)
+        return seg, np.einsum("kp,kpj->kj", mono, self.local[seg]), h
 
 
 def knot_vector(segments: int, order: int) -> np.ndarray:

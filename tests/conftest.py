@@ -35,3 +35,10 @@ def make_chiba(chiba, gelatin, chiba_functions):
 def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
     from scipy.spatial.transform import Rotation
     return Rotation.from_rotvec(np.asarray(axis, float) * angle).as_matrix()
+
+
+@pytest.fixture(scope="session")
+def tracking_functions():
+    """(estimator, plant) compiled functions of the default tracking experiment."""
+    from mpc_needle.tracking import TrackingSettings, load_experiment_functions
+    return load_experiment_functions(TrackingSettings())

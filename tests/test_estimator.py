@@ -91,3 +91,51 @@ def test_covariance_stays_spd_over_10000_random_steps(make_chiba):
         P = est.covariance
         assert np.array_equal(P, P.T)
         assert np.linalg.eigvalsh(P).min() > 0
+
+
+def test_step_length_scales_the_random_walk(make_chiba):
+    model, _, _ = _setup(make_chiba, [0.0, 0.0, 0.0])
+    est = TissueMotionEstimator(model, dt=1 / 30)
+    before = est.covariance.trace()
+    est.step(None, None, dt=2 / 30)  # two frames' worth of σ_w² per axis
+    assert est.covariance.trace() == pytest.approx(before + 4 * est.settings.process_variance_m2, rel=1e-9)
+    with pytest.raises(Exception, match="dt"):
+        est.step(None, None, dt=0.0)
+
+
+def test_periodic_model_predicts_a_sinusoid_better_than_the_random_walk(make_chiba):
+    """Truth: a 0.27 Hz, 2 mm lateral oscillation (the filter starts at 0.25 Hz); 1 Hz images
+    for 40 s, then predict 0.5 s ahead at each image of the last 20 s."""
+    model, _, arcs = _setup(make_chiba, [0.0, 0.0, 0.0])
+    f, amp = 0.27, 2e-3
+    errors = {}
+    for name in ("random-walk", "periodic"):
+        est = TissueMotionEstimator(model, EstimatorSettings(motion_model=name, process_variance_m2=3e-7), dt=1.0)
+        rng = np.random.default_rng(1)
+        errs = []
+        for k in range(40):
+            truth = np.array([amp * np.sin(2 * np.pi * f * k), 0.5 * amp * np.sin(2 * np.pi * f * k), 0.0])
+            pts = est.model.points_at(arcs, tissue_offset=truth)
+            est.step(pts + rng.normal(0, SIGMA, pts.shape), arcs)
+            ahead = np.array([amp * np.sin(2 * np.pi * f * (k + 0.5)), 0.5 * amp * np.sin(2 * np.pi * f * (k + 0.5))])
+            if k >= 20:
+                errs.append(np.linalg.norm(est.offset_after(0.5)[:2] - ahead))
+        errors[name] = float(np.mean(errs))
+    # the random walk predicts "no change" (mean error ~ the motion in 0.5 s, about 2 mm here);
+    # the oscillator, once locked, predicts within a fraction of that
+    assert errors["periodic"] < 0.5 * errors["random-walk"]
+    assert 0.0 < est.ukf.x[6] / (2 * np.pi) == pytest.approx(f, rel=0.1)
+
+
+def test_constant_velocity_model_extrapolates(make_chiba):
+    model, _, arcs = _setup(make_chiba, [0.0, 0.0, 0.0])
+    est = TissueMotionEstimator(model, EstimatorSettings(motion_model="constant-velocity"), dt=1 / 30)
+    rng = np.random.default_rng(2)
+    v = np.array([2e-3, -1e-3, 0.0])  # m/s
+    for k in range(90):
+        truth = v * k / 30
+        pts = est.model.points_at(arcs, tissue_offset=truth)
+        est.step(pts + rng.normal(0, SIGMA, pts.shape), arcs)
+    # after 3 s the velocity is known to a fraction of itself: 1 s ahead lands within 1 mm
+    assert np.linalg.norm(est.offset_after(1.0)[:2] - (v * (89 / 30 + 1.0))[:2]) < 1e-3
+    assert np.linalg.norm(est.ukf.x[2:] - v[:2]) < 0.5 * np.linalg.norm(v)

@@ -1,0 +1,137 @@
+"""The simulated phantom: the plant that the estimator and the controllers never see inside.
+
+It is deliberately not the estimator's model:
+
+* a finer discretisation (default 5 mm needle segments of order 5 and a
+  0.5 mm cut path, against 1 cm / order 3 / 1 mm);
+* its own K_T, drawn per seed from the spread the paper measured over
+  insertions at different places of the phantom (3203 ± 1614 N/m²,
+  truncated below at 500 N/m²);
+* a lateral motion from :mod:`mpc_needle.motion_profiles`, which no
+  estimator motion model matches.
+
+The needle is the same physical needle (same parameter file, bevel tip).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .errors import ParameterError
+from .model import NeedleModel
+from .motion_profiles import PROFILES, MotionProfile, make_profile
+from .params import Discretisation, NeedleParams, TissueParams, load_needle, load_tissue
+
+#: Lowest K_T drawn for a phantom, N/m² (the normal spread of the paper reaches below zero).
+STIFFNESS_FLOOR = 500.0
+
+
+@dataclass(frozen=True)
+class PhantomSettings:
+    """How to draw a phantom.
+
+    Attributes
+    ----------
+    needle : str
+        Needle parameter file name or path.
+    tissue : str
+        Tissue file whose first layer gives the mean and spread of K_T.
+    motion : str
+        Motion profile, one of :data:`mpc_needle.motion_profiles.PROFILES`.
+    duration_s : float
+        Length of the motion profile, s.
+    discretisation : Discretisation
+        The plant's resolution (finer than the estimator's).
+    bevel_direction : str
+        Bevel side in the base frame at the start.
+    max_offset_m : float
+        ``manual`` profile: largest translation, m.
+    motion_until_s : float or None
+        ``manual`` profile: no move starts after this time, s.
+    """
+
+    needle: str = "chiba-22g"
+    tissue: str = "gelatin-phantom"
+    motion: str = "manual"
+    duration_s: float = 20.0
+    discretisation: Discretisation = field(default_factory=lambda: Discretisation(0.005, 5, 0.5e-3))
+    bevel_direction: str = "+y"
+    max_offset_m: float = 0.01
+    motion_until_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.motion not in PROFILES:
+            raise ParameterError("motion", self.motion, " | ".join(PROFILES), "phantom")
+
+
+@dataclass(frozen=True)
+class PhantomDraw:
+    """The drawn parameters of one phantom (reported with every result)."""
+
+    seed: int
+    stiffness_n_per_m2: float
+    motion: str
+    motion_parameters: dict
+    max_offset_m: float
+    discretisation: dict
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary."""
+        return asdict(self)
+
+
+class Phantom:
+    """Needle in a moving phantom: the ground truth of the simulations.
+
+    Parameters
+    ----------
+    settings : PhantomSettings
+    seed : int
+        Seeds K_T and the motion profile.
+    functions : ModelFunctions, optional
+        Pre-loaded generated functions for the plant discretisation.
+    """
+
+    def __init__(self, settings: PhantomSettings | None = None, seed: int = 0, functions=None) -> None:
+        self.settings = s = settings or PhantomSettings()
+        rng = np.random.default_rng([int(seed), 0xFA7])
+        self.needle: NeedleParams = load_needle(s.needle)
+        base_tissue: TissueParams = load_tissue(s.tissue)
+        layer = base_tissue.layers[0]
+        kt = -math.inf
+        while kt < STIFFNESS_FLOOR:
+            kt = float(rng.normal(layer.stiffness_n_per_m2, layer.stiffness_std_n_per_m2))
+        self.tissue = base_tissue.with_stiffness(kt)
+        kwargs = {}
+        if s.motion == "manual":
+            kwargs = {"max_offset_m": s.max_offset_m, "active_until_s": s.motion_until_s}
+        self.profile: MotionProfile = make_profile(s.motion, rng, s.duration_s, **kwargs)
+        self.model = NeedleModel(self.needle, self.tissue, s.discretisation, bevel_direction=s.bevel_direction,
+                                 functions=functions)
+        d = s.discretisation
+        self.draw = PhantomDraw(int(seed), kt, s.motion, self.profile.parameters, self.profile.max_offset_m,
+                                {"segment_length_m": d.segment_length_m, "order": d.order,
+                                 "cut_segment_length_m": d.cut_segment_length_m,
+                                 "segments": self.model.layout.segments})
+
+    def initial_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Base pose with the tip on the surface, shaft along the surface normal."""
+        return self.model.initial_pose()
+
+    def move(self, t_s: float, position: np.ndarray, rotation: np.ndarray) -> None:
+        """Advance to time ``t_s``: the phantom takes its profile's translation, the base the given pose."""
+        self.model.tissue_offset = self.profile.at(t_s)
+        self.model.update(position, rotation)
+
+    @property
+    def tip(self) -> np.ndarray:
+        """True tip position, m."""
+        return self.model.state.tip.copy()
+
+    @property
+    def offset(self) -> np.ndarray:
+        """True tissue translation, m."""
+        return self.model.tissue_offset

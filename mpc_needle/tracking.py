@@ -1,0 +1,433 @@
+"""The tracking experiment of the paper's Section III-B, on the simulated phantom.
+
+A ``chiba-22g`` needle is inserted along its shaft at 5 mm/s over 10 cm into
+a moving :class:`~mpc_needle.phantom.Phantom`.  Two orthogonal cameras track
+points along the needle at 30 frames/s.  Five model-update cases run on the
+same recorded frames:
+
+1. straight rigid needle at the odometry pose;
+2. flexible model, cut path extended from the model tip, no visual update;
+3. as 2, with the cut-path end moved to the measured tip (:meth:`NeedleModel.correct_cut_end`);
+4. as 2, with the UKF tissue-motion update (:class:`TissueMotionEstimator`);
+5. as 3, with the UKF.
+
+At an imaging rate below the frame rate (1 Hz: one frame in 30) the visual
+updates use only those frames; the model still runs every frame, predicting.
+
+Errors (both against the *measured* tip, as in the paper; the error against
+the true tip is recorded too):
+
+* position error, every frame: model tip vs measured tip;
+* 1 cm prediction error: from each frame, the model (with its estimator's
+  motion prediction, no further images) is driven along the future odometry
+  until the needle is 1 cm deeper; its tip is compared with the tip measured
+  when the needle gets there.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from .cameras import StereoTracker
+from .codegen import ModelFunctions, load_functions
+from .errors import ParameterError
+from .estimator import MOTION_MODELS, EstimatorSettings, TissueMotionEstimator
+from .layout import ShapeLayout
+from .model import NeedleModel
+from .params import Discretisation, load_needle, load_tissue
+from .phantom import Phantom, PhantomDraw, PhantomSettings
+
+CASES = {
+    1: "rigid needle",
+    2: "flexible, cut path from model tip",
+    3: "flexible, cut-path end from measured tip",
+    4: "flexible + UKF tissue motion",
+    5: "measured cut-path end + UKF",
+}
+#: Paper Table II (mean, std in mm): {case: {rate: (position, prediction)}}.
+PAPER_TABLE_II = {
+    1: {30: ((5.9, 3.9), (6.0, 3.5)), 1: ((5.9, 3.9), (6.0, 3.5))},
+    2: {30: ((6.1, 3.0), (6.2, 2.5)), 1: ((6.1, 3.0), (6.2, 2.5))},
+    3: {30: ((2.1, 1.6), (2.5, 1.7)), 1: ((1.9, 1.5), (2.4, 1.7))},
+    4: {30: ((0.6, 0.3), (2.0, 1.4)), 1: ((0.9, 0.5), (2.5, 1.8))},
+    5: {30: ((0.4, 0.2), (1.9, 1.4)), 1: ((0.7, 0.5), (2.3, 1.7))},
+}
+#: Paper's process noise σ_w² (m²) per filter step at 30 Hz and at 1 Hz.
+PAPER_PROCESS_VARIANCE = {30.0: 1e-8, 1.0: 3e-6}
+
+
+def process_variance_for(rate_hz: float) -> float:
+    """σ_w² (m²) per filter step at an imaging rate: the paper's values at 30 and 1 Hz, log-interpolated between."""
+    lo, hi = math.log(1.0), math.log(30.0)
+    a = (math.log(rate_hz) - lo) / (hi - lo)
+    v1, v30 = math.log(PAPER_PROCESS_VARIANCE[1.0]), math.log(PAPER_PROCESS_VARIANCE[30.0])
+    return float(math.exp(v1 + a * (v30 - v1)))
+
+
+@dataclass(frozen=True)
+class TrackingSettings:
+    """Settings of the tracking experiment (SI units).
+
+    Attributes
+    ----------
+    seed : int
+        Seeds the phantom (K_T, motion) and the camera noise.
+    rates_hz : tuple of float
+        Imaging rates of the visual update; each must divide ``frame_rate_hz``.
+    frame_rate_hz : float
+        Camera frame rate, Hz (the model runs at this rate).
+    insertion_speed_m_s, insertion_depth_m : float
+        Insertion along the shaft, m/s and m.
+    prediction_depth_m : float
+        Look-ahead of the prediction error, m of insertion.
+    discretisation : Discretisation
+        The estimator model's resolution (paper: 1 cm, order 3, 1 mm).
+    model_stiffness_n_per_m2 : float
+        The estimator model's K_T, N/m² (paper: 3202).
+    motion_model : str
+        The UKF's process model (see :class:`EstimatorSettings`).
+    process_variance_m2 : dict or None
+        σ_w² per imaging rate; default :func:`process_variance_for`.
+    phantom : PhantomSettings
+        The plant (its ``duration_s`` is set from the insertion).
+    tracker : StereoTracker
+    snapshot_times_s : tuple of float
+        Instants at which the cut paths are saved (paper Fig. 4).
+    """
+
+    seed: int = 0
+    rates_hz: tuple[float, ...] = (30.0, 1.0)
+    frame_rate_hz: float = 30.0
+    insertion_speed_m_s: float = 5e-3
+    insertion_depth_m: float = 0.10
+    prediction_depth_m: float = 0.01
+    discretisation: Discretisation = field(default_factory=Discretisation)
+    model_stiffness_n_per_m2: float = 3202.0
+    motion_model: str = "random-walk"
+    process_variance_m2: dict | None = None
+    phantom: PhantomSettings = field(default_factory=PhantomSettings)
+    tracker: StereoTracker = field(default_factory=StereoTracker)
+    snapshot_times_s: tuple[float, ...] = (0.5, 6.0, 13.0, 18.0)
+
+    def __post_init__(self) -> None:
+        src = "track"
+        if not (math.isfinite(self.frame_rate_hz) and 1.0 <= self.frame_rate_hz <= 1000.0):
+            raise ParameterError("frame_rate_hz", self.frame_rate_hz, "1 <= rate <= 1000 Hz", src)
+        if not self.rates_hz:
+            raise ParameterError("rates", self.rates_hz, "at least one imaging rate", src)
+        for r in self.rates_hz:
+            ratio = self.frame_rate_hz / r if r > 0 else math.inf
+            if not (math.isfinite(ratio) and abs(ratio - round(ratio)) < 1e-9 and ratio >= 1):
+                raise ParameterError("rates", r, f"a rate that divides the frame rate {self.frame_rate_hz:g} Hz", src)
+        if not (math.isfinite(self.insertion_speed_m_s) and 1e-4 <= self.insertion_speed_m_s <= 0.05):
+            raise ParameterError("insertion_speed_m_s", self.insertion_speed_m_s, "1e-4 <= v <= 0.05 m/s", src)
+        length = load_needle(self.phantom.needle).length_m
+        if not (math.isfinite(self.insertion_depth_m) and 0.005 <= self.insertion_depth_m <= 0.95 * length):
+            raise ParameterError("insertion_depth_m", self.insertion_depth_m,
+                                 f"0.005 <= depth <= {0.95 * length:.3g} m (95 % of the needle)", src)
+        if not (math.isfinite(self.prediction_depth_m) and 0 < self.prediction_depth_m < self.insertion_depth_m):
+            raise ParameterError("prediction_depth_m", self.prediction_depth_m, "0 < look-ahead < insertion depth", src)
+        if self.motion_model not in MOTION_MODELS:
+            raise ParameterError("motion_model", self.motion_model, " | ".join(MOTION_MODELS), src)
+
+    @property
+    def frames(self) -> int:
+        """Number of frame intervals of the insertion."""
+        return int(round(self.insertion_depth_m / self.insertion_speed_m_s * self.frame_rate_hz))
+
+    def variance_at(self, rate_hz: float) -> float:
+        """σ_w² (m²) used at an imaging rate."""
+        if self.process_variance_m2 and rate_hz in self.process_variance_m2:
+            return float(self.process_variance_m2[rate_hz])
+        return process_variance_for(rate_hz)
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary."""
+        d = asdict(self)
+        d["discretisation"] = asdict(self.discretisation)
+        return d
+
+
+@dataclass(frozen=True)
+class Recording:
+    """What the plant and the cameras produced, frame by frame.
+
+    Attributes
+    ----------
+    times_s : ndarray, shape (K+1,)
+    base_positions_m : ndarray, shape (K+1, 3)
+    base_rotation : ndarray, shape (3, 3)
+        Constant base rotation (insertion along the shaft).
+    true_offsets_m, true_tips_m, measured_tips_m : ndarray, shape (K+1, 3)
+    points_m : tuple of ndarray
+        Measured points per frame, (k_i, 3), tip first.
+    arc_lengths_m : tuple of ndarray
+        Their arc lengths from the base, m.
+    true_cut_paths_m : tuple of ndarray
+        The plant's rest cut path (world) at each snapshot time.
+    true_needles_m : tuple of ndarray
+        The plant needle's points (world) at each snapshot time.
+    """
+
+    times_s: np.ndarray
+    base_positions_m: np.ndarray
+    base_rotation: np.ndarray
+    true_offsets_m: np.ndarray
+    true_tips_m: np.ndarray
+    measured_tips_m: np.ndarray
+    points_m: tuple
+    arc_lengths_m: tuple
+    snapshot_frames: np.ndarray
+    true_cut_paths_m: tuple
+    true_needles_m: tuple
+
+
+@dataclass(frozen=True)
+class CaseRun:
+    """One update case at one imaging rate.
+
+    Attributes
+    ----------
+    case : int
+    rate_hz : float
+    tips_m : ndarray, shape (K+1, 3)
+        Model tip after each frame's update.
+    offsets_m : ndarray, shape (K+1, 3)
+        The model's tissue translation (the UKF estimate; zero without UKF).
+    position_error_m : ndarray, shape (K+1,)
+        |model tip - measured tip| per frame.
+    position_error_true_m : ndarray, shape (K+1,)
+        |model tip - true tip| per frame.
+    prediction_frames : ndarray of int
+        Frames from which a 1 cm prediction was made.
+    prediction_error_m : ndarray
+        |predicted tip - tip measured 1 cm later|, per prediction frame.
+    cut_paths_m : tuple of ndarray
+        Model rest cut path (world) at each snapshot frame.
+    rejected_points, covariance_repairs : int
+        Estimator log totals (0 without UKF).
+    seconds : float
+        Wall time of this run, s.
+    """
+
+    case: int
+    rate_hz: float
+    tips_m: np.ndarray
+    offsets_m: np.ndarray
+    position_error_m: np.ndarray
+    position_error_true_m: np.ndarray
+    prediction_frames: np.ndarray
+    prediction_error_m: np.ndarray
+    cut_paths_m: tuple
+    rejected_points: int
+    covariance_repairs: int
+    seconds: float
+
+
+@dataclass(frozen=True)
+class TrackingResult:
+    """The recording and every case run of one seeded experiment."""
+
+    settings: TrackingSettings
+    phantom: PhantomDraw
+    recording: Recording
+    runs: dict  # (case, rate_hz) -> CaseRun
+    seconds: float
+
+    def summary(self) -> dict:
+        """The ``--json`` object (Table II of this run, the phantom draw)."""
+        return summarise([self])
+
+
+def _stats_mm(values: np.ndarray) -> list[float]:
+    v = np.asarray(values, float)
+    if v.size == 0:
+        return [math.nan, math.nan]
+    return [round(float(np.mean(v)) * 1e3, 4), round(float(np.std(v)) * 1e3, 4)]
+
+
+def rate_key(rate_hz: float) -> str:
+    """"30", "1", "0.5": the JSON key of an imaging rate."""
+    return f"{rate_hz:g}"
+
+
+def summarise(results: list[TrackingResult]) -> dict:
+    """Table II pooled over the frames of several runs (seeds): mean ± std in mm.
+
+    Returns ``{"cases": {"1": {"30": {"position_error_mm": [m, s], "prediction_error_mm": [m, s],
+    "position_error_true_mm": [m, s]}, ...}, ...}, "phantom": ..., "seeds": [...]}``.
+    """
+    first = results[0]
+    cases: dict = {}
+    for (case, rate), _ in sorted(first.runs.items()):
+        runs = [r.runs[(case, rate)] for r in results]
+        cases.setdefault(str(case), {})[rate_key(rate)] = {
+            "position_error_mm": _stats_mm(np.concatenate([c.position_error_m for c in runs])),
+            "prediction_error_mm": _stats_mm(np.concatenate([c.prediction_error_m for c in runs])),
+            "position_error_true_mm": _stats_mm(np.concatenate([c.position_error_true_m for c in runs])),
+            "rejected_points": int(sum(c.rejected_points for c in runs)),
+            "covariance_repairs": int(sum(c.covariance_repairs for c in runs)),
+        }
+    phantom = first.phantom.to_dict() if len(results) == 1 else [r.phantom.to_dict() for r in results]
+    return {"cases": cases, "phantom": phantom, "seeds": [r.settings.seed for r in results],
+            "motion": first.settings.phantom.motion, "motion_model": first.settings.motion_model,
+            "seconds": round(sum(r.seconds for r in results), 3)}
+
+
+# --------------------------------------------------------------------------- runs
+def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = None) -> tuple[Recording, PhantomDraw]:
+    """Run the phantom along the insertion and film it."""
+    s = settings
+    K = s.frames
+    fps = s.frame_rate_hz
+    duration = K / fps
+    plant = Phantom(replace(s.phantom, duration_s=duration), seed=s.seed, functions=plant_functions)
+    rng = np.random.default_rng([int(s.seed), 0xCA3])
+    p0, R = plant.initial_pose()
+    d = R[:, 2]
+    times = np.arange(K + 1) / fps
+    positions = p0 + np.outer(times * s.insertion_speed_m_s, d)
+    snaps = _snapshot_frames(s, K)
+    true_off, true_tip, meas_tip = (np.zeros((K + 1, 3)) for _ in range(3))
+    pts_all, arcs_all, cuts, needles = [], [], [], []
+    L = plant.needle.length_m
+    for k in range(K + 1):
+        plant.move(times[k], positions[k], R)
+        st = plant.model.state
+        arcs = s.tracker.arc_lengths(L, st.free_length_m)
+        pts = s.tracker.observe(plant.model.points(arcs), rng)
+        true_off[k], true_tip[k], meas_tip[k] = plant.offset, st.tip, pts[0]
+        pts_all.append(pts)
+        arcs_all.append(arcs)
+        if k in snaps:
+            cuts.append(plant.model.cut_path_points()[1])
+            needles.append(plant.model.points(np.linspace(0.0, L, 60)))
+    rec = Recording(times, positions, R, true_off, true_tip, meas_tip, tuple(pts_all), tuple(arcs_all),
+                    np.array(sorted(snaps)), tuple(cuts), tuple(needles))
+    return rec, plant.draw
+
+
+def _snapshot_frames(s: TrackingSettings, K: int) -> set[int]:
+    """Frames of the snapshot instants, given for a 20 s insertion and scaled to the actual one."""
+    scale = K / s.frame_rate_hz / 20.0
+    return {min(K, int(round(t * scale * s.frame_rate_hz))) for t in s.snapshot_times_s}
+
+
+def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettings,
+             functions: ModelFunctions | None = None) -> CaseRun:
+    """Run one update case at one imaging rate over a recording."""
+    if case not in CASES:
+        raise ParameterError("case", case, "1..5")
+    s = settings
+    t_start = time.perf_counter()
+    K = len(rec.times_s) - 1
+    fps = s.frame_rate_hz
+    every = int(round(fps / rate_hz))
+    look = int(round(s.prediction_depth_m / s.insertion_speed_m_s * fps))
+    needle = load_needle(s.phantom.needle)
+    R = rec.base_rotation
+    L = needle.length_m
+    tips = np.zeros((K + 1, 3))
+    offsets = np.zeros((K + 1, 3))
+    pred_frames = np.arange(0, K - look + 1)
+    pred_err = np.zeros(len(pred_frames))
+    snaps = list(rec.snapshot_frames)
+    cuts = []
+    if case == 1:
+        d = R[:, 2]
+        tips = rec.base_positions_m + L * d
+        pred_err = np.linalg.norm(tips[pred_frames + look] - rec.measured_tips_m[pred_frames + look], axis=1)
+        return _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, tuple(np.zeros((0, 3)) for _ in snaps),
+                       0, 0, t_start)
+    tissue = load_tissue(s.phantom.tissue).with_stiffness(s.model_stiffness_n_per_m2)
+    model = NeedleModel(needle, tissue, s.discretisation, bevel_direction=s.phantom.bevel_direction,
+                        functions=functions)
+    uses_ukf, corrects = case in (4, 5), case in (3, 5)
+    est = None
+    if uses_ukf:
+        est = TissueMotionEstimator(model, EstimatorSettings(motion_model=s.motion_model,
+                                                             process_variance_m2=s.variance_at(rate_hz),
+                                                             measurement_std_m=s.tracker.noise_std_m),
+                                    dt=1.0 / rate_hz)
+    dynamic = uses_ukf and s.motion_model in ("constant-velocity", "periodic")
+    h_t = s.discretisation.cut_segment_length_m
+    sub = max(1, int(math.ceil(s.prediction_depth_m / h_t - 1e-9)))
+    t_img = None
+    for k in range(K + 1):
+        t = rec.times_s[k]
+        if dynamic and t_img is not None:
+            model.tissue_offset = est.offset_after(t - t_img)
+        model.update(rec.base_positions_m[k], R)
+        if case >= 3 and k % every == 0:
+            pts, arcs = rec.points_m[k], rec.arc_lengths_m[k]
+            if uses_ukf:
+                est.step(pts, arcs, dt=1.0 / rate_hz if t_img is None else t - t_img)
+                t_img = t
+            if corrects and np.all(np.isfinite(pts[0])):
+                model.correct_cut_end(pts[0])
+            model.refresh()
+        tips[k] = model.state.tip
+        offsets[k] = model.tissue_offset
+        if k in snaps:
+            cuts.append(model.cut_path_points()[1])
+        if k <= K - look:
+            snap = model.snapshot()
+            for j in range(1, sub + 1):
+                frac = j / sub
+                tj = t + frac * look / fps
+                if dynamic and t_img is not None:
+                    model.tissue_offset = est.offset_after(tj - t_img)
+                model.update(rec.base_positions_m[k] + frac * (rec.base_positions_m[k + look] - rec.base_positions_m[k]),
+                             R)
+            pred_err[k] = np.linalg.norm(model.state.tip - rec.measured_tips_m[k + look])
+            model.restore(snap)
+    rejected = (est.log.rejected_gate + est.log.rejected_nonfinite) if est else 0
+    repairs = len(est.log.repairs) if est else 0
+    return _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, tuple(cuts), rejected, repairs, t_start)
+
+
+def _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, cuts, rejected, repairs, t_start) -> CaseRun:
+    pos = np.linalg.norm(tips - rec.measured_tips_m, axis=1)
+    pos_true = np.linalg.norm(tips - rec.true_tips_m, axis=1)
+    for name, v in (("position error", pos), ("prediction error", pred_err)):
+        if not np.all(np.isfinite(v)):
+            raise FloatingPointError(f"case {case}: non-finite {name}")
+    return CaseRun(case, float(rate_hz), tips, offsets, pos, pos_true, pred_frames, pred_err, cuts, int(rejected),
+                   int(repairs), time.perf_counter() - t_start)
+
+
+def load_experiment_functions(settings: TrackingSettings) -> tuple[ModelFunctions, ModelFunctions]:
+    """Generated functions of the estimator model and of the plant (built once, cached)."""
+    needle = load_needle(settings.phantom.needle)
+    out = []
+    for d in (settings.discretisation, settings.phantom.discretisation):
+        lay = ShapeLayout.for_needle(d.segment_count(needle.length_m), d.order, needle.length_m,
+                                     d.cut_segment_length_m)
+        out.append(load_functions(lay))
+    return out[0], out[1]
+
+
+def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5),
+                 functions: tuple[ModelFunctions, ModelFunctions] | None = None) -> TrackingResult:
+    """Record one seeded insertion into the moving phantom and run the update cases at each rate.
+
+    Cases 1 and 2 do not use images, so they run once and are reported for every rate.
+    """
+    s = settings or TrackingSettings()
+    t0 = time.perf_counter()
+    est_funs, plant_funs = functions or load_experiment_functions(s)
+    rec, draw = record(s, plant_funs)
+    runs = {}
+    for case in cases:
+        if case in (1, 2):
+            base = run_case(case, s.rates_hz[0], rec, s, est_funs)
+            for r in s.rates_hz:
+                runs[(case, r)] = CaseRun(**{**base.__dict__, "rate_hz": float(r)})
+        else:
+            for r in s.rates_hz:
+                runs[(case, r)] = run_case(case, r, rec, s, est_funs)
+    return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0)

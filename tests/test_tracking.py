@@ -1,0 +1,100 @@
+"""The tracking experiment (paper Section III-B): case ordering, determinism, outputs, CLI."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from mpc_needle.cli import main
+from mpc_needle.tracking import TrackingSettings, run_tracking, summarise
+from mpc_needle.tracking_output import save_tracking
+
+SHORT = TrackingSettings(seed=3, insertion_depth_m=0.04, rates_hz=(30.0, 1.0))
+
+
+@pytest.fixture(scope="module")
+def short_run(tracking_functions):
+    return run_tracking(SHORT, functions=tracking_functions)
+
+
+def test_case_ordering_on_a_short_seeded_run(short_run):
+    e = {c: short_run.runs[(c, 30.0)].position_error_m.mean() for c in range(1, 6)}
+    # the paper's ordering: the more the model is updated from images, the smaller the error
+    # (seeds 0-9 all give it on this 4 cm run; seed 3 is one of them)
+    assert e[5] < e[3] < e[2]
+    assert e[4] < e[3]
+    # the UKF cases sit near the measurement noise: the norm of a 3-D error with
+    # σ = 0.25, 0.25, 0.18 mm averages about 0.37 mm
+    assert e[5] < 0.6e-3
+    p = {c: short_run.runs[(c, 1.0)].position_error_m.mean() for c in (2, 3, 5)}
+    assert p[5] < p[3] < p[2]
+
+
+def test_errors_are_finite_and_frames_complete(short_run):
+    K = SHORT.frames
+    look = int(round(0.01 / 5e-3 * 30))
+    for run in short_run.runs.values():
+        assert run.position_error_m.shape == (K + 1,)
+        assert np.all(np.isfinite(run.position_error_m))
+        np.testing.assert_array_equal(run.prediction_frames, np.arange(K - look + 1))
+        assert np.all(np.isfinite(run.prediction_error_m))
+
+
+def test_rigid_case_is_the_odometry_axis(short_run):
+    rec = short_run.recording
+    run = short_run.runs[(1, 30.0)]
+    np.testing.assert_allclose(run.tips_m, rec.base_positions_m + 0.126 * rec.base_rotation[:, 2], atol=1e-15)
+
+
+def test_same_seed_same_numbers(tracking_functions, short_run):
+    again = run_tracking(replace(SHORT, rates_hz=(30.0,)), cases=(5,), functions=tracking_functions)
+    np.testing.assert_array_equal(again.runs[(5, 30.0)].position_error_m, short_run.runs[(5, 30.0)].position_error_m)
+
+
+def test_summary_json_contract(short_run):
+    s = summarise([short_run])
+    assert set(s["cases"]) == {"1", "2", "3", "4", "5"}
+    for case in s["cases"].values():
+        assert set(case) == {"30", "1"}
+        for rate in case.values():
+            assert len(rate["position_error_mm"]) == 2 and len(rate["prediction_error_mm"]) == 2
+    assert s["phantom"]["stiffness_n_per_m2"] > 0 and s["phantom"]["seed"] == 3
+    json.dumps(s)
+
+
+def test_save_writes_series_settings_and_labelled_figures(short_run, tmp_path):
+    written = save_tracking([short_run], tmp_path)
+    names = {p.name for p in written}
+    assert {"track.json", "track-seed3.npz", "fig3_errors.png", "fig4_cut_paths_30hz.png",
+            "fig4_cut_paths_1hz.png"} <= names
+    doc = json.loads((tmp_path / "track.json").read_text())
+    assert doc["settings"]["seed"] == 3 and "casadi" in doc["provenance"]["versions"]
+    data = np.load(tmp_path / "track-seed3.npz")
+    np.testing.assert_array_equal(data["case5_30hz_position_error_m"], short_run.runs[(5, 30.0)].position_error_m)
+    from mpc_needle.tracking_plots import plot_cut_paths, plot_tracking_errors
+    fig = plot_tracking_errors(short_run)
+    assert len(fig.axes) == 5
+    for ax in fig.axes:
+        assert ax.get_ylabel() and ax.get_title()
+    assert fig.axes[-1].get_xlabel() == "time (s)"
+    fig4 = plot_cut_paths(short_run)
+    assert all(ax.get_xlabel().endswith("(mm)") and ax.get_ylabel() == "z (mm)" for ax in fig4.axes)
+
+
+def test_track_cli_json(capsys):
+    assert main(["track", "--depth", "0.02", "--rates", "30", "--seed", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["cases"]["5"]["30"]) >= {"position_error_mm", "prediction_error_mm"}
+    assert out["phantom"]["motion"] == "manual"
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--rates", "7"], "rates"),
+    (["--depth", "0.5"], "insertion_depth_m"),
+    (["--seeds", "0"], "--seeds"),
+])
+def test_track_cli_errors(args, field, capsys):
+    assert main(["track", *args]) == 2
+    err = capsys.readouterr().err
+    assert field in err and err.count("\n") == 1
