@@ -15,14 +15,25 @@ Typical use::
 """
 
 from .errors import ParameterError
-from .estimator import EstimatorSettings, TissueMotionEstimator
+from .estimator_settings import EstimatorSettings
 from .fit import KtFit, fit_kt
 from .insertion import InsertionRecord, Step, parse_steps, run_steps
 from .model import NeedleModel, ShapeState
 from .params import Discretisation, NeedleParams, TissueLayer, TissueParams, available, load_needle, load_tissue
-from .tracking import TrackingSettings, run_tracking
 
 __version__ = "0.1.0"
+
+#: Exported names whose modules import filterpy/scipy.stats, loaded on first use
+#: so that the model alone starts fast.
+_LAZY = {"TissueMotionEstimator": "estimator", "TrackingSettings": "tracking", "run_tracking": "tracking"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "Discretisation", "EstimatorSettings", "InsertionRecord", "KtFit", "NeedleModel", "NeedleParams",

@@ -14,7 +14,7 @@ import warnings
 import numpy as np
 
 from .errors import ParameterError
-from .estimator import MOTION_MODELS
+from .estimator_settings import MOTION_MODELS
 from .insertion import SCENARIOS, parse_steps, run_steps
 from .model import NeedleModel
 from .motion_profiles import PROFILES
@@ -245,13 +245,14 @@ def cmd_track(args: argparse.Namespace) -> int:
     if args.out:
         written = save_tracking(results, args.out)
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summary, allow_nan=False))
         return 0
     r0 = results[0]
-    ph = summary["phantom"] if args.seeds == 1 else summary["phantom"][0]
+    ph = summary["phantom"] if args.seeds == 1 else summary["phantom"]["per_seed"][0]
     seeds = f"seed {args.seed}" if args.seeds == 1 else f"seeds {args.seed}..{args.seed + args.seeds - 1}"
     kt = (f"phantom K_T = {ph['stiffness_n_per_m2']:.0f} N/m²" if args.seeds == 1 else
-          "phantom K_T = " + ", ".join(f"{p['stiffness_n_per_m2']:.0f}" for p in summary["phantom"]) + " N/m²")
+          "phantom K_T = " + ", ".join(f"{p['stiffness_n_per_m2']:.0f}" for p in summary["phantom"]["per_seed"])
+          + " N/m²")
     print(f"tracking: {r0.settings.phantom.needle} inserted {args.depth * 1e3:.0f} mm at "
           f"{r0.settings.insertion_speed_m_s * 1e3:.0f} mm/s, motion {args.motion}, UKF {args.motion_model}, "
           f"{seeds}; {kt}")

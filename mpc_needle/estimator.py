@@ -10,8 +10,10 @@ returned (one generated-code solve per sigma point).
 The number of points and their arc lengths may change every frame; zero
 points means predict only.  Non-finite points are dropped and points whose
 Mahalanobis distance to their prediction exceeds a chi-square gate are
-rejected (both recorded).  P is kept symmetric positive definite; a failed
-factorisation is repaired and logged, never raised.
+rejected (both recorded); when more than half the points of a frame are
+beyond the gate the frame is used ungated and the bypass logged, so fast
+motion cannot lock the filter out.  P is kept symmetric positive definite; a
+failed factorisation is repaired and logged, never raised.
 """
 
 from __future__ import annotations
@@ -26,85 +28,10 @@ from filterpy.kalman.unscented_transform import unscented_transform
 from scipy.stats import chi2
 
 from .errors import ParameterError
+from .estimator_settings import MOTION_MODELS, EstimatorSettings
 from .model import NeedleModel
 
-MOTION_MODELS = ("random-walk", "constant-velocity", "random-walk-3d", "periodic")
-
-
-@dataclass(frozen=True)
-class EstimatorSettings:
-    """Settings of :class:`TissueMotionEstimator` (SI units).
-
-    Attributes
-    ----------
-    motion_model : {"random-walk", "constant-velocity", "random-walk-3d", "periodic"}
-        Process model:
-
-        * ``random-walk``: eq. 9 on (x, y);
-        * ``constant-velocity``: (x, y, vx, vy) with white acceleration;
-        * ``random-walk-3d``: eq. 9 on (x, y, z);
-        * ``periodic`` (breathing-like): the translation is a slowly drifting
-          centre plus a harmonic oscillation whose angular frequency is part
-          of the state, (cx, cy, ux, uy, wx, wy, ω) with translation c + u and
-          (u, w) rotating by ω dt each step.
-    process_variance_m2 : float
-        σ_w² per filter step of ``dt``, m² (paper: 1e-8 at 30 Hz, 3e-6 at
-        1 Hz); scaled by the elapsed time when a step is longer or shorter.
-        For the constant-velocity model it is a position random walk added
-        to the white acceleration; for the periodic model it drives the
-        centre and the oscillation amplitude.
-    measurement_std_m : float
-        σ_n per coordinate of a tracked point, m (paper: 0.25 mm).
-    initial_std_m : float
-        Standard deviation of the initial translation estimate, m.
-    gate_probability : float
-        A point is rejected when its squared Mahalanobis distance exceeds the
-        chi-square (3 dof) quantile of this probability.
-    alpha, beta, kappa : float
-        Merwe scaled sigma-point parameters.
-    acceleration_psd_m2_s3 : float
-        Constant-velocity model: spectral density of the white acceleration,
-        m²/s³ (default 5e-5: accelerations of about 7 mm/s² over a second,
-        those of a 3 mm, 0.25 Hz breathing motion).
-    frequency_hz, frequency_std_hz : float
-        Periodic model: initial motion frequency and its standard deviation, Hz.
-    oscillation_std_m : float
-        Periodic model: initial standard deviation of the oscillation, m.
-    frequency_drift_hz : float
-        Periodic model: standard deviation of the frequency change per second, Hz.
-    """
-
-    motion_model: str = "random-walk"
-    process_variance_m2: float = 1e-8
-    measurement_std_m: float = 2.5e-4
-    initial_std_m: float = 1e-3
-    gate_probability: float = 0.9999
-    alpha: float = 0.5
-    beta: float = 2.0
-    kappa: float = 0.0
-    acceleration_psd_m2_s3: float = 5e-5
-    frequency_hz: float = 0.25
-    frequency_std_hz: float = 0.05
-    oscillation_std_m: float = 2e-3
-    frequency_drift_hz: float = 0.005
-
-    def __post_init__(self) -> None:
-        src = "estimator"
-        if self.motion_model not in MOTION_MODELS:
-            raise ParameterError("motion_model", self.motion_model, " | ".join(MOTION_MODELS), src)
-        for name in ("process_variance_m2", "measurement_std_m", "initial_std_m", "alpha", "acceleration_psd_m2_s3",
-                     "frequency_hz", "frequency_std_hz", "oscillation_std_m", "frequency_drift_hz"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ParameterError(name, v, "a finite number > 0", src)
-        if not 0.0 < self.gate_probability < 1.0:
-            raise ParameterError("gate_probability", self.gate_probability, "0 < p < 1", src)
-
-    @property
-    def state_size(self) -> int:
-        """Length of the filter state."""
-        return {"random-walk": 2, "constant-velocity": 4, "random-walk-3d": 3, "periodic": 7}[self.motion_model]
-
+__all__ = ["MOTION_MODELS", "EstimatorLog", "EstimatorSettings", "TissueMotionEstimator", "UpdateReport"]
 
 @dataclass(frozen=True)
 class UpdateReport:
@@ -118,6 +45,9 @@ class UpdateReport:
         Squared Mahalanobis distance of each finite point (before gating).
     repaired : bool
         True if P had to be repaired to stay positive definite.
+    gate_bypassed : bool
+        True if more than half the points were beyond the gate, so that the
+        frame was used ungated (the motion outran the process model).
     """
 
     used: int
@@ -125,6 +55,7 @@ class UpdateReport:
     rejected_gate: int
     mahalanobis2: np.ndarray
     repaired: bool
+    gate_bypassed: bool = False
 
 
 @dataclass
@@ -267,6 +198,9 @@ class TissueMotionEstimator:
         ukf.Q = self._process_noise(dt)
         ukf.predict(dt=dt)
         repaired = self._keep_spd()
+        if repaired:  # the sigma points of the update must come from the repaired prior
+            ukf.sigmas_f = ukf.points_fn.sigma_points(ukf.x, ukf.P)
+            ukf.x_prior, ukf.P_prior = ukf.x.copy(), ukf.P.copy()
         pts = np.zeros((0, 3)) if points_m is None else np.asarray(points_m, float).reshape(-1, 3)
         arcs = np.zeros(0) if arc_lengths_m is None else np.asarray(arc_lengths_m, float).ravel()
         if len(arcs) != len(pts):
@@ -277,7 +211,7 @@ class TissueMotionEstimator:
         pts, arcs = pts[finite], arcs[finite]
         if len(pts) == 0:
             self.model.tissue_offset = self.offset
-            return UpdateReport(0, bad, 0, np.zeros(0), repaired)
+            return UpdateReport(0, bad, 0, np.zeros(0), repaired, False)
         sig = ukf.sigmas_f
         offsets = np.array([self.offset_of(x) for x in sig])
         H = self.model.points_for_offsets(arcs, offsets).reshape(len(sig), -1)  # (n_sigma, 3k)
@@ -289,6 +223,14 @@ class TissueMotionEstimator:
         blocks = S.reshape(k, 3, k, 3)[np.arange(k), :, np.arange(k), :]  # (k, 3, 3) diagonal blocks
         d2 = np.einsum("ki,ki->k", r, np.linalg.solve(blocks, r[:, :, None])[:, :, 0])
         keep = d2 <= self._gate
+        bypassed = 2 * int((~keep).sum()) > len(keep)
+        if bypassed:
+            # most points disagree with the prediction: the tissue moved faster than the
+            # process model allows, not a burst of outliers; gating them all would lock
+            # the filter out, so this frame is used ungated
+            self.log.repairs.append(f"gate bypassed: {int((~keep).sum())} of {len(keep)} points beyond it "
+                                    "(motion faster than the process model)")
+            keep = np.ones_like(keep)
         gated = int((~keep).sum())
         self.log.rejected_gate += gated
         if keep.any():
@@ -297,7 +239,7 @@ class TissueMotionEstimator:
             ukf.update(pts[keep].ravel(), R=R_full[np.ix_(cols, cols)], hx=lambda _x: next(rows))
             repaired |= self._keep_spd()
         self.model.tissue_offset = self.offset
-        return UpdateReport(int(keep.sum()), bad, gated, d2, repaired)
+        return UpdateReport(int(keep.sum()), bad, gated, d2, repaired, bypassed)
 
     def _keep_spd(self) -> bool:
         P = self.ukf.P

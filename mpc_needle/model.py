@@ -381,10 +381,11 @@ class NeedleModel:
         """Move the end of the cut path to a measured tip position (paper Section III-B, case 3).
 
         The new end is the measured tip plus the bevel offset at the current
-        pose.  It becomes a cut node (once it is at least h_T/2 beyond the
-        previous corrected node), and the path cut since that node, which the
-        model extended from its own tip, is replaced by the straight segment
-        between the two measured ends.  So the cut path follows the measured
+        pose.  It becomes a cut node (once it is at least h_T beyond the
+        previous corrected node; until then it is the path's open end), and
+        the path cut since that node, which the model extended from its own
+        tip, is replaced by the straight segment between the two measured
+        ends.  So the cut path follows the measured
         tip trajectory, piecewise linearly between images, whatever the
         imaging rate.  The shape is not re-solved: call :meth:`refresh` (or
         the next :meth:`update`).
@@ -414,13 +415,13 @@ class NeedleModel:
         if L_ins <= ADVANCE_TOL or L_ins < l_end - ADVANCE_TOL or l_end <= ADVANCE_TOL:
             return False
         point = t + self._rotation @ self._offset_local - self._tissue_offset
-        half = 0.5 * self.discretisation.cut_segment_length_m
+        h_t = self.discretisation.cut_segment_length_m
         anchor = self._anchor_l
         if self._pending is None:  # a node sits at the tip
             cp.replace_last(l_end, point)
-        elif cp.length > anchor + ADVANCE_TOL and l_end - cp.length < half:
+        elif cp.length > anchor + ADVANCE_TOL and l_end - cp.length < h_t:
             cp.replace_last(l_end, point)  # the model's last node moves forward to the measured end
-        elif l_end - cp.length >= half:
+        elif l_end - cp.length >= h_t:
             cp.append(l_end, point)
         else:  # too close to the previous corrected node: keep the correction as the open end
             self._pending = (l_end, point)
@@ -475,7 +476,7 @@ class NeedleModel:
         B = self.basis.matrix(s, self.needle.length_m)
         out = np.empty((len(offs), len(s), 3))
         n = self.surface_normal
-        lateral = np.abs((offs - self._tissue_offset) @ n) < 1e-15
+        lateral = np.abs((offs - self._filled_offset) @ n) < 1e-15
         if not lateral.all():  # a translation along the normal changes L_free: solve each in full
             for i, off in enumerate(offs):
                 out[i] = B @ self.peek(tissue_offset=off).control

@@ -76,15 +76,21 @@ def manual_profile(rng: np.random.Generator, duration_s: float, max_offset_m: fl
         Waypoints stay within this distance of the start, m.
     active_until_s : float, optional
         No move starts after this time (default: the whole duration).
+
+    Returns
+    -------
+    MotionProfile
     """
     _check_duration(duration_s)
+    if not (isinstance(max_offset_m, (int, float)) and math.isfinite(max_offset_m) and 2e-3 <= max_offset_m <= 0.05):
+        raise ParameterError("max_offset_m", max_offset_m, "2e-3 <= max offset <= 0.05 m (moves are 2-6 mm)")
     t = np.arange(0.0, duration_s + 0.5 / SAMPLE_RATE_HZ, 1.0 / SAMPLE_RATE_HZ)
     off = np.zeros((len(t), 3))
     end_active = duration_s if active_until_s is None else min(duration_s, active_until_s)
     clock = float(rng.uniform(1.0, 2.5))  # still at the start
     pos = np.zeros(2)
     moves = []
-    while clock < end_active - 0.3:
+    while clock < end_active - 0.8:
         dur = min(float(rng.uniform(0.8, 3.0)), end_active - clock)
         for _ in range(50):  # a move of 2-6 mm that stays inside the disc
             ang = float(rng.uniform(0.0, 2 * math.pi))
@@ -110,7 +116,19 @@ def breathing_profile(rng: np.random.Generator, duration_s: float) -> MotionProf
 
     The mean frequency is drawn in 0.2-0.3 Hz and the mean amplitude in
     2-4 mm; each cycle's period varies by 10 % and its amplitude by 15 %
-    (standard deviations), and the direction of motion by 10°.
+    (standard deviations), and the direction of motion by 10°.  The phase
+    at t = 0 is random and the translation is taken from the position at
+    t = 0.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    duration_s : float
+        Length of the profile, s.
+
+    Returns
+    -------
+    MotionProfile
     """
     _check_duration(duration_s)
     t = np.arange(0.0, duration_s + 0.5 / SAMPLE_RATE_HZ, 1.0 / SAMPLE_RATE_HZ)
@@ -132,6 +150,7 @@ def breathing_profile(rng: np.random.Generator, duration_s: float) -> MotionProf
         off[sel, 1] = mag * math.sin(ang)
         cycles.append((round(period, 4), round(amp, 6)))
         c0 += period
+    off -= off[0]  # a translation from where the phantom was when the needle entered
     params = {"frequency_hz": f0, "amplitude_m": a0, "heading_rad": heading, "cycles": cycles}
     return MotionProfile("breathing", t, off, params)
 
@@ -144,7 +163,21 @@ def still_profile(duration_s: float) -> MotionProfile:
 
 
 def make_profile(name: str, rng: np.random.Generator, duration_s: float, **kwargs) -> MotionProfile:
-    """Profile ``name`` (one of :data:`PROFILES`) drawn from ``rng``."""
+    """Profile ``name`` (one of :data:`PROFILES`) drawn from ``rng``.
+
+    Parameters
+    ----------
+    name : {"manual", "breathing", "still"}
+    rng : numpy.random.Generator
+    duration_s : float
+        Length of the profile, s.
+    **kwargs
+        Passed to :func:`manual_profile` (``max_offset_m``, ``active_until_s``).
+
+    Returns
+    -------
+    MotionProfile
+    """
     if name == "manual":
         return manual_profile(rng, duration_s, **kwargs)
     if name == "breathing":

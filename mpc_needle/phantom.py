@@ -97,6 +97,8 @@ class Phantom:
 
     def __init__(self, settings: PhantomSettings | None = None, seed: int = 0, functions=None) -> None:
         self.settings = s = settings or PhantomSettings()
+        if not (isinstance(seed, (int, np.integer)) and 0 <= seed < 2 ** 63):
+            raise ParameterError("seed", seed, "an integer >= 0", "phantom")
         rng = np.random.default_rng([int(seed), 0xFA7])
         self.needle: NeedleParams = load_needle(s.needle)
         base_tissue: TissueParams = load_tissue(s.tissue)

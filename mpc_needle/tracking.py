@@ -90,13 +90,15 @@ class TrackingSettings:
         The estimator model's K_T, N/m² (paper: 3202).
     motion_model : str
         The UKF's process model (see :class:`EstimatorSettings`).
-    process_variance_m2 : dict or None
-        σ_w² per imaging rate; default :func:`process_variance_for`.
+    process_variance_m2 : tuple of (rate_hz, variance_m2) pairs
+        σ_w² per imaging rate where the default :func:`process_variance_for`
+        should not be used.
     phantom : PhantomSettings
         The plant (its ``duration_s`` is set from the insertion).
     tracker : StereoTracker
     snapshot_times_s : tuple of float
-        Instants at which the cut paths are saved (paper Fig. 4).
+        Instants at which the cut paths are saved (paper Fig. 4), s, given
+        for a 20 s insertion in [0, 20] and scaled to the actual duration.
     """
 
     seed: int = 0
@@ -108,13 +110,21 @@ class TrackingSettings:
     discretisation: Discretisation = field(default_factory=Discretisation)
     model_stiffness_n_per_m2: float = 3202.0
     motion_model: str = "random-walk"
-    process_variance_m2: dict | None = None
+    process_variance_m2: tuple[tuple[float, float], ...] = ()
     phantom: PhantomSettings = field(default_factory=PhantomSettings)
     tracker: StereoTracker = field(default_factory=StereoTracker)
     snapshot_times_s: tuple[float, ...] = (0.5, 6.0, 13.0, 18.0)
 
     def __post_init__(self) -> None:
         src = "track"
+        if not (isinstance(self.seed, (int, np.integer)) and 0 <= self.seed < 2 ** 63):
+            raise ParameterError("seed", self.seed, "an integer >= 0", src)
+        for t in self.snapshot_times_s:
+            if not (math.isfinite(t) and 0.0 <= t <= 20.0):
+                raise ParameterError("snapshot_times_s", t, "0 <= t <= 20 s (instants of a 20 s insertion)", src)
+        for pair in self.process_variance_m2:
+            if len(pair) != 2 or not (math.isfinite(pair[1]) and pair[1] > 0):
+                raise ParameterError("process_variance_m2", pair, "(rate_hz, variance_m2 > 0) pairs", src)
         if not (math.isfinite(self.frame_rate_hz) and 1.0 <= self.frame_rate_hz <= 1000.0):
             raise ParameterError("frame_rate_hz", self.frame_rate_hz, "1 <= rate <= 1000 Hz", src)
         if not self.rates_hz:
@@ -141,8 +151,9 @@ class TrackingSettings:
 
     def variance_at(self, rate_hz: float) -> float:
         """σ_w² (m²) used at an imaging rate."""
-        if self.process_variance_m2 and rate_hz in self.process_variance_m2:
-            return float(self.process_variance_m2[rate_hz])
+        for rate, var in self.process_variance_m2:
+            if rate == rate_hz:
+                return float(var)
         return process_variance_for(rate_hz)
 
     def to_dict(self) -> dict:
@@ -159,14 +170,19 @@ class Recording:
     Attributes
     ----------
     times_s : ndarray, shape (K+1,)
+        Frame times, s.
     base_positions_m : ndarray, shape (K+1, 3)
+        Base position from odometry, m.
     base_rotation : ndarray, shape (3, 3)
         Constant base rotation (insertion along the shaft).
     true_offsets_m, true_tips_m, measured_tips_m : ndarray, shape (K+1, 3)
+        Phantom translation, true tip and measured tip per frame, m.
     points_m : tuple of ndarray
         Measured points per frame, (k_i, 3), tip first.
     arc_lengths_m : tuple of ndarray
         Their arc lengths from the base, m.
+    snapshot_frames : ndarray of int
+        Frames of the snapshot instants (sorted).
     true_cut_paths_m : tuple of ndarray
         The plant's rest cut path (world) at each snapshot time.
     true_needles_m : tuple of ndarray
@@ -208,8 +224,10 @@ class CaseRun:
         |predicted tip - tip measured 1 cm later|, per prediction frame.
     cut_paths_m : tuple of ndarray
         Model rest cut path (world) at each snapshot frame.
+    rejected_per_frame : ndarray of int, shape (K+1,)
+        Points the estimator dropped (non-finite) or gated at each frame.
     rejected_points, covariance_repairs : int
-        Estimator log totals (0 without UKF).
+        Estimator log totals (0 without UKF); repairs include gate bypasses.
     seconds : float
         Wall time of this run, s.
     """
@@ -223,6 +241,7 @@ class CaseRun:
     prediction_frames: np.ndarray
     prediction_error_m: np.ndarray
     cut_paths_m: tuple
+    rejected_per_frame: np.ndarray
     rejected_points: int
     covariance_repairs: int
     seconds: float
@@ -243,10 +262,10 @@ class TrackingResult:
         return summarise([self])
 
 
-def _stats_mm(values: np.ndarray) -> list[float]:
+def _stats_mm(values: np.ndarray) -> list[float] | None:
     v = np.asarray(values, float)
     if v.size == 0:
-        return [math.nan, math.nan]
+        return None
     return [round(float(np.mean(v)) * 1e3, 4), round(float(np.std(v)) * 1e3, 4)]
 
 
@@ -258,8 +277,18 @@ def rate_key(rate_hz: float) -> str:
 def summarise(results: list[TrackingResult]) -> dict:
     """Table II pooled over the frames of several runs (seeds): mean ± std in mm.
 
-    Returns ``{"cases": {"1": {"30": {"position_error_mm": [m, s], "prediction_error_mm": [m, s],
-    "position_error_true_mm": [m, s]}, ...}, ...}, "phantom": ..., "seeds": [...]}``.
+    Parameters
+    ----------
+    results : list of TrackingResult
+        Runs with the same cases and rates (typically one per seed).
+
+    Returns
+    -------
+    dict
+        ``{"cases": {"1": {"30": {"position_error_mm": [m, s], "prediction_error_mm": [m, s],
+        "position_error_true_mm": [m, s], "rejected_points": n, "covariance_repairs": n}, ...}, ...},
+        "phantom": {...}, "seeds": [...], ...}``.  ``phantom`` holds the drawn parameters of a
+        single run, or ``{"per_seed": [...]}`` for several.
     """
     first = results[0]
     cases: dict = {}
@@ -272,7 +301,7 @@ def summarise(results: list[TrackingResult]) -> dict:
             "rejected_points": int(sum(c.rejected_points for c in runs)),
             "covariance_repairs": int(sum(c.covariance_repairs for c in runs)),
         }
-    phantom = first.phantom.to_dict() if len(results) == 1 else [r.phantom.to_dict() for r in results]
+    phantom = first.phantom.to_dict() if len(results) == 1 else {"per_seed": [r.phantom.to_dict() for r in results]}
     return {"cases": cases, "phantom": phantom, "seeds": [r.settings.seed for r in results],
             "motion": first.settings.phantom.motion, "motion_model": first.settings.motion_model,
             "seconds": round(sum(r.seconds for r in results), 3)}
@@ -280,7 +309,21 @@ def summarise(results: list[TrackingResult]) -> dict:
 
 # --------------------------------------------------------------------------- runs
 def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = None) -> tuple[Recording, PhantomDraw]:
-    """Run the phantom along the insertion and film it."""
+    """Run the phantom along the insertion and film it.
+
+    Parameters
+    ----------
+    settings : TrackingSettings
+    plant_functions : ModelFunctions, optional
+        Generated functions of the plant discretisation (loaded if omitted).
+
+    Returns
+    -------
+    Recording
+        Every frame's odometry, truth and measurement.
+    PhantomDraw
+        The phantom's drawn parameters.
+    """
     s = settings
     K = s.frames
     fps = s.frame_rate_hz
@@ -319,7 +362,23 @@ def _snapshot_frames(s: TrackingSettings, K: int) -> set[int]:
 
 def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettings,
              functions: ModelFunctions | None = None) -> CaseRun:
-    """Run one update case at one imaging rate over a recording."""
+    """Run one update case at one imaging rate over a recording.
+
+    Parameters
+    ----------
+    case : int
+        1 to 5, see :data:`CASES`.
+    rate_hz : float
+        Imaging rate of the visual updates, Hz (one frame in frame_rate / rate).
+    rec : Recording
+    settings : TrackingSettings
+    functions : ModelFunctions, optional
+        Generated functions of the estimator discretisation.
+
+    Returns
+    -------
+    CaseRun
+    """
     if case not in CASES:
         raise ParameterError("case", case, "1..5")
     s = settings
@@ -335,6 +394,7 @@ def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettin
     offsets = np.zeros((K + 1, 3))
     pred_frames = np.arange(0, K - look + 1)
     pred_err = np.zeros(len(pred_frames))
+    rejected_frames = np.zeros(K + 1, dtype=int)
     snaps = list(rec.snapshot_frames)
     cuts = []
     if case == 1:
@@ -342,7 +402,7 @@ def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettin
         tips = rec.base_positions_m + L * d
         pred_err = np.linalg.norm(tips[pred_frames + look] - rec.measured_tips_m[pred_frames + look], axis=1)
         return _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, tuple(np.zeros((0, 3)) for _ in snaps),
-                       0, 0, t_start)
+                       rejected_frames, 0, t_start)
     tissue = load_tissue(s.phantom.tissue).with_stiffness(s.model_stiffness_n_per_m2)
     model = NeedleModel(needle, tissue, s.discretisation, bevel_direction=s.phantom.bevel_direction,
                         functions=functions)
@@ -365,9 +425,11 @@ def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettin
         if case >= 3 and k % every == 0:
             pts, arcs = rec.points_m[k], rec.arc_lengths_m[k]
             if uses_ukf:
-                est.step(pts, arcs, dt=1.0 / rate_hz if t_img is None else t - t_img)
+                rep = est.step(pts, arcs, dt=1.0 / rate_hz if t_img is None else t - t_img)
+                rejected_frames[k] = rep.rejected_nonfinite + rep.rejected_gate
                 t_img = t
-            if corrects and np.all(np.isfinite(pts[0])):
+            tip_seen = len(arcs) > 0 and abs(arcs[0] - L) < 1e-9 and np.all(np.isfinite(pts[0]))
+            if corrects and tip_seen:
                 model.correct_cut_end(pts[0])
             model.refresh()
         tips[k] = model.state.tip
@@ -385,23 +447,30 @@ def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettin
                              R)
             pred_err[k] = np.linalg.norm(model.state.tip - rec.measured_tips_m[k + look])
             model.restore(snap)
-    rejected = (est.log.rejected_gate + est.log.rejected_nonfinite) if est else 0
     repairs = len(est.log.repairs) if est else 0
-    return _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, tuple(cuts), rejected, repairs, t_start)
+    return _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, tuple(cuts), rejected_frames, repairs,
+                   t_start)
 
 
-def _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, cuts, rejected, repairs, t_start) -> CaseRun:
+def _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, cuts, rejected_frames, repairs,
+            t_start) -> CaseRun:
     pos = np.linalg.norm(tips - rec.measured_tips_m, axis=1)
     pos_true = np.linalg.norm(tips - rec.true_tips_m, axis=1)
     for name, v in (("position error", pos), ("prediction error", pred_err)):
         if not np.all(np.isfinite(v)):
             raise FloatingPointError(f"case {case}: non-finite {name}")
-    return CaseRun(case, float(rate_hz), tips, offsets, pos, pos_true, pred_frames, pred_err, cuts, int(rejected),
-                   int(repairs), time.perf_counter() - t_start)
+    return CaseRun(case, float(rate_hz), tips, offsets, pos, pos_true, pred_frames, pred_err, cuts, rejected_frames,
+                   int(rejected_frames.sum()), int(repairs), time.perf_counter() - t_start)
 
 
 def load_experiment_functions(settings: TrackingSettings) -> tuple[ModelFunctions, ModelFunctions]:
-    """Generated functions of the estimator model and of the plant (built once, cached)."""
+    """Generated functions of the estimator model and of the plant (built once, cached).
+
+    Returns
+    -------
+    (ModelFunctions, ModelFunctions)
+        Estimator functions, plant functions.
+    """
     needle = load_needle(settings.phantom.needle)
     out = []
     for d in (settings.discretisation, settings.phantom.discretisation):
@@ -416,6 +485,18 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
     """Record one seeded insertion into the moving phantom and run the update cases at each rate.
 
     Cases 1 and 2 do not use images, so they run once and are reported for every rate.
+
+    Parameters
+    ----------
+    settings : TrackingSettings, optional
+    cases : iterable of int
+        Which of the cases 1-5 to run.
+    functions : (ModelFunctions, ModelFunctions), optional
+        From :func:`load_experiment_functions` (loaded if omitted).
+
+    Returns
+    -------
+    TrackingResult
     """
     s = settings or TrackingSettings()
     t0 = time.perf_counter()

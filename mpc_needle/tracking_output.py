@@ -30,6 +30,7 @@ def series(result: TrackingResult) -> dict[str, np.ndarray]:
         out[f"{key}_position_error_true_m"] = run.position_error_true_m
         out[f"{key}_prediction_frames"] = run.prediction_frames
         out[f"{key}_prediction_error_m"] = run.prediction_error_m
+        out[f"{key}_rejected_points"] = run.rejected_per_frame
     return out
 
 
@@ -49,7 +50,7 @@ def save_tracking(results: list[TrackingResult], out_dir: str | Path, figures: b
     doc = {"summary": summarise(results), "settings": results[0].settings.to_dict(), "provenance": provenance(),
            "seeds": [r.settings.seed for r in results]}
     p = out / "track.json"
-    p.write_text(json.dumps(doc, indent=1, default=_jsonable))
+    p.write_text(json.dumps(doc, indent=1, default=_jsonable, allow_nan=False))
     written.append(p)
     if figures:
         from .tracking_plots import plot_cut_paths, plot_tracking_errors
@@ -70,8 +71,6 @@ def _jsonable(obj):
         return obj.tolist()
     if isinstance(obj, (np.floating, np.integer)):
         return obj.item()
-    if isinstance(obj, float) and math.isinf(obj):
-        return "inf"
     return str(obj)
 
 
@@ -86,7 +85,8 @@ def format_table(summary: dict, rates: tuple[float, ...]) -> str:
         row = f"{case} {name:<42}"
         for field, idx in (("position_error_mm", 0), ("prediction_error_mm", 1)):
             for k, r in zip(keys, rates):
-                m, s = summary["cases"][str(case)][k][field]
+                stats = summary["cases"][str(case)][k][field]
+                m, s = stats if stats is not None else (math.nan, math.nan)
                 ref = PAPER_TABLE_II[case].get(int(r)) if float(r).is_integer() else None
                 paper = f" [{ref[idx][0]:.1f}]" if ref else ""
                 row += f"{f'{m:.2f} ± {s:.2f}{paper}':<{width}}"

@@ -1,7 +1,6 @@
 """Against the exact solution of a beam partly embedded in a Winkler foundation."""
 
 import numpy as np
-import pytest
 
 from mpc_needle import Discretisation, NeedleModel, TissueParams, run_steps
 

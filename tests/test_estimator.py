@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from mpc_needle import run_steps
+from mpc_needle.errors import ParameterError
 from mpc_needle.estimator import EstimatorSettings, TissueMotionEstimator
 
 SIGMA = 2.5e-4
@@ -82,8 +83,8 @@ def test_covariance_stays_spd_over_10000_random_steps(make_chiba):
     model, true_pts, arcs = _setup(make_chiba, [0.0, 0.0, 0.0])
     est = TissueMotionEstimator(model, EstimatorSettings(process_variance_m2=1e-10))
     rng = np.random.default_rng(11)
-    # the measurement function is frozen to the sigma-point linearisation to keep the
-    # loop fast: P's algebra (predict, gain, Joseph-free update, repair) is what is tested
+    # the full filter (predict, sigma-point solves, gain, update, repair) with 0-3 random
+    # points per step and noise from 0.1 to 10 times the nominal sigma
     for i in range(10_000):
         k = int(rng.integers(0, 4))
         sel = rng.choice(len(arcs), size=k, replace=False)
@@ -99,18 +100,19 @@ def test_step_length_scales_the_random_walk(make_chiba):
     before = est.covariance.trace()
     est.step(None, None, dt=2 / 30)  # two frames' worth of σ_w² per axis
     assert est.covariance.trace() == pytest.approx(before + 4 * est.settings.process_variance_m2, rel=1e-9)
-    with pytest.raises(Exception, match="dt"):
+    with pytest.raises(ParameterError, match="dt"):
         est.step(None, None, dt=0.0)
 
 
 def test_periodic_model_predicts_a_sinusoid_better_than_the_random_walk(make_chiba):
-    """Truth: a 0.27 Hz, 2 mm lateral oscillation (the filter starts at 0.25 Hz); 1 Hz images
+    """Truth: a 0.27 Hz, 2 mm lateral oscillation (the filter starts at 0.22 Hz); 1 Hz images
     for 40 s, then predict 0.5 s ahead at each image of the last 20 s."""
     model, _, arcs = _setup(make_chiba, [0.0, 0.0, 0.0])
     f, amp = 0.27, 2e-3
     errors = {}
     for name in ("random-walk", "periodic"):
-        est = TissueMotionEstimator(model, EstimatorSettings(motion_model=name, process_variance_m2=3e-7), dt=1.0)
+        est = TissueMotionEstimator(model, EstimatorSettings(motion_model=name, process_variance_m2=3e-7,
+                                                             frequency_hz=0.22), dt=1.0)
         rng = np.random.default_rng(1)
         errs = []
         for k in range(40):
@@ -124,7 +126,8 @@ def test_periodic_model_predicts_a_sinusoid_better_than_the_random_walk(make_chi
     # the random walk predicts "no change" (mean error ~ the motion in 0.5 s, about 2 mm here);
     # the oscillator, once locked, predicts within a fraction of that
     assert errors["periodic"] < 0.5 * errors["random-walk"]
-    assert 0.0 < est.ukf.x[6] / (2 * np.pi) == pytest.approx(f, rel=0.1)
+    # the frequency is learned: from 0.22 Hz (19 % off) to within 5 % of 0.27 Hz
+    assert est.ukf.x[6] / (2 * np.pi) == pytest.approx(f, rel=0.05)
 
 
 def test_constant_velocity_model_extrapolates(make_chiba):
@@ -139,3 +142,33 @@ def test_constant_velocity_model_extrapolates(make_chiba):
     # after 3 s the velocity is known to a fraction of itself: 1 s ahead lands within 1 mm
     assert np.linalg.norm(est.offset_after(1.0)[:2] - (v * (89 / 30 + 1.0))[:2]) < 1e-3
     assert np.linalg.norm(est.ukf.x[2:] - v[:2]) < 0.5 * np.linalg.norm(v)
+
+
+def test_fast_motion_bypasses_the_gate_instead_of_locking_out(make_chiba):
+    offset = np.zeros(3)
+    model, _, arcs = _setup(make_chiba, offset)
+    est = TissueMotionEstimator(model)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        pts = model.points_at(arcs, tissue_offset=offset)
+        est.step(pts + rng.normal(0, SIGMA, pts.shape), arcs)
+    jump = np.array([4e-3, 0.0, 0.0])  # 4 mm in one frame: every point is far beyond the gate
+    reports = []
+    for _ in range(30):
+        pts = est.model.points_at(arcs, tissue_offset=jump)
+        reports.append(est.step(pts + rng.normal(0, SIGMA, pts.shape), arcs))
+    assert reports[0].gate_bypassed
+    assert any("gate bypassed" in r for r in est.log.repairs)
+    # followed within the measurement noise after a second at 30 Hz
+    assert np.linalg.norm(est.offset - jump) < 2.5e-4
+
+
+def test_non_finite_state_is_recovered_not_raised(make_chiba):
+    model, true_pts, arcs = _setup(make_chiba, [0.0, 0.0, 0.0])
+    est = TissueMotionEstimator(model)
+    est.ukf.x = np.array([np.nan, 0.0])
+    est.ukf.P = np.full((2, 2), np.inf)
+    rep = est.step(true_pts, arcs)
+    assert rep.repaired and np.all(np.isfinite(est.offset))
+    assert any("non-finite state" in r for r in est.log.repairs)
+    assert np.linalg.norm(est.offset) < 1e-3

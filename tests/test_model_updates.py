@@ -69,13 +69,13 @@ def test_correct_cut_end_moves_the_end_to_the_measured_tip(make_chiba):
     np.testing.assert_allclose(P, chord, atol=1e-15)
     after = np.linalg.norm(model.refresh().tip - measured)
     assert after < before  # the corrected path pulls the tip toward the measurement
-    # nodes stay at least h_T/2 apart however often the end is corrected
+    # nodes stay at least h_T apart however often the end is corrected (no noisy micro-segments)
     for _ in range(12):
         p = model.position
         model.update(p + 1.7e-4 * R[:, 2], R)
         model.correct_cut_end(model.state.tip + np.array([2e-3, -1e-3, 0.0]))
     l, _ = model.cut_path_points()
-    assert np.diff(l).min() >= 0.5 * model.discretisation.cut_segment_length_m - 1e-12
+    assert np.diff(l).min() >= model.discretisation.cut_segment_length_m - 1e-12
 
 
 def test_correct_cut_end_is_a_no_op_after_withdrawal(make_chiba):

@@ -27,7 +27,9 @@ def test_breathing_profile_frequency_and_amplitude():
     prof = breathing_profile(np.random.default_rng(7), 120.0)
     f0, a0 = prof.parameters["frequency_hz"], prof.parameters["amplitude_m"]
     assert 0.2 <= f0 <= 0.3 and 2e-3 <= a0 <= 4e-3
-    x = np.linalg.norm(prof.offsets_m, axis=1)
+    h = prof.parameters["heading_rad"]
+    x = prof.offsets_m[:, :2] @ np.array([np.cos(h), np.sin(h)])  # along the mean direction of motion
+    assert prof.offsets_m[0] == pytest.approx(np.zeros(3))  # a translation from the start position
     spec = np.abs(np.fft.rfft(x - x.mean()))
     freqs = np.fft.rfftfreq(len(x), 1.0 / 200.0)
     peak = freqs[np.argmax(spec)]
@@ -35,7 +37,7 @@ def test_breathing_profile_frequency_and_amplitude():
     assert peak == pytest.approx(f0, rel=0.15)
     periods = np.array([c[0] for c in prof.parameters["cycles"]])
     assert periods.std() > 0  # cycles differ
-    assert x.max() <= 1.5 * a0 + 1e-12
+    assert x.max() - x.min() <= 1.5 * a0 + 1e-12  # per-cycle amplitudes are clipped at 1.5 a0
 
 
 def test_profile_errors_name_the_field():

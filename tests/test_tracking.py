@@ -21,7 +21,7 @@ def short_run(tracking_functions):
 def test_case_ordering_on_a_short_seeded_run(short_run):
     e = {c: short_run.runs[(c, 30.0)].position_error_m.mean() for c in range(1, 6)}
     # the paper's ordering: the more the model is updated from images, the smaller the error
-    # (seeds 0-9 all give it on this 4 cm run; seed 3 is one of them)
+    # (test_case_ordering_over_ten_seeds, marked slow, checks seeds 0-9)
     assert e[5] < e[3] < e[2]
     assert e[4] < e[3]
     # the UKF cases sit near the measurement noise: the norm of a 3-D error with
@@ -93,8 +93,29 @@ def test_track_cli_json(capsys):
     (["--rates", "7"], "rates"),
     (["--depth", "0.5"], "insertion_depth_m"),
     (["--seeds", "0"], "--seeds"),
+    (["--seed", "-1"], "seed"),
 ])
 def test_track_cli_errors(args, field, capsys):
     assert main(["track", *args]) == 2
     err = capsys.readouterr().err
     assert field in err and err.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_case_ordering_over_ten_seeds(tracking_functions):
+    for seed in range(10):
+        r = run_tracking(replace(SHORT, seed=seed, rates_hz=(30.0,)), cases=(2, 3, 5), functions=tracking_functions)
+        e = {c: r.runs[(c, 30.0)].position_error_m.mean() for c in (2, 3, 5)}
+        assert e[5] < e[3] < e[2], (seed, e)
+
+
+def test_breathing_with_the_periodic_model_runs_the_predictive_path(tracking_functions):
+    from mpc_needle.phantom import PhantomSettings
+    s = replace(SHORT, rates_hz=(1.0,), motion_model="periodic", phantom=PhantomSettings(motion="breathing"))
+    r = run_tracking(s, cases=(2, 4), functions=tracking_functions)
+    run = r.runs[(4, 1.0)]
+    # between images the model takes the oscillator's prediction: the offset changes every frame
+    changes = np.count_nonzero(np.linalg.norm(np.diff(run.offsets_m, axis=0), axis=1) > 0)
+    assert changes > 0.9 * SHORT.frames
+    assert run.position_error_m.mean() < r.runs[(2, 1.0)].position_error_m.mean()
+    assert np.all(np.isfinite(run.prediction_error_m))
