@@ -43,6 +43,9 @@ TARGETS = {
     "warm_start_s": "<= 1",
     "ukf_step_ms": "<= 1",
     "track_experiment_s": "<= 10",
+    "predictive_step_ms": "<= 5",
+    "reactive_step_ms": "<= 0.5",
+    "target_run_s": "<= 10",
 }
 
 
@@ -108,6 +111,28 @@ def _track_experiment_s(repeats: int) -> dict:
     t0 = time.perf_counter()
     run_tracking(TrackingSettings(), functions=funs)
     return {"track_experiment_s": statistics.median(times), "track_experiment_two_rates_s": time.perf_counter() - t0}
+
+
+def _control_bench(model: NeedleModel, repeats: int) -> dict:
+    """Controller steps on the model at 10 cm (target 4 mm off axis, 2 cm deeper), and one targeting run."""
+    from .predictive_control import PredictiveController
+    from .reactive_control import ReactiveController
+    from .robot import load_robot
+    from .targeting import TargetingSettings, run_targeting
+    from .tracking import TrackingSettings, load_experiment_functions
+
+    target = model.state.tip + np.array([0.004, 0.0, 0.02])
+    reactive = ReactiveController()
+    mpc = PredictiveController(load_robot("needle-holder-6dof"))
+    v = np.r_[0.0, 0.0, 2e-3, 0.0, 0.0, 0.0]
+    out = {"reactive_step_ms": _median_ms(lambda: reactive.command(model, target), repeats),
+           "predictive_step_ms": _median_ms(lambda: mpc.step(model, target, v), max(20, repeats // 10))}
+    funs = load_experiment_functions(TrackingSettings())
+    t0 = time.perf_counter()
+    r = run_targeting(TargetingSettings(controller="predictive", rate_hz=1.0, motion="manual"), functions=funs)
+    out["target_run_s"] = time.perf_counter() - t0
+    out["target_run_controller_ms_median"] = float(np.median(r.series["controller_ms"]))
+    return out
 
 
 def run_bench(quick: bool = False) -> dict:
@@ -181,6 +206,7 @@ def run_bench(quick: bool = False) -> dict:
     out["segments_ratio_104_13"] = seg["104"] / seg["13"]
     out["ukf_step_ms"] = _ukf_step_ms(model, max(50, reps // 10))
     out.update(_track_experiment_s(1 if quick else 3))
+    out.update(_control_bench(model, max(50, reps // 4)))
     out["cache_dir"] = str(cache_dir())
     out["targets"] = TARGETS
     return out
@@ -206,6 +232,10 @@ def format_table(res: dict) -> str:
         ("UKF predict + update, points every 5 mm", "ukf_step_ms", "ms"),
         ("tracking experiment, 600 frames, cases 1-5", "track_experiment_s", "s"),
         ("  the same with 30 Hz and 1 Hz images", "track_experiment_two_rates_s", "s"),
+        ("reactive controller step", "reactive_step_ms", "ms"),
+        ("predictive controller step (rollout + QP, N = 10)", "predictive_step_ms", "ms"),
+        ("targeting run, 8 cm, MPC + UKF at 1 Hz, 1 kHz ruckig", "target_run_s", "s"),
+        ("  of which the median controller step", "target_run_controller_ms_median", "ms"),
         ("cold code generation + compile", "codegen_cold_s", "s"),
         ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
         ("  of which loading the model in process", "warm_start_in_process_s", "s"),

@@ -1,4 +1,4 @@
-"""Command-line interface: ``mpc-needle {shape,codegen,bench,fit-kt,track}``."""
+"""Command-line interface: ``mpc-needle {shape,codegen,bench,fit-kt,track,target,compare}``."""
 
 from __future__ import annotations
 
@@ -263,6 +263,67 @@ def cmd_track(args: argparse.Namespace) -> int:
     return 0
 
 
+def _targeting_settings(args: argparse.Namespace, **over):
+    from .targeting import TargetingSettings
+
+    return TargetingSettings(controller=over.get("controller", getattr(args, "controller", "predictive")),
+                             ukf=over.get("ukf", getattr(args, "ukf", True)),
+                             rate_hz=over.get("rate", getattr(args, "rate", 30.0)),
+                             motion=over.get("motion", getattr(args, "motion", "manual")),
+                             seed=over.get("seed", getattr(args, "seed", 0)), motion_model=args.motion_model,
+                             robot=args.robot)
+
+
+def cmd_target(args: argparse.Namespace) -> int:
+    from .targeting import run_targeting
+    from .targeting_output import save_targeting
+
+    settings = _targeting_settings(args)
+    result = run_targeting(settings)
+    summary = result.summary()
+    if args.out:
+        written = save_targeting(result, args.out)
+    if args.json:
+        print(json.dumps(summary, allow_nan=False))
+        return 0
+    s = settings
+    print(f"targeting: {s.controller} control, UKF {'on' if s.ukf else 'off'} ({s.motion_model}), images at "
+          f"{s.rate_hz:g} Hz, motion {s.motion}, seed {s.seed}; phantom K_T = "
+          f"{summary['phantom']['stiffness_n_per_m2']:.0f} N/m²")
+    print(f"target {s.target_depth_m * 1e3:.0f} mm deep, {s.target_lateral_m * 1e3:.1f} mm off the initial axis")
+    print(f"{summary['end_reason']} after {summary['duration_s']:.1f} s: targeting error "
+          f"{summary['targeting_error_mm']:.3f} mm ({'reached' if summary['reached'] else 'missed'}, < 1 mm)")
+    print(f"max tissue stretch {summary['max_tissue_stretch_mm']:.2f} mm; base path {summary['base_path_length_mm']:.1f} mm;"
+          f" robot limits {'respected' if summary['limits_respected'] else 'EXCEEDED'}")
+    print(f"model vs measured tip {summary['model_tip_error_mm'][0]:.2f} ± {summary['model_tip_error_mm'][1]:.2f} mm; "
+          f"controller {summary['controller_ms']['median']:.2f} ms median, {summary['controller_ms']['p95']:.2f} ms p95;"
+          f" steps {summary['qp_status_counts']}")
+    if args.out:
+        print(f"wrote {len(written)} files to {args.out}")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .comparison import ComparisonSettings, format_markdown, run_comparison, save_comparison
+
+    motions = tuple(m for m in args.motions.split(",") if m)
+    base = _targeting_settings(args)
+    settings = ComparisonSettings(seeds=args.seeds, motions=motions, workers=args.workers, base=base)
+    t0 = time.perf_counter()
+    result = run_comparison(settings)
+    if args.out:
+        save_comparison(result, args.out)
+    if args.json:
+        print(json.dumps(result["configurations"], allow_nan=False))
+        return 0
+    print(f"controller comparison: {len(settings.trials())} trials ({args.seeds} seeds per configuration), "
+          f"{time.perf_counter() - t0:.0f} s")
+    print(format_markdown(result))
+    if args.out:
+        print(f"wrote compare.md and compare.json to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mpc-needle", description="Flexible needle in moving soft tissue: "
                                      "shape prediction, tissue-motion estimation and steering (SI units).")
@@ -299,6 +360,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="write figures (Fig. 3, Fig. 4), .npz time series and JSON")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_track)
+
+    p = sub.add_parser("target", help="closed-loop targeting run (paper Section III-C, and MPC)")
+    p.add_argument("--controller", choices=("reactive", "predictive"), default="predictive",
+                   help="controller [%(default)s]")
+    p.add_argument("--ukf", action=argparse.BooleanOptionalAction, default=True,
+                   help="update the model's tissue motion with the UKF [on]")
+    p.add_argument("--rate", type=_finite_float("--rate"), default=30.0, help="imaging rate, Hz [%(default)s]")
+    p.add_argument("--motion", choices=PROFILES, default="manual", help="phantom motion [%(default)s]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the phantom and the camera noise [%(default)s]")
+    p.add_argument("--motion-model", choices=MOTION_MODELS, default="random-walk",
+                   help="UKF process model [%(default)s]")
+    p.add_argument("--robot", default="needle-holder-6dof", help="robot parameter file [%(default)s]")
+    p.add_argument("--out", metavar="DIR", help="write Fig. 5, paths, velocity figures, .npz and JSON")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_target)
+
+    p = sub.add_parser("compare", help="reactive vs predictive, UKF on/off, 30/1 Hz, per motion (the main job)")
+    p.add_argument("--seeds", type=int, default=2, help="seeds per configuration [%(default)s]")
+    p.add_argument("--motions", default=",".join(PROFILES), help="motion profiles [%(default)s]")
+    p.add_argument("--workers", type=int, default=2, help="processes [%(default)s]")
+    p.add_argument("--motion-model", choices=MOTION_MODELS, default="random-walk",
+                   help="UKF process model [%(default)s]")
+    p.add_argument("--robot", default="needle-holder-6dof", help="robot parameter file [%(default)s]")
+    p.add_argument("--out", metavar="DIR", default="compare-results",
+                   help="write compare.md and compare.json [%(default)s]")
+    p.add_argument("--json", action="store_true", help="print the configurations as JSON")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("fit-kt", help="fit K_T to a measured tip deflection curve")
     _add_model_args(p)

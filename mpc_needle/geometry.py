@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from .errors import ParameterError
 
@@ -35,6 +35,20 @@ def frame_with_z(axis: np.ndarray) -> np.ndarray:
     a = np.asarray(axis, float) / np.linalg.norm(axis)
     rot, _ = Rotation.align_vectors([a], [[0.0, 0.0, 1.0]])
     return rot.as_matrix()
+
+
+def skew(w: np.ndarray) -> np.ndarray:
+    """Cross-product matrix [w]×."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rotation exp([w]×) by Rodrigues' formula (w in rad)."""
+    theta = float(np.linalg.norm(w))
+    K = skew(w)
+    if theta < 1e-9:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + math.sin(theta) / theta * K + (1 - math.cos(theta)) / theta ** 2 * K @ K
 
 
 def check_pose(position: np.ndarray, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,12 +81,24 @@ def axis_distance_to_surface(position: np.ndarray, direction: np.ndarray, surfac
     return float(surface_normal @ (surface_point - position)) / cos
 
 
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vector w (rad) with exp([w]×) = R, for rotations by less than π."""
+    c = max(-1.0, min(1.0, 0.5 * (float(np.trace(R)) - 1.0)))
+    theta = math.acos(c)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if theta < 1e-6:
+        return 0.5 * v  # sin θ / θ → 1
+    if math.pi - theta < 1e-6:
+        raise ParameterError("base_rotation", "a half-turn between two poses", "rotations by less than 180° per update")
+    return theta / (2.0 * math.sin(theta)) * v
+
+
 def interpolate_poses(p0: np.ndarray, R0: np.ndarray, p1: np.ndarray, R1: np.ndarray,
                       count: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``count`` poses from just after (p0, R0) to (p1, R1): linear position, slerp rotation."""
+    """``count`` poses from just after (p0, R0) to (p1, R1): linear position, geodesic (slerp) rotation."""
     fractions = np.arange(1, count + 1) / count
-    if np.array_equal(R0, R1):  # pure translation (the common case): no slerp
+    if np.array_equal(R0, R1):  # pure translation (the common case)
         return [(p0 + f * (p1 - p0), R1) for f in fractions]
-    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([R0, R1])))
-    rots = slerp(fractions).as_matrix()
-    return [(p0 + f * (p1 - p0), R) for f, R in zip(fractions, rots)]
+    w = log_so3(R1 @ R0.T)
+    out = [(p0 + f * (p1 - p0), exp_so3(f * w) @ R0) for f in fractions[:-1]]
+    return out + [(p1, R1)]

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import subprocess
 import time
 from importlib import metadata
 from pathlib import Path
+
+import numpy as np
 
 PACKAGES = ("mpc-needle", "casadi", "numpy", "scipy", "osqp", "ruckig", "filterpy", "matplotlib")
 
@@ -42,3 +45,14 @@ def provenance() -> dict:
     """Versions, git revision, Python, platform and UTC time, for JSON sidecars."""
     return {"versions": package_versions(), "git_revision": git_revision(), "python": platform.python_version(),
             "platform": platform.platform(), "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def to_jsonable(obj):
+    """``json.dumps`` default: dataclasses as dicts, arrays as lists, numpy scalars as Python numbers."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    return str(obj)

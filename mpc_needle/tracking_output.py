@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .provenance import provenance
+from .provenance import provenance, to_jsonable
 from .tracking import CASES, PAPER_TABLE_II, TrackingResult, rate_key, summarise
 
 
@@ -50,7 +50,7 @@ def save_tracking(results: list[TrackingResult], out_dir: str | Path, figures: b
     doc = {"summary": summarise(results), "settings": results[0].settings.to_dict(), "provenance": provenance(),
            "seeds": [r.settings.seed for r in results]}
     p = out / "track.json"
-    p.write_text(json.dumps(doc, indent=1, default=_jsonable, allow_nan=False))
+    p.write_text(json.dumps(doc, indent=1, default=to_jsonable, allow_nan=False))
     written.append(p)
     if figures:
         from .tracking_plots import plot_cut_paths, plot_tracking_errors
@@ -64,14 +64,6 @@ def save_tracking(results: list[TrackingResult], out_dir: str | Path, figures: b
             plot_cut_paths(first, rate).savefig(p, dpi=110)
             written.append(p)
     return written
-
-
-def _jsonable(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    return str(obj)
 
 
 def format_table(summary: dict, rates: tuple[float, ...]) -> str:

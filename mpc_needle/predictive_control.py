@@ -1,0 +1,406 @@
+"""Model-predictive targeting control: a sparse QP over the base velocity screw, solved by OSQP.
+
+Each control period (real-time-iteration style):
+
+1. the estimator's needle model is rolled out along the previous plan (N steps
+   of ``dt_h`` covering ``horizon_insertion_m`` of insertion), with the tissue
+   translation its motion model predicts, giving the nominal tip t̄_k, tip
+   direction d̄_k and the exact tip Jacobians J_k from the generated code;
+2. tip and tip direction are linearised along that rollout:
+   t_k = t̄_k + Σ_{j<k} J_j^v (u_j − ū_j) dt_h and
+   d_k = d̄_k − Σ_{j<k} [d̄_j]× J_j^ω (u_j − ū_j) dt_h;
+3. the QP in u = (V_0 … V_{N−1}) is updated in place (fixed sparsity) and
+   solved warm-started.
+
+Cost: the transversal distance from the tip axis to the target (the paper's
+Fig. 5 quantity) at every step, its value where the axis crosses the target
+depth at the end of the horizon, the deviation from nominal insertion, the
+change of the command (smoothness, from the robot's current velocity) and the
+bevel orientation (the roll rate of the reactive law).  Constraints: velocity
+and acceleration limits per axis, insertion speed bounds (no withdrawal), and
+the lateral tissue stretch at stations from the surface to the tip, kept
+within a bound (or, where it already exceeds it, not increased), linearised.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import osqp
+import scipy.sparse as sps
+
+from .errors import ParameterError
+from .model import NeedleModel
+from .reactive_control import ReactiveController
+from .geometry import exp_so3, skew
+from .robot import RobotParams
+from .tissue_stretch import lateral_basis, station_depths, stretch_jacobian, stretch_vectors
+
+
+@dataclass(frozen=True)
+class PredictiveSettings:
+    """Settings of :class:`PredictiveController` (SI units).
+
+    Attributes
+    ----------
+    horizon_steps : int
+        N, number of steps of the horizon.
+    horizon_insertion_m : float
+        Insertion covered by the horizon at the nominal speed, m (sets dt_h).
+        Once the nominal rollout reaches the target depth within the horizon,
+        the terminal cost is the lateral tip error at that step (the
+        targeting error) and later steps carry no tracking cost.
+    insertion_speed_m_s : float
+        Nominal insertion speed along the shaft, m/s.
+    min_insertion_speed_m_s, max_insertion_speed_m_s : float
+        Bounds on the insertion speed, m/s (a negative minimum allows withdrawal).
+    stretch_bound_m : float
+        Largest lateral tissue stretch allowed, m.
+    stretch_stations : int
+        Depths along the inserted needle where the stretch is constrained.
+    stretch_jacobian_every : int
+        Recompute the stretch Jacobian (6 extra solves) every this many steps;
+        in between the last one is reused (it changes slowly with depth).
+    axis_error_scale_m, terminal_weight : float
+        Scale of the transversal distance in the cost (m) and the weight of its
+        value at the target depth relative to one horizon step.
+    speed_scale_m_s, rate_scale_rad_s : float
+        Scales of translation and rotation velocities in the effort and
+        smoothness terms.
+    effort_weight, smoothness_weight, roll_weight : float
+        Relative weights of those terms.
+    eps_abs, eps_rel : float
+        OSQP tolerances, on the velocities scaled by the speed and rate scales.
+    max_iter : int
+        OSQP iteration limit.
+    """
+
+    horizon_steps: int = 10
+    horizon_insertion_m: float = 5e-3
+    insertion_speed_m_s: float = 2e-3
+    min_insertion_speed_m_s: float = 1e-3
+    max_insertion_speed_m_s: float = 4e-3
+    stretch_bound_m: float = 3e-3
+    stretch_stations: int = 5
+    stretch_jacobian_every: int = 5
+    axis_error_scale_m: float = 1e-3
+    terminal_weight: float = 5.0
+    speed_scale_m_s: float = 2e-3
+    rate_scale_rad_s: float = 0.1
+    effort_weight: float = 0.05
+    smoothness_weight: float = 0.5
+    roll_weight: float = 1.0
+    eps_abs: float = 1e-5
+    eps_rel: float = 1e-5
+    max_iter: int = 4000
+
+    def __post_init__(self) -> None:
+        src = "predictive controller"
+        if not (isinstance(self.horizon_steps, int) and 1 <= self.horizon_steps <= 100):
+            raise ParameterError("horizon_steps", self.horizon_steps, "integer 1 <= N <= 100", src)
+        if not (isinstance(self.stretch_jacobian_every, int) and 1 <= self.stretch_jacobian_every <= 1000):
+            raise ParameterError("stretch_jacobian_every", self.stretch_jacobian_every, "integer 1 <= k <= 1000", src)
+        if not (isinstance(self.stretch_stations, int) and 1 <= self.stretch_stations <= 50):
+            raise ParameterError("stretch_stations", self.stretch_stations, "integer 1 <= k <= 50", src)
+        for name in ("horizon_insertion_m", "insertion_speed_m_s", "max_insertion_speed_m_s", "stretch_bound_m",
+                     "axis_error_scale_m", "speed_scale_m_s", "rate_scale_rad_s", "eps_abs", "eps_rel"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ParameterError(name, v, "a finite number > 0", src)
+        for name in ("terminal_weight", "effort_weight", "smoothness_weight", "roll_weight"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ParameterError(name, v, "a finite number >= 0", src)
+        if not (math.isfinite(self.min_insertion_speed_m_s)
+                and self.min_insertion_speed_m_s <= self.insertion_speed_m_s <= self.max_insertion_speed_m_s):
+            raise ParameterError("insertion_speed_m_s", self.insertion_speed_m_s,
+                                 "min_insertion_speed_m_s <= speed <= max_insertion_speed_m_s", src)
+
+    @property
+    def step_s(self) -> float:
+        """dt_h, duration of one horizon step, s."""
+        return self.horizon_insertion_m / (self.horizon_steps * self.insertion_speed_m_s)
+
+
+@dataclass(frozen=True)
+class QPData:
+    """One linearised QP, ½ uᵀPu + qᵀu subject to l <= Au <= u (dense copies, for checks)."""
+
+    P: np.ndarray
+    q: np.ndarray
+    A: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """What one controller step did.
+
+    Attributes
+    ----------
+    command : ndarray, shape (6,)
+        The base screw sent to the robot.
+    status : str
+        OSQP status ("solved", ...) or "fallback: <why>".
+    iterations : int
+    solve_ms, step_ms : float
+        OSQP solve time and the whole step (rollout, linearisation, QP), ms.
+    predicted_axis_error_m : float
+        Transversal distance predicted at the end of the horizon, m.
+    """
+
+    command: np.ndarray
+    status: str
+    iterations: int
+    solve_ms: float
+    step_ms: float
+    predicted_axis_error_m: float
+
+
+class PredictiveController:
+    """Linear time-varying MPC on the needle model, solved by OSQP.
+
+    Parameters
+    ----------
+    robot : RobotParams
+        Velocity and acceleration limits.
+    settings : PredictiveSettings
+    fallback : ReactiveController, optional
+        Used when the QP is not solved (default: a reactive controller).
+    """
+
+    def __init__(self, robot: RobotParams, settings: PredictiveSettings | None = None,
+                 fallback: ReactiveController | None = None) -> None:
+        self.settings = s = settings or PredictiveSettings()
+        self.robot = robot
+        self.fallback = fallback or ReactiveController()
+        N = s.horizon_steps
+        self._n = 6 * N
+        self._plan: np.ndarray | None = None
+        self._solver: osqp.OSQP | None = None
+        self._vmax = np.array(robot.max_velocity)
+        self._amax = np.array(robot.max_acceleration)
+        scale = np.r_[[s.speed_scale_m_s] * 3, [s.rate_scale_rad_s] * 3]
+        self._w_u = 1.0 / scale ** 2
+        self._S = np.tile(scale, N)
+        self._build_patterns()
+        self.last_qp: QPData | None = None
+        self._Js: np.ndarray | None = None
+        self._Js_age = 0
+
+    # ------------------------------------------------------------ structure
+    def _build_patterns(self) -> None:
+        s = self.settings
+        N, n = s.horizon_steps, self._n
+        m_st = 2 * s.stretch_stations
+        rows = n + n + N + m_st * N
+        mask = np.zeros((rows, n), bool)
+        mask[:n] = np.eye(n, dtype=bool)
+        for k in range(N):  # differences u_k - u_{k-1}
+            mask[n + 6 * k: n + 6 * k + 6, 6 * k: 6 * k + 6] |= np.eye(6, dtype=bool)
+            if k:
+                mask[n + 6 * k: n + 6 * k + 6, 6 * (k - 1): 6 * k] |= np.eye(6, dtype=bool)
+            mask[2 * n + k, 6 * k: 6 * k + 3] = True  # insertion speed d_b · v_k
+            r0 = 2 * n + N + m_st * k
+            mask[r0: r0 + m_st, : 6 * k] = True  # stretch at step k+1... depends on u_0..u_{k-1}
+            mask[r0: r0 + m_st, 6 * k: 6 * k + 6] = True
+        self._A_pattern = sps.csc_matrix(mask.astype(float))
+        self._A_idx = self._pattern_index(self._A_pattern)
+        P_mask = np.triu(np.ones((n, n), bool))
+        self._P_pattern = sps.csc_matrix(P_mask.astype(float))
+        self._P_idx = self._pattern_index(self._P_pattern)
+        self._rows = rows
+
+    @staticmethod
+    def _pattern_index(pattern: sps.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
+        cols = np.repeat(np.arange(pattern.shape[1]), np.diff(pattern.indptr))
+        return pattern.indices.copy(), cols
+
+    # ------------------------------------------------------------- rollout
+    def _rollout(self, model: NeedleModel, plan: np.ndarray, offset_at: Callable[[float], np.ndarray] | None):
+        s = self.settings
+        dt = s.step_s
+        N = s.horizon_steps
+        snap = model.snapshot()
+        tips, dirs, jacs = [], [], []
+        p, R = model.position, model.rotation
+        try:
+            for k in range(N):
+                st = model.state
+                tips.append(st.tip.copy())
+                dirs.append(st.tip_direction / np.linalg.norm(st.tip_direction))
+                jacs.append(model.tip_jacobian())
+                u = plan[6 * k: 6 * k + 6]
+                p = p + u[:3] * dt
+                R = exp_so3(u[3:] * dt) @ R
+                if offset_at is not None:
+                    model.tissue_offset = offset_at((k + 1) * dt)
+                model.update(p, R)
+            st = model.state
+            tips.append(st.tip.copy())
+            dirs.append(st.tip_direction / np.linalg.norm(st.tip_direction))
+        finally:
+            model.restore(snap)
+        return np.array(tips), np.array(dirs), jacs
+
+    # ------------------------------------------------------------------ QP
+    def build_qp(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
+                 offset_at: Callable[[float], np.ndarray] | None = None) -> tuple[QPData, float]:
+        """Linearise along the rollout and assemble the QP (dense); also returns the predicted end error, m."""
+        s = self.settings
+        N, n, dt = s.horizon_steps, self._n, s.step_s
+        g = np.asarray(target_m, float)
+        normal = model.surface_normal
+        d_b = model.rotation[:, 2]
+        nominal = np.tile(np.r_[s.insertion_speed_m_s * d_b, 0.0, 0.0, 0.0], N)
+        plan = nominal.copy() if self._plan is None else self._plan
+        tips, dirs, jacs = self._rollout(model, plan, offset_at)
+
+        # sensitivities of tip position and direction at steps 1..N to u (3N x 6N each):
+        # block (k, j) = J_j dt for every step k after j
+        T = np.zeros((3 * N, n))
+        D = np.zeros((3 * N, n))
+        for j in range(N):
+            T[3 * j:, 6 * j: 6 * j + 6] = np.tile(jacs[j][:3] * dt, (N - j, 1))
+            D[3 * j:, 6 * j: 6 * j + 6] = np.tile(-skew(dirs[j]) @ jacs[j][3:] * dt, (N - j, 1))
+        # transversal distance e_k = (I - d dᵀ)(g - t): e ≈ ē + E_t δt + E_d δd, stacked over k
+        Me = np.empty((3 * N, n))
+        ce = np.empty(3 * N)
+        for k in range(1, N + 1):
+            t, d = tips[k], dirs[k]
+            r = g - t
+            Pk = np.eye(3) - np.outer(d, d)
+            Ed = -(d @ r) * np.eye(3) - np.outer(d, r)
+            rows = slice(3 * (k - 1), 3 * k)
+            Me[rows] = -Pk @ T[rows] + Ed @ D[rows]
+            ce[rows] = Pk @ r
+        ce -= Me @ plan
+        # the step at which the nominal tip reaches the target depth, if within the horizon
+        depth = (tips - model.surface_point) @ normal
+        g_depth = float(normal @ (g - model.surface_point))
+        reach = np.nonzero(depth[1:] >= g_depth)[0]
+        k_end = int(reach[0]) + 1 if len(reach) else N
+        B = lateral_basis(normal)
+        rows_end = slice(3 * (k_end - 1), 3 * k_end)
+        t, d = tips[k_end], dirs[k_end]
+        if len(reach):
+            # the run ends there: the lateral tip error itself is the targeting error
+            hit = g - t
+            M_hit = B @ (-T[rows_end])
+        else:
+            # where the tip axis crosses the target depth after the horizon (lateral components)
+            lam = float(normal @ (g - t)) / float(normal @ d)
+            Q = np.eye(3) - np.outer(d, normal) / float(normal @ d)
+            hit = g - (t + lam * d)
+            M_hit = B @ (-Q @ T[rows_end] - lam * Q @ D[rows_end])
+        c_hit = B @ hit - M_hit @ plan
+
+        w_e = 1.0 / s.axis_error_scale_m ** 2
+        stage = np.repeat(np.arange(1, N + 1) <= k_end, 3)  # no tracking cost once past the target depth
+        P = w_e * Me[stage].T @ Me[stage]
+        q = w_e * Me[stage].T @ ce[stage]
+        P += s.terminal_weight * w_e * M_hit.T @ M_hit
+        q += s.terminal_weight * w_e * M_hit.T @ c_hit
+        # effort (deviation from nominal insertion) and smoothness (from the robot's velocity)
+        W = np.tile(self._w_u, N)
+        P += s.effort_weight * np.diag(W)
+        q -= s.effort_weight * W * nominal
+        Dm = np.eye(n) - np.eye(n, k=-6)
+        P += s.smoothness_weight * Dm.T @ np.diag(W) @ Dm
+        u_prev = np.zeros(n)
+        u_prev[:6] = robot_velocity
+        q -= s.smoothness_weight * Dm.T @ (W * u_prev)
+        # bevel orientation: roll rate about the shaft toward the reactive law's
+        roll_des = self.fallback.roll_rate(model, g)
+        sel = np.zeros((N, n))
+        for k in range(N):
+            sel[k, 6 * k + 3: 6 * k + 6] = d_b
+        w_r = s.roll_weight / s.rate_scale_rad_s ** 2
+        P += w_r * sel.T @ sel
+        q -= w_r * sel.T @ np.full(N, roll_des)
+
+        # constraints
+        A = np.zeros((self._rows, n))
+        lo = np.zeros(self._rows)
+        hi = np.zeros(self._rows)
+        A[:n] = np.eye(n)
+        lo[:n], hi[:n] = -np.tile(self._vmax, N), np.tile(self._vmax, N)
+        A[n: 2 * n] = Dm
+        da = np.tile(self._amax * dt, N)
+        lo[n: 2 * n], hi[n: 2 * n] = -da + u_prev, da + u_prev
+        for k in range(N):
+            A[2 * n + k, 6 * k: 6 * k + 3] = d_b
+        lo[2 * n: 2 * n + N], hi[2 * n: 2 * n + N] = s.min_insertion_speed_m_s, s.max_insertion_speed_m_s
+        r0 = 2 * n + N
+        if model.state.inserted_length_m > 1e-4 and model.cut_path.count > 1:
+            depths = station_depths(model, s.stretch_stations)
+            now = (stretch_vectors(model, depths) @ B.T).ravel()  # (2k,)
+            if self._Js is None or self._Js_age >= s.stretch_jacobian_every:
+                self._Js = np.einsum("ij,kjl->kil", B, stretch_jacobian(model, depths)).reshape(-1, 6)  # (2k, 6)
+                self._Js_age = 0
+            self._Js_age += 1
+            Js = self._Js
+            bound = np.maximum(s.stretch_bound_m, np.abs(now))  # never beyond the bound, or beyond where it is
+            m_st = len(now)
+            for j in range(N):  # stretch after step k depends on u_0 .. u_k
+                A[r0 + m_st * j: r0 + m_st * N, 6 * j: 6 * j + 6] = np.tile(Js * dt, (N - j, 1))
+            lo[r0:], hi[r0:] = np.tile(-bound - now, N), np.tile(bound - now, N)
+        else:
+            lo[r0:], hi[r0:] = -np.inf, np.inf
+        predicted = float(np.linalg.norm(hit))
+        return QPData(0.5 * (P + P.T), q, A, lo, hi), predicted
+
+    def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
+             offset_at: Callable[[float], np.ndarray] | None = None) -> StepRecord:
+        """Plan and return the first command; falls back to the reactive law if the QP is not solved."""
+        t0 = time.perf_counter()
+        s = self.settings
+        try:
+            qp, predicted = self.build_qp(model, target_m, robot_velocity, offset_at)
+        except (FloatingPointError, ValueError, np.linalg.LinAlgError) as exc:
+            return self._fallback(model, target_m, f"fallback: linearisation failed ({exc})", 0, 0.0, t0, math.nan)
+        self.last_qp = qp
+        # solve in scaled variables z = u / S (S: the speed and rate scales), so that z is O(1)
+        S = self._S
+        Px = (qp.P * np.outer(S, S))[self._P_idx]
+        Ax = (qp.A * S)[self._A_idx]
+        qz = qp.q * S
+        if not (np.all(np.isfinite(Px)) and np.all(np.isfinite(Ax)) and np.all(np.isfinite(qz))):
+            return self._fallback(model, target_m, "fallback: non-finite QP data", 0, 0.0, t0, predicted)
+        lo = np.where(np.isfinite(qp.lower), qp.lower, -osqp.constant("OSQP_INFTY"))
+        hi = np.where(np.isfinite(qp.upper), qp.upper, osqp.constant("OSQP_INFTY"))
+        if self._solver is None:
+            self._solver = osqp.OSQP()
+            P0 = self._P_pattern.copy()
+            P0.data = Px
+            A0 = self._A_pattern.copy()
+            A0.data = Ax
+            self._solver.setup(P=P0, q=qz, A=A0, l=lo, u=hi, verbose=False, eps_abs=s.eps_abs,
+                               eps_rel=s.eps_rel, max_iter=s.max_iter, warm_starting=True, polishing=False)
+        else:
+            self._solver.update(Px=Px, Ax=Ax, q=qz, l=lo, u=hi)
+            if self._plan is not None:
+                self._solver.warm_start(x=self._plan / S)
+        res = self._solver.solve(raise_error=False)  # the status is checked below
+        status = str(res.info.status)
+        iters = int(res.info.iter)
+        solve_ms = 1e3 * float(res.info.solve_time)
+        if status != "solved" or res.x is None or not np.all(np.isfinite(res.x)):
+            self._plan = None
+            return self._fallback(model, target_m, f"fallback: {status}", iters, solve_ms, t0, predicted)
+        self._plan = np.array(res.x) * S
+        return StepRecord(self._plan[:6].copy(), status, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted)
+
+    def _fallback(self, model, target_m, why, iters, solve_ms, t0, predicted) -> StepRecord:
+        cmd = self.fallback.command(model, target_m)
+        return StepRecord(cmd, why, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted)
+
+    def reset(self) -> None:
+        """Forget the plan (the next step starts from nominal insertion) and the cached stretch Jacobian."""
+        self._plan = None
+        self._Js = None

@@ -1,0 +1,238 @@
+"""The robot holding the needle base: limits from a parameter file, jerk-limited motion from ruckig.
+
+The controller commands a velocity screw V_b = (v, ω) of the needle base (world
+frame, ω about the base point).  Every command goes through ruckig's online
+trajectory generation (velocity control interface) at the servo rate, with
+per-axis velocity, acceleration and jerk limits; the base pose is integrated
+from ruckig's output, never from the raw command.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+from .errors import ParameterError
+from .params import _read, _resolve
+
+AXES = ("vx", "vy", "vz", "wx", "wy", "wz")
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """Limits of the 6-DoF base motion.
+
+    Attributes
+    ----------
+    name : str
+    servo_rate_hz : float
+        Rate of the trajectory generator and of the pose integration, Hz.
+    max_velocity, max_acceleration, max_jerk : tuple of 6 floats
+        Per axis (vx, vy, vz, wx, wy, wz): m/s, m/s², m/s³ and rad/s, rad/s², rad/s³.
+    """
+
+    name: str
+    servo_rate_hz: float
+    max_velocity: tuple[float, ...]
+    max_acceleration: tuple[float, ...]
+    max_jerk: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        src = f"robot {self.name!r}"
+        if not (math.isfinite(self.servo_rate_hz) and 10.0 <= self.servo_rate_hz <= 100_000.0):
+            raise ParameterError("servo_rate_hz", self.servo_rate_hz, "10 <= rate <= 100000 Hz", src)
+        for field in ("max_velocity", "max_acceleration", "max_jerk"):
+            v = getattr(self, field)
+            if len(v) != 6 or not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in v):
+                raise ParameterError(field, list(v), "6 finite numbers > 0 (vx, vy, vz, wx, wy, wz)", src)
+
+
+_ROBOT_KEYS = {"name", "description", "servo_rate_hz", "max_velocity", "max_acceleration", "max_jerk"}
+
+
+def load_robot(name_or_path: str | Path) -> RobotParams:
+    """Load robot limits by shipped name (e.g. ``"needle-holder-6dof"``) or from a TOML path."""
+    path = _resolve("robots", name_or_path)
+    body = _read(path, "robot", _ROBOT_KEYS, _ROBOT_KEYS - {"description"})
+    body.pop("description", None)
+    try:
+        return RobotParams(name=body["name"], servo_rate_hz=float(body["servo_rate_hz"]),
+                           max_velocity=tuple(body["max_velocity"]), max_acceleration=tuple(body["max_acceleration"]),
+                           max_jerk=tuple(body["max_jerk"]))
+    except ParameterError as exc:
+        raise ParameterError(exc.field, exc.value, exc.allowed, str(path)) from None
+    except (TypeError, ValueError) as exc:
+        raise ParameterError("robot", body, str(exc), str(path)) from None
+
+
+def _quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) of a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return float(w), float(x), float(y), float(z)
+
+
+def _rotation_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+@dataclass(frozen=True)
+class MotionStats:
+    """Peaks and path of the base motion so far (per axis, SI units).
+
+    Attributes
+    ----------
+    peak_velocity, peak_acceleration, peak_jerk : ndarray, shape (6,)
+    path_length_m : float
+        Distance travelled by the base point, m.
+    rotation_rad : float
+        Integrated rotation angle, rad.
+    limits_respected : bool
+        Every peak within its limit (1e-9 relative slack for round-off).
+    clipped_commands, ruckig_errors : int
+        Commands beyond the velocity limits (clipped), and ruckig errors (held).
+    """
+
+    peak_velocity: np.ndarray
+    peak_acceleration: np.ndarray
+    peak_jerk: np.ndarray
+    path_length_m: float
+    rotation_rad: float
+    limits_respected: bool
+    clipped_commands: int
+    ruckig_errors: int
+
+
+class Robot:
+    """Base of the needle moved by ruckig-smoothed velocity commands.
+
+    Parameters
+    ----------
+    params : RobotParams
+    position, rotation : array_like
+        Initial base pose (m; rotation matrix, third column = shaft).
+    """
+
+    def __init__(self, params: RobotParams, position: np.ndarray, rotation: np.ndarray) -> None:
+        self.params = params
+        self.dt = 1.0 / params.servo_rate_hz
+        self._otg = Ruckig(6, self.dt)
+        self._inp = InputParameter(6)
+        self._out = OutputParameter(6)
+        inp = self._inp
+        inp.control_interface = ControlInterface.Velocity
+        inp.current_position = [0.0] * 6
+        inp.current_velocity = [0.0] * 6
+        inp.current_acceleration = [0.0] * 6
+        inp.target_velocity = [0.0] * 6
+        inp.target_acceleration = [0.0] * 6
+        inp.max_velocity = list(params.max_velocity)
+        inp.max_acceleration = list(params.max_acceleration)
+        inp.max_jerk = list(params.max_jerk)
+        self._vmax = np.array(params.max_velocity)
+        self.position = np.array(position, float)
+        self.rotation = np.array(rotation, float)
+        self.time_s = 0.0
+        self._vel = np.zeros(6)
+        self._acc = np.zeros(6)
+        self._peak_v = np.zeros(6)
+        self._peak_a = np.zeros(6)
+        self._peak_j = np.zeros(6)
+        self._path = 0.0
+        self._angle = 0.0
+        self._clipped = 0
+        self._errors = 0
+        self.command = np.zeros(6)
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Current base screw (v, ω) from ruckig, m/s and rad/s."""
+        return self._vel.copy()
+
+    @property
+    def acceleration(self) -> np.ndarray:
+        """Current base acceleration from ruckig, m/s² and rad/s²."""
+        return self._acc.copy()
+
+    def set_command(self, screw: np.ndarray) -> None:
+        """Set the target velocity screw (clipped to the velocity limits; non-finite → stop)."""
+        v = np.asarray(screw, float).reshape(6)
+        if not np.all(np.isfinite(v)):
+            v = np.zeros(6)
+            self._clipped += 1
+        clipped = np.clip(v, -self._vmax, self._vmax)
+        if np.any(clipped != v):
+            self._clipped += 1
+        self.command = clipped
+        self._inp.target_velocity = clipped.tolist()
+
+    def advance(self, duration_s: float) -> None:
+        """Run the servo loop for ``duration_s`` (rounded to whole ticks) and integrate the base pose.
+
+        Per tick: ruckig's new velocity, the pose integrated with the midpoint
+        velocity (translation) and the exponential of the midpoint angular
+        velocity (rotation, composed on a unit quaternion).
+        """
+        ticks = max(1, int(round(duration_s / self.dt)))
+        inp, out, dt = self._inp, self._out, self.dt
+        px, py, pz = self.position.tolist()
+        qw, qx, qy, qz = _quaternion(self.rotation)
+        vel = self._vel.tolist()
+        acc = self._acc.tolist()
+        pv, pa, pj = self._peak_v.tolist(), self._peak_a.tolist(), self._peak_j.tolist()
+        path, angle = self._path, self._angle
+        for _ in range(ticks):
+            res = self._otg.update(inp, out)
+            if res not in (Result.Working, Result.Finished):
+                self._errors += 1
+                inp.target_velocity = [0.0] * 6  # decelerate within the limits and hold
+                res = self._otg.update(inp, out)
+                if res not in (Result.Working, Result.Finished):
+                    continue  # keep the last state: the robot holds
+            v_new = out.new_velocity
+            a_new = out.new_acceleration
+            for i in range(6):
+                j = abs(a_new[i] - acc[i]) / dt
+                if j > pj[i]:
+                    pj[i] = j
+                if abs(v_new[i]) > pv[i]:
+                    pv[i] = abs(v_new[i])
+                if abs(a_new[i]) > pa[i]:
+                    pa[i] = abs(a_new[i])
+            mx, my, mz = 0.5 * (vel[0] + v_new[0]) * dt, 0.5 * (vel[1] + v_new[1]) * dt, 0.5 * (vel[2] + v_new[2]) * dt
+            px, py, pz = px + mx, py + my, pz + mz
+            path += math.sqrt(mx * mx + my * my + mz * mz)
+            wx, wy, wz = (0.5 * (vel[3] + v_new[3]) * dt, 0.5 * (vel[4] + v_new[4]) * dt,
+                          0.5 * (vel[5] + v_new[5]) * dt)
+            th = math.sqrt(wx * wx + wy * wy + wz * wz)
+            if th > 0.0:
+                angle += th
+                c, sn = math.cos(0.5 * th), math.sin(0.5 * th) / th
+                ax, ay, az = wx * sn, wy * sn, wz * sn  # world-frame rotation: q <- dq * q
+                qw, qx, qy, qz = (c * qw - ax * qx - ay * qy - az * qz, c * qx + ax * qw + ay * qz - az * qy,
+                                  c * qy - ax * qz + ay * qw + az * qx, c * qz + ax * qy - ay * qx + az * qw)
+            vel, acc = list(v_new), list(a_new)
+            out.pass_to_input(inp)
+            self.time_s += dt
+        norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        self.position = np.array([px, py, pz])
+        self.rotation = _rotation_matrix(qw / norm, qx / norm, qy / norm, qz / norm)
+        self._vel, self._acc = np.array(vel), np.array(acc)
+        self._peak_v, self._peak_a, self._peak_j = np.array(pv), np.array(pa), np.array(pj)
+        self._path, self._angle = path, angle
+
+    def stats(self) -> MotionStats:
+        """Peaks so far and whether they respect the limits."""
+        p = self.params
+        ok = (np.all(self._peak_v <= np.array(p.max_velocity) * (1 + 1e-9))
+              and np.all(self._peak_a <= np.array(p.max_acceleration) * (1 + 1e-9))
+              and np.all(self._peak_j <= np.array(p.max_jerk) * (1 + 1e-6)))
+        return MotionStats(self._peak_v.copy(), self._peak_a.copy(), self._peak_j.copy(), self._path, self._angle,
+                           bool(ok), self._clipped, self._errors)

@@ -1,0 +1,358 @@
+"""Closed-loop targeting on the simulated phantom (paper Section III-C, and our predictive controller).
+
+Loop, every control period (default 30 Hz):
+
+1. the robot runs its servo loop (ruckig, 1 kHz) on the last command and
+   reports its pose (odometry);
+2. the phantom (plant) moves with its motion profile and takes the base pose;
+   the cameras film it;
+3. the estimator's model takes the odometry pose (and, with the UKF, the
+   motion model's prediction of the tissue translation); on image frames
+   (every frame at 30 Hz, one in 30 at 1 Hz) the UKF updates it;
+4. the controller (reactive or predictive) computes the next base screw.
+
+The run ends when the model tip reaches the target depth (or the time limit);
+the targeting error is the transversal distance between the *true* tip and the
+target, in the plane perpendicular to the surface normal.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from .cameras import StereoTracker
+from .codegen import ModelFunctions
+from .errors import ParameterError
+from .estimator import EstimatorSettings, TissueMotionEstimator
+from .model import NeedleModel
+from .params import Discretisation, load_needle, load_tissue
+from .phantom import Phantom, PhantomDraw, PhantomSettings
+from .predictive_control import PredictiveController, PredictiveSettings
+from .reactive_control import ReactiveController, ReactiveSettings
+from .robot import Robot, load_robot
+from .tissue_stretch import max_lateral_stretch
+from .tracking import TrackingSettings, load_experiment_functions, process_variance_for
+
+CONTROLLERS = ("reactive", "predictive")
+
+
+@dataclass(frozen=True)
+class TargetingSettings:
+    """Settings of one targeting run (SI units).
+
+    Attributes
+    ----------
+    controller : {"reactive", "predictive"}
+    ukf : bool
+        Update the model's tissue translation with the UKF (else the model is never updated).
+    rate_hz : float
+        Imaging rate, Hz; divides ``control_rate_hz``.
+    motion : str
+        Phantom motion profile; ``manual`` moves only during the first half of the insertion.
+    seed : int
+    control_rate_hz : float
+        Controller and camera frame rate, Hz.
+    target_depth_m, target_lateral_m : float
+        Target depth below the surface and distance from the initial needle axis, m.
+    target_azimuth_deg : float
+        Direction of the target from the axis, degrees from world +x (the bevel starts toward +y).
+    robot : str
+        Robot parameter file.
+    reactive : ReactiveSettings
+    predictive : PredictiveSettings
+    motion_model : str
+        UKF process model.
+    model_stiffness_n_per_m2 : float
+        K_T of the estimator's model, N/m² (paper: 3202).
+    tip_bias_time_s : float
+        With the UKF: time constant (s) of the low-pass estimate of the
+        measured-minus-model tip offset, which the controllers remove from the
+        target (offset-free control); 0 disables it.
+    time_limit_factor : float
+        The run stops after this many times the nominal insertion time.
+    discretisation : Discretisation
+        Estimator model resolution.
+    phantom : PhantomSettings
+        The plant (motion is taken from ``motion``).
+    tracker : StereoTracker
+    """
+
+    controller: str = "predictive"
+    ukf: bool = True
+    rate_hz: float = 30.0
+    motion: str = "manual"
+    seed: int = 0
+    control_rate_hz: float = 30.0
+    target_depth_m: float = 0.08
+    target_lateral_m: float = 0.004
+    target_azimuth_deg: float = 0.0
+    robot: str = "needle-holder-6dof"
+    reactive: ReactiveSettings = field(default_factory=ReactiveSettings)
+    predictive: PredictiveSettings = field(default_factory=PredictiveSettings)
+    motion_model: str = "random-walk"
+    model_stiffness_n_per_m2: float = 3202.0
+    tip_bias_time_s: float = 1.0
+    time_limit_factor: float = 2.0
+    discretisation: Discretisation = field(default_factory=Discretisation)
+    phantom: PhantomSettings = field(default_factory=PhantomSettings)
+    tracker: StereoTracker = field(default_factory=StereoTracker)
+
+    def __post_init__(self) -> None:
+        src = "target"
+        if self.controller not in CONTROLLERS:
+            raise ParameterError("controller", self.controller, " | ".join(CONTROLLERS), src)
+        if not (isinstance(self.seed, (int, np.integer)) and 0 <= self.seed < 2 ** 63):
+            raise ParameterError("seed", self.seed, "an integer >= 0", src)
+        if not (math.isfinite(self.control_rate_hz) and 1.0 <= self.control_rate_hz <= 1000.0):
+            raise ParameterError("control_rate_hz", self.control_rate_hz, "1 <= rate <= 1000 Hz", src)
+        ratio = self.control_rate_hz / self.rate_hz if self.rate_hz > 0 else math.inf
+        if not (math.isfinite(ratio) and ratio >= 1 and abs(ratio - round(ratio)) < 1e-9):
+            raise ParameterError("rate", self.rate_hz, f"an imaging rate dividing {self.control_rate_hz:g} Hz", src)
+        length = load_needle(self.phantom.needle).length_m
+        if not (math.isfinite(self.target_depth_m) and 0.01 <= self.target_depth_m <= 0.9 * length):
+            raise ParameterError("target_depth_m", self.target_depth_m, f"0.01 <= depth <= {0.9 * length:.3g} m", src)
+        if not (math.isfinite(self.target_lateral_m) and 0 <= self.target_lateral_m <= 0.03):
+            raise ParameterError("target_lateral_m", self.target_lateral_m, "0 <= offset <= 0.03 m", src)
+        if not (math.isfinite(self.tip_bias_time_s) and 0.0 <= self.tip_bias_time_s <= 100.0):
+            raise ParameterError("tip_bias_time_s", self.tip_bias_time_s, "0 <= time constant <= 100 s", src)
+        if not (math.isfinite(self.time_limit_factor) and 1.0 <= self.time_limit_factor <= 10.0):
+            raise ParameterError("time_limit_factor", self.time_limit_factor, "1 <= factor <= 10", src)
+
+    @property
+    def nominal_duration_s(self) -> float:
+        """Insertion time to the target depth at the nominal speed, s."""
+        return self.target_depth_m / self.reactive.tip_speed_m_s
+
+    def target_position(self, surface_point: np.ndarray) -> np.ndarray:
+        """Target position (m, world) below the surface point."""
+        a = math.radians(self.target_azimuth_deg)
+        return np.asarray(surface_point, float) + np.array([self.target_lateral_m * math.cos(a),
+                                                            self.target_lateral_m * math.sin(a),
+                                                            self.target_depth_m])
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary."""
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class TargetingResult:
+    """One targeting run: summary figures and time series (SI units).
+
+    Attributes
+    ----------
+    settings : TargetingSettings
+    phantom : PhantomDraw
+    targeting_error_m : float
+        Transversal distance true tip – target when the run ended, m.
+    reached : bool
+        The target depth was reached with an error below 1 mm.
+    end_reason : str
+        "target depth reached" or "time limit".
+    series : dict of ndarray
+        Per control period: ``times_s``, ``base_positions_m``, ``base_velocity``
+        (6), ``command`` (6), ``true_tips_m``, ``model_tips_m``,
+        ``measured_tips_m``, ``true_offsets_m``, ``estimated_offsets_m``,
+        ``axis_distance_measured_m`` and ``axis_distance_model_m`` (the paper's
+        Fig. 5 quantity), ``depth_m``, ``stretch_m``, ``controller_ms``,
+        ``qp_iterations``.
+    qp_status : tuple of str
+        Controller status per step.
+    motion : dict
+        Robot motion statistics (peaks, path, limits respected).
+    target_m : ndarray
+    seconds : float
+        Wall time, s.
+    """
+
+    settings: TargetingSettings
+    phantom: PhantomDraw
+    targeting_error_m: float
+    reached: bool
+    end_reason: str
+    series: dict
+    qp_status: tuple
+    motion: dict
+    target_m: np.ndarray
+    seconds: float
+
+    def summary(self) -> dict:
+        """The ``--json`` object of ``mpc-needle target``."""
+        s = self.series
+        ms = s["controller_ms"]
+        counts: dict = {}
+        for st in self.qp_status:
+            counts[st] = counts.get(st, 0) + 1
+        err_model = np.linalg.norm(s["model_tips_m"] - s["measured_tips_m"], axis=1)
+        return {
+            "targeting_error_mm": round(self.targeting_error_m * 1e3, 4),
+            "reached": bool(self.reached),
+            "end_reason": self.end_reason,
+            "max_tissue_stretch_mm": round(float(np.max(s["stretch_m"])) * 1e3, 4),
+            "controller_ms": {"median": round(float(np.median(ms)), 4), "p95": round(float(np.percentile(ms, 95)), 4)},
+            "qp_status_counts": counts,
+            "limits_respected": bool(self.motion["limits_respected"]),
+            "base_path_length_mm": round(self.motion["path_length_m"] * 1e3, 3),
+            "peak_velocity": [round(x, 6) for x in self.motion["peak_velocity"]],
+            "peak_acceleration": [round(x, 6) for x in self.motion["peak_acceleration"]],
+            "peak_jerk": [round(x, 5) for x in self.motion["peak_jerk"]],
+            "model_tip_error_mm": [round(float(np.mean(err_model)) * 1e3, 4), round(float(np.std(err_model)) * 1e3, 4)],
+            "duration_s": round(float(s["times_s"][-1]), 3),
+            "controller": self.settings.controller, "ukf": self.settings.ukf, "rate_hz": self.settings.rate_hz,
+            "motion": self.settings.motion, "seed": self.settings.seed, "phantom": self.phantom.to_dict(),
+            "seconds": round(self.seconds, 3),
+        }
+
+
+def axis_distance(tip: np.ndarray, direction: np.ndarray, target: np.ndarray) -> float:
+    """Distance (m) from ``target`` to the line through ``tip`` along ``direction`` (paper Fig. 5)."""
+    d = direction / np.linalg.norm(direction)
+    r = target - tip
+    return float(np.linalg.norm(r - (r @ d) * d))
+
+
+def _measured_direction(points: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Tip direction from the tracked points within 1 cm of the tip (least-squares line), as a tracker would."""
+    near = points[:3]
+    if len(near) < 2:
+        return fallback
+    c = near.mean(axis=0)
+    _, _, vt = np.linalg.svd(near - c)
+    d = vt[0]
+    return d if d @ (near[0] - near[-1]) > 0 else -d
+
+
+def run_targeting(settings: TargetingSettings | None = None,
+                  functions: tuple[ModelFunctions, ModelFunctions] | None = None) -> TargetingResult:
+    """One seeded closed-loop targeting run.
+
+    Parameters
+    ----------
+    settings : TargetingSettings, optional
+    functions : (ModelFunctions, ModelFunctions), optional
+        Estimator and plant functions (see :func:`mpc_needle.tracking.load_experiment_functions`).
+
+    Returns
+    -------
+    TargetingResult
+    """
+    s = settings or TargetingSettings()
+    t_wall = time.perf_counter()
+    if functions is None:
+        functions = load_experiment_functions(TrackingSettings(discretisation=s.discretisation, phantom=s.phantom))
+    est_funs, plant_funs = functions
+    T_nom = s.nominal_duration_s
+    t_end = s.time_limit_factor * T_nom
+    until = 0.5 * T_nom if s.motion == "manual" else None
+    plant = Phantom(replace(s.phantom, motion=s.motion, duration_s=t_end + 1.0, motion_until_s=until), seed=s.seed,
+                    functions=plant_funs)
+    needle = plant.needle
+    tissue = load_tissue(s.phantom.tissue).with_stiffness(s.model_stiffness_n_per_m2)
+    model = NeedleModel(needle, tissue, s.discretisation, bevel_direction=s.phantom.bevel_direction,
+                        functions=est_funs)
+    robot_params = load_robot(s.robot)
+    p0, R0 = plant.initial_pose()
+    robot = Robot(robot_params, p0, R0)
+    target = s.target_position(plant.model.surface_point)
+    normal = plant.model.surface_normal
+    est = None
+    if s.ukf:
+        est = TissueMotionEstimator(model, EstimatorSettings(motion_model=s.motion_model,
+                                                             process_variance_m2=process_variance_for(s.rate_hz),
+                                                             measurement_std_m=s.tracker.noise_std_m),
+                                    dt=1.0 / s.rate_hz)
+    dynamic = est is not None and s.motion_model in ("constant-velocity", "periodic")
+    reactive = ReactiveController(s.reactive)
+    mpc = PredictiveController(robot_params, s.predictive, fallback=reactive) if s.controller == "predictive" else None
+    rng = np.random.default_rng([int(s.seed), 0x7A5])
+    dt = 1.0 / s.control_rate_hz
+    every = int(round(s.control_rate_hz / s.rate_hz))
+    L = needle.length_m
+    keys = ("times_s", "base_positions_m", "base_velocity", "command", "true_tips_m", "model_tips_m",
+            "measured_tips_m", "true_offsets_m", "estimated_offsets_m", "axis_distance_measured_m",
+            "axis_distance_model_m", "depth_m", "stretch_m", "controller_ms", "qp_iterations")
+    rec: dict = {k: [] for k in keys}
+    statuses = []
+    t_img = None
+    bias = np.zeros(3)  # low-pass of measured minus model tip (offset-free control)
+    k = 0
+    end_reason = "time limit"
+    while True:
+        t = k * dt
+        if k:
+            robot.advance(dt)
+        p, R = robot.position, robot.rotation
+        plant.move(t, p, R)
+        pst = plant.model.state
+        arcs = s.tracker.arc_lengths(L, pst.free_length_m)
+        pts = s.tracker.observe(plant.model.points(arcs), rng)
+        if dynamic and t_img is not None:
+            model.tissue_offset = est.offset_after(t - t_img)
+        model.update(p, R)
+        if est is not None and k % every == 0:
+            est.step(pts, arcs, dt=1.0 / s.rate_hz if t_img is None else t - t_img)
+            t_img = t
+            model.refresh()
+            if s.tip_bias_time_s > 0 and model.state.inserted_length_m > 0.01:
+                a = 1.0 - math.exp(-(1.0 / s.rate_hz) / s.tip_bias_time_s)
+                bias += a * (pts[0] - model.state.tip - bias)
+        mst = model.state
+        depth = float(normal @ (mst.tip - plant.model.surface_point))
+        meas_dir = _measured_direction(pts, R[:, 2])
+        rec["times_s"].append(t)
+        rec["base_positions_m"].append(p.copy())
+        rec["base_velocity"].append(robot.velocity)
+        rec["true_tips_m"].append(pst.tip.copy())
+        rec["model_tips_m"].append(mst.tip.copy())
+        rec["measured_tips_m"].append(pts[0].copy())
+        rec["true_offsets_m"].append(plant.offset)
+        rec["estimated_offsets_m"].append(model.tissue_offset)
+        rec["axis_distance_measured_m"].append(axis_distance(pts[0], meas_dir, target))
+        rec["axis_distance_model_m"].append(axis_distance(mst.tip, mst.tip_direction, target))
+        rec["depth_m"].append(depth)
+        rec["stretch_m"].append(max_lateral_stretch(plant.model))
+        if depth >= s.target_depth_m:
+            end_reason = "target depth reached"
+            rec["command"].append(np.zeros(6))
+            rec["controller_ms"].append(0.0)
+            rec["qp_iterations"].append(0)
+            statuses.append("stopped")
+            break
+        if t >= t_end:
+            rec["command"].append(np.zeros(6))
+            rec["controller_ms"].append(0.0)
+            rec["qp_iterations"].append(0)
+            statuses.append("stopped")
+            break
+        t0 = time.perf_counter()
+        aim = target - bias  # the model tip aims here so that the measured tip reaches the target
+        if mpc is not None:
+            offset_at = (lambda tau, t=t: est.offset_after(t + tau - t_img)) if dynamic else None
+            step = mpc.step(model, aim, robot.velocity, offset_at)
+            cmd, status, iters = step.command, step.status, step.iterations
+        else:
+            cmd, status, iters = reactive.command(model, aim), "reactive", 0
+        rec["controller_ms"].append(1e3 * (time.perf_counter() - t0))
+        rec["command"].append(cmd)
+        rec["qp_iterations"].append(iters)
+        statuses.append(status)
+        robot.set_command(cmd)
+        k += 1
+    series = {key: np.array(v) for key, v in rec.items()}
+    true_tip = series["true_tips_m"][-1]
+    r = true_tip - target
+    err = float(np.linalg.norm(r - (r @ normal) * normal))
+    ms = robot.stats()
+    motion = {"peak_velocity": ms.peak_velocity.tolist(), "peak_acceleration": ms.peak_acceleration.tolist(),
+              "peak_jerk": ms.peak_jerk.tolist(), "path_length_m": ms.path_length_m,
+              "rotation_rad": ms.rotation_rad, "limits_respected": ms.limits_respected,
+              "clipped_commands": ms.clipped_commands, "ruckig_errors": ms.ruckig_errors,
+              "max_velocity": list(robot_params.max_velocity), "max_acceleration": list(robot_params.max_acceleration),
+              "max_jerk": list(robot_params.max_jerk)}
+    reached = end_reason == "target depth reached" and err < 1e-3
+    return TargetingResult(s, plant.draw, err, reached, end_reason, series, tuple(statuses), motion, target,
+                           time.perf_counter() - t_wall)

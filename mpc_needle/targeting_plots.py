@@ -1,0 +1,92 @@
+"""Figures of targeting runs (paper Fig. 5 and the robot motion).
+
+Every function takes ``ax=`` and returns its figure; none calls ``plt.show()``.
+Lengths in mm, times in s.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+
+from .robot import AXES
+from .targeting import TargetingResult
+
+
+def _axes(ax, count: int, figsize: tuple[float, float], shape: tuple[int, int] | None = None):
+    if ax is None:
+        fig = Figure(figsize=figsize, layout="constrained")
+        rows, cols = shape or (1, count)
+        return fig, list(np.ravel(fig.subplots(rows, cols, squeeze=False)))
+    axes = list(np.ravel(ax)) if isinstance(ax, (list, tuple, np.ndarray)) else [ax]
+    if len(axes) != count:
+        raise ValueError(f"expected {count} axes, got {len(axes)}")
+    return axes[0].figure, axes
+
+
+def _label(r: TargetingResult) -> str:
+    s = r.settings
+    return f"{s.controller}, UKF {'on' if s.ukf else 'off'}, {s.rate_hz:g} Hz"
+
+
+def plot_axis_distance(results: Sequence[TargetingResult], ax: Axes | None = None) -> Figure:
+    """Paper Fig. 5: distance between the tip axis and the target versus tip depth, measured and model."""
+    fig, (a,) = _axes(ax, 1, (7.0, 4.0))
+    for i, r in enumerate(results):
+        colour = f"C{i}"
+        depth = r.series["depth_m"] * 1e3
+        a.plot(depth, r.series["axis_distance_measured_m"] * 1e3, color=colour, lw=0.6, alpha=0.5,
+               label=f"{_label(r)}: measured")
+        a.plot(depth, r.series["axis_distance_model_m"] * 1e3, color=colour, lw=1.5, label=f"{_label(r)}: model")
+    a.set_xlabel("tip depth (mm)")
+    a.set_ylabel("distance tip axis – target (mm)")
+    a.set_ylim(bottom=0.0)
+    a.grid(True, alpha=0.3)
+    a.legend(fontsize="x-small")
+    a.set_title("transversal distance to the target (Fig. 5)")
+    return fig
+
+
+def plot_paths(result: TargetingResult, ax: Sequence[Axes] | None = None) -> Figure:
+    """True, model and measured tip paths and the target, front (y-z) and side (x-z) views."""
+    fig, axes = _axes(ax, 2, (9.0, 4.5))
+    s = result.series
+    g = result.target_m * 1e3
+    for a, c, name in ((axes[0], 1, "y"), (axes[1], 0, "x")):
+        a.plot(s["true_tips_m"][:, c] * 1e3, s["true_tips_m"][:, 2] * 1e3, color="0.2", lw=1.5, label="tip (truth)")
+        a.plot(s["model_tips_m"][:, c] * 1e3, s["model_tips_m"][:, 2] * 1e3, color="tab:red", lw=1, label="tip (model)")
+        a.plot(s["measured_tips_m"][:, c] * 1e3, s["measured_tips_m"][:, 2] * 1e3, ".", color="tab:blue", ms=1,
+               alpha=0.4, label="tip (measured)")
+        a.plot(s["base_positions_m"][:, c] * 1e3, s["true_tips_m"][:, 2] * 1e3, color="tab:green", lw=0.8,
+               ls="--", label="base lateral position (vs tip depth)")
+        a.plot([g[c]], [g[2]], "x", color="k", ms=10, mew=2, label="target")
+        a.set_xlabel(f"{name} (mm)")
+        a.set_ylabel("z (mm)")
+        a.invert_yaxis()
+        a.grid(True, alpha=0.3)
+        a.set_title(f"{'front' if c == 1 else 'side'} view")
+    axes[0].legend(fontsize="x-small")
+    return fig
+
+
+def plot_robot_velocity(result: TargetingResult, ax: Sequence[Axes] | None = None) -> Figure:
+    """Base velocity (ruckig output, sampled per control period) and command, with the velocity limits."""
+    fig, axes = _axes(ax, 2, (9.0, 5.0), shape=(2, 1))
+    s = result.series
+    t = s["times_s"]
+    vmax = np.array(result.motion["max_velocity"])
+    for a, idx, unit, scale in ((axes[0], range(3), "mm/s", 1e3), (axes[1], range(3, 6), "rad/s", 1.0)):
+        for i in idx:
+            line, = a.plot(t, s["base_velocity"][:, i] * scale, lw=1, label=AXES[i])
+            a.plot(t, s["command"][:, i] * scale, lw=0.6, ls=":", color=line.get_color())
+            a.axhline(vmax[i] * scale, color=line.get_color(), ls="--", lw=0.6)
+            a.axhline(-vmax[i] * scale, color=line.get_color(), ls="--", lw=0.6)
+        a.set_ylabel(f"base velocity ({unit})")
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize="x-small", ncol=3)
+    axes[0].set_title("robot velocity (solid: ruckig output, dotted: command, dashed: limits)")
+    axes[1].set_xlabel("time (s)")
+    return fig

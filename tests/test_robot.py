@@ -1,0 +1,77 @@
+"""The robot: ruckig-smoothed velocity commands within every limit, and its parameter file."""
+
+import numpy as np
+import pytest
+
+from mpc_needle.errors import ParameterError
+from mpc_needle.robot import Robot, RobotParams, load_robot
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load_robot("needle-holder-6dof")
+
+
+def test_random_commands_respect_every_limit_and_never_jump(params):
+    robot = Robot(params, np.zeros(3), np.eye(3))
+    rng = np.random.default_rng(8)
+    vmax, amax = np.array(params.max_velocity), np.array(params.max_acceleration)
+    dt = 1.0 / params.servo_rate_hz
+    prev = robot.velocity
+    for i in range(3000):  # 3 s at 1 kHz, a new random command every 50 ms
+        if i % 50 == 0:
+            robot.set_command(rng.uniform(-1.2, 1.2, 6) * vmax)  # some beyond the limits: clipped
+        robot.advance(dt)
+        v = robot.velocity
+        # no jump: the velocity changes by at most a_max dt per tick (1e-9 relative slack for round-off)
+        assert np.all(np.abs(v - prev) <= amax * dt * (1 + 1e-9))
+        prev = v
+    st = robot.stats()
+    assert st.limits_respected
+    assert np.all(st.peak_velocity <= vmax * (1 + 1e-9))
+    assert np.all(st.peak_acceleration <= amax * (1 + 1e-9))
+    assert np.all(st.peak_jerk <= np.array(params.max_jerk) * (1 + 1e-6))
+    assert st.clipped_commands > 0 and st.ruckig_errors == 0
+    np.testing.assert_allclose(robot.rotation.T @ robot.rotation, np.eye(3), atol=1e-12)
+
+
+def test_command_change_mid_ramp_is_followed_smoothly(params):
+    robot = Robot(params, np.zeros(3), np.eye(3))
+    robot.set_command([0.0, 0.0, 0.008, 0.0, 0.0, 0.0])
+    robot.advance(0.05)  # still accelerating
+    v_mid = robot.velocity[2]
+    assert 0 < v_mid < 0.008
+    robot.set_command([0.0, 0.0, -0.004, 0.0, 0.0, 0.0])
+    dt = 1.0 / params.servo_rate_hz
+    prev = v_mid
+    for _ in range(2000):
+        robot.advance(dt)
+        v = robot.velocity[2]
+        assert abs(v - prev) <= params.max_acceleration[2] * dt * (1 + 1e-9)
+        prev = v
+    assert robot.velocity[2] == pytest.approx(-0.004, abs=1e-12)
+
+
+def test_pose_integrates_the_ruckig_velocity(params):
+    robot = Robot(params, np.zeros(3), np.eye(3))
+    robot.set_command([0.002, 0.0, 0.0, 0.0, 0.0, 0.5])
+    robot.advance(3.0)
+    # after the ramps (< 0.2 s), constant velocity: x ≈ 2 mm/s * (3 s - half the ramp)
+    assert robot.position[0] == pytest.approx(0.006, abs=2e-4)
+    angle = np.arctan2(robot.rotation[1, 0], robot.rotation[0, 0])
+    assert angle == pytest.approx(1.5, abs=0.1)
+    assert robot.stats().rotation_rad == pytest.approx(abs(angle), rel=1e-9)
+
+
+def test_robot_file_errors_name_the_field(tmp_path):
+    bad = tmp_path / "r.toml"
+    bad.write_text('[robot]\nname = "x"\nservo_rate_hz = 1000.0\nmax_velocity = [1, 1, 1]\n'
+                   'max_acceleration = [1, 1, 1, 1, 1, 1]\nmax_jerk = [1, 1, 1, 1, 1, 1]\n')
+    with pytest.raises(ParameterError, match="max_velocity"):
+        load_robot(bad)
+    bad.write_text('[robot]\nname = "x"\nservo_rate_hz = 1000.0\nmax_velocity = [1, 1, 1, 1, 1, 1]\n'
+                   'max_acceleration = [1, 1, 1, 1, 1, 1]\nmax_jerk = [1, 1, 1, 1, 1, 1]\nspeed = 3\n')
+    with pytest.raises(ParameterError, match="speed"):
+        load_robot(bad)
+    with pytest.raises(ParameterError, match="servo_rate_hz"):
+        RobotParams("x", 1.0, (1,) * 6, (1,) * 6, (1,) * 6)
