@@ -25,7 +25,8 @@ __version__ = "0.1.0"
 
 #: Exported names whose modules import filterpy/scipy.stats, loaded on first use
 #: so that the model alone starts fast.
-_LAZY = {"TissueMotionEstimator": "estimator", "TrackingSettings": "tracking", "run_tracking": "tracking"}
+_LAZY = {"TissueMotionEstimator": "estimator", "TrackingSettings": "tracking", "run_tracking": "tracking",
+         "TargetingSettings": "targeting", "run_targeting": "targeting"}
 
 
 def __getattr__(name: str):
@@ -37,7 +38,7 @@ def __getattr__(name: str):
 
 __all__ = [
     "Discretisation", "EstimatorSettings", "InsertionRecord", "KtFit", "NeedleModel", "NeedleParams",
-    "ParameterError", "ShapeState", "Step", "TissueLayer", "TissueMotionEstimator", "TissueParams",
-    "TrackingSettings", "available", "fit_kt", "load_needle", "load_tissue", "parse_steps", "run_steps",
-    "run_tracking", "__version__",
+    "ParameterError", "ShapeState", "Step", "TargetingSettings", "TissueLayer", "TissueMotionEstimator",
+    "TissueParams", "TrackingSettings", "available", "fit_kt", "load_needle", "load_tissue", "parse_steps",
+    "run_steps", "run_targeting", "run_tracking", "__version__",
 ]

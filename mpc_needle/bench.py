@@ -113,25 +113,24 @@ def _track_experiment_s(repeats: int) -> dict:
     return {"track_experiment_s": statistics.median(times), "track_experiment_two_rates_s": time.perf_counter() - t0}
 
 
-def _control_bench(model: NeedleModel, repeats: int) -> dict:
-    """Controller steps on the model at 10 cm (target 4 mm off axis, 2 cm deeper), and one targeting run."""
-    from .predictive_control import PredictiveController
-    from .reactive_control import ReactiveController
-    from .robot import load_robot
+def _control_bench() -> dict:
+    """Controller step times measured inside real targeting runs (10 cm, manual motion, UKF, 1 Hz images,
+    30 Hz control, 1 kHz ruckig), and the wall time of the predictive run."""
     from .targeting import TargetingSettings, run_targeting
     from .tracking import TrackingSettings, load_experiment_functions
 
-    target = model.state.tip + np.array([0.004, 0.0, 0.02])
-    reactive = ReactiveController()
-    mpc = PredictiveController(load_robot("needle-holder-6dof"))
-    v = np.r_[0.0, 0.0, 2e-3, 0.0, 0.0, 0.0]
-    out = {"reactive_step_ms": _median_ms(lambda: reactive.command(model, target), repeats),
-           "predictive_step_ms": _median_ms(lambda: mpc.step(model, target, v), max(20, repeats // 10))}
     funs = load_experiment_functions(TrackingSettings())
-    t0 = time.perf_counter()
-    r = run_targeting(TargetingSettings(controller="predictive", rate_hz=1.0, motion="manual"), functions=funs)
-    out["target_run_s"] = time.perf_counter() - t0
-    out["target_run_controller_ms_median"] = float(np.median(r.series["controller_ms"]))
+    out = {}
+    for ctrl in ("reactive", "predictive"):
+        t0 = time.perf_counter()
+        r = run_targeting(TargetingSettings(controller=ctrl, rate_hz=1.0, motion="manual", target_depth_m=0.10),
+                          functions=funs)
+        wall = time.perf_counter() - t0
+        steps = r.series["controller_ms"][:-1]
+        out[f"{ctrl}_step_ms"] = float(np.median(steps))
+        out[f"{ctrl}_step_p95_ms"] = float(np.percentile(steps, 95))
+        out[f"{ctrl}_run_s"] = wall
+    out["target_run_s"] = out.pop("predictive_run_s")
     return out
 
 
@@ -206,7 +205,7 @@ def run_bench(quick: bool = False) -> dict:
     out["segments_ratio_104_13"] = seg["104"] / seg["13"]
     out["ukf_step_ms"] = _ukf_step_ms(model, max(50, reps // 10))
     out.update(_track_experiment_s(1 if quick else 3))
-    out.update(_control_bench(model, max(50, reps // 4)))
+    out.update(_control_bench())
     out["cache_dir"] = str(cache_dir())
     out["targets"] = TARGETS
     return out
@@ -232,10 +231,12 @@ def format_table(res: dict) -> str:
         ("UKF predict + update, points every 5 mm", "ukf_step_ms", "ms"),
         ("tracking experiment, 600 frames, cases 1-5", "track_experiment_s", "s"),
         ("  the same with 30 Hz and 1 Hz images", "track_experiment_two_rates_s", "s"),
-        ("reactive controller step", "reactive_step_ms", "ms"),
-        ("predictive controller step (rollout + QP, N = 10)", "predictive_step_ms", "ms"),
-        ("targeting run, 8 cm, MPC + UKF at 1 Hz, 1 kHz ruckig", "target_run_s", "s"),
-        ("  of which the median controller step", "target_run_controller_ms_median", "ms"),
+        ("reactive controller step, in a 10 cm run", "reactive_step_ms", "ms"),
+        ("  p95", "reactive_step_p95_ms", "ms"),
+        ("predictive step (rollout + QP, N = 10), in a run", "predictive_step_ms", "ms"),
+        ("  p95", "predictive_step_p95_ms", "ms"),
+        ("targeting run, 10 cm, MPC + UKF at 1 Hz, 1 kHz ruckig", "target_run_s", "s"),
+        ("  the same with reactive control", "reactive_run_s", "s"),
         ("cold code generation + compile", "codegen_cold_s", "s"),
         ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
         ("  of which loading the model in process", "warm_start_in_process_s", "s"),

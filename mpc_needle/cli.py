@@ -312,7 +312,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     result = run_comparison(settings)
     if args.out:
-        save_comparison(result, args.out)
+        written = save_comparison(result, args.out)
     if args.json:
         print(json.dumps(result["configurations"], allow_nan=False))
         return 0
@@ -320,7 +320,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
           f"{time.perf_counter() - t0:.0f} s")
     print(format_markdown(result))
     if args.out:
-        print(f"wrote compare.md and compare.json to {args.out}")
+        print("wrote " + ", ".join(p.name for p in written) + f" to {args.out}")
     return 0
 
 
@@ -384,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="UKF process model [%(default)s]")
     p.add_argument("--robot", default="needle-holder-6dof", help="robot parameter file [%(default)s]")
     p.add_argument("--out", metavar="DIR", default="compare-results",
-                   help="write compare.md and compare.json [%(default)s]")
+                   help="write compare.md, compare.json and Fig. 5 per motion [%(default)s]")
     p.add_argument("--json", action="store_true", help="print the configurations as JSON")
     p.set_defaults(func=cmd_compare)
 

@@ -6,9 +6,13 @@ Each control period (real-time-iteration style):
    of ``dt_h`` covering ``horizon_insertion_m`` of insertion), with the tissue
    translation its motion model predicts, giving the nominal tip t̄_k, tip
    direction d̄_k and the exact tip Jacobians J_k from the generated code;
-2. tip and tip direction are linearised along that rollout:
-   t_k = t̄_k + Σ_{j<k} J_j^v (u_j − ū_j) dt_h and
-   d_k = d̄_k − Σ_{j<k} [d̄_j]× J_j^ω (u_j − ū_j) dt_h;
+2. tip and tip direction are linearised along that rollout, the deviations
+   propagating step by step: δd_{k+1} = δd_k − [d̄_k]× J_k^ω δu_k dt_h and
+   δt_{k+1} = δt_k + J_k^v δu_k dt_h + v_k dt_h δd_k (v_k: nominal insertion
+   speed, so a change of direction moves the later tip).  The bevel's
+   orientation is not a state of this linearisation: a roll acts through the
+   instantaneous Jacobians and the roll cost only (it is measured to be off by
+   ~70 % over the horizon, so the roll follows the reactive law's);
 3. the QP in u = (V_0 … V_{N−1}) is updated in place (fixed sparsity) and
    solved warm-started.
 
@@ -17,9 +21,11 @@ Fig. 5 quantity) at every step, its value where the axis crosses the target
 depth at the end of the horizon, the deviation from nominal insertion, the
 change of the command (smoothness, from the robot's current velocity) and the
 bevel orientation (the roll rate of the reactive law).  Constraints: velocity
-and acceleration limits per axis, insertion speed bounds (no withdrawal), and
+and acceleration limits per axis (the acceleration over a horizon step; ruckig
+enforces the robot's real limits), insertion speed bounds (no withdrawal), and
 the lateral tissue stretch at stations from the surface to the tip, kept
-within a bound (or, where it already exceeds it, not increased), linearised.
+inside an octagon inscribed in the bound's circle (or, where it already
+exceeds it, not increased), linearised.
 """
 
 from __future__ import annotations
@@ -39,6 +45,10 @@ from .reactive_control import ReactiveController
 from .geometry import exp_so3, skew
 from .robot import RobotParams
 from .tissue_stretch import lateral_basis, station_depths, stretch_jacobian, stretch_vectors
+
+
+#: Unit directions 0°, 45°, 90°, 135° in the lateral plane (rows, in lateral-basis coordinates).
+_OCTAGON = np.array([[1.0, 0.0], [math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0], [-math.sqrt(0.5), math.sqrt(0.5)]])
 
 
 @dataclass(frozen=True)
@@ -74,7 +84,8 @@ class PredictiveSettings:
     effort_weight, smoothness_weight, roll_weight : float
         Relative weights of those terms.
     eps_abs, eps_rel : float
-        OSQP tolerances, on the velocities scaled by the speed and rate scales.
+        OSQP tolerances (the variables are the velocities divided by the
+        speed and rate scales; the constraint rows are not scaled).
     max_iter : int
         OSQP iteration limit.
     """
@@ -197,7 +208,7 @@ class PredictiveController:
     def _build_patterns(self) -> None:
         s = self.settings
         N, n = s.horizon_steps, self._n
-        m_st = 2 * s.stretch_stations
+        m_st = 4 * s.stretch_stations
         rows = n + n + N + m_st * N
         mask = np.zeros((rows, n), bool)
         mask[:n] = np.eye(n, dtype=bool)
@@ -248,6 +259,31 @@ class PredictiveController:
             model.restore(snap)
         return np.array(tips), np.array(dirs), jacs
 
+    def linearise(self, model: NeedleModel, plan: np.ndarray,
+                  offset_at: Callable[[float], np.ndarray] | None = None):
+        """Roll the model out along ``plan`` and return the nominal tips and tip directions (N+1, 3)
+        and the sensitivities T, D (3N × 6N) of the tip and its direction at steps 1..N to the plan."""
+        s = self.settings
+        N, n, dt = s.horizon_steps, self._n, s.step_s
+        d_b = model.rotation[:, 2]
+        tips, dirs, jacs = self._rollout(model, plan, offset_at)
+
+        # sensitivities of tip position and direction at steps 1..N to u (3N x 6N each), propagated
+        # along the rollout: δd_{k+1} = δd_k - [d_k]× J_k^ω δu_k dt and
+        # δt_{k+1} = δt_k + J_k^v δu_k dt + v_k dt δd_k (the insertion carries the tip along its new direction)
+        T = np.zeros((3 * N, n))
+        D = np.zeros((3 * N, n))
+        t_prev, d_prev = np.zeros((3, n)), np.zeros((3, n))
+        for k in range(N):
+            speed = float(d_b @ plan[6 * k: 6 * k + 3])
+            t_new = t_prev + speed * dt * d_prev
+            d_new = d_prev.copy()
+            t_new[:, 6 * k: 6 * k + 6] += jacs[k][:3] * dt
+            d_new[:, 6 * k: 6 * k + 6] += -skew(dirs[k]) @ jacs[k][3:] * dt
+            T[3 * k: 3 * k + 3], D[3 * k: 3 * k + 3] = t_new, d_new
+            t_prev, d_prev = t_new, d_new
+        return tips, dirs, T, D
+
     # ------------------------------------------------------------------ QP
     def build_qp(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
                  offset_at: Callable[[float], np.ndarray] | None = None) -> tuple[QPData, float]:
@@ -259,15 +295,8 @@ class PredictiveController:
         d_b = model.rotation[:, 2]
         nominal = np.tile(np.r_[s.insertion_speed_m_s * d_b, 0.0, 0.0, 0.0], N)
         plan = nominal.copy() if self._plan is None else self._plan
-        tips, dirs, jacs = self._rollout(model, plan, offset_at)
+        tips, dirs, T, D = self.linearise(model, plan, offset_at)
 
-        # sensitivities of tip position and direction at steps 1..N to u (3N x 6N each):
-        # block (k, j) = J_j dt for every step k after j
-        T = np.zeros((3 * N, n))
-        D = np.zeros((3 * N, n))
-        for j in range(N):
-            T[3 * j:, 6 * j: 6 * j + 6] = np.tile(jacs[j][:3] * dt, (N - j, 1))
-            D[3 * j:, 6 * j: 6 * j + 6] = np.tile(-skew(dirs[j]) @ jacs[j][3:] * dt, (N - j, 1))
         # transversal distance e_k = (I - d dᵀ)(g - t): e ≈ ē + E_t δt + E_d δd, stacked over k
         Me = np.empty((3 * N, n))
         ce = np.empty(3 * N)
@@ -288,14 +317,16 @@ class PredictiveController:
         B = lateral_basis(normal)
         rows_end = slice(3 * (k_end - 1), 3 * k_end)
         t, d = tips[k_end], dirs[k_end]
-        if len(reach):
-            # the run ends there: the lateral tip error itself is the targeting error
+        nd = float(normal @ d)
+        if len(reach) or nd < 0.1:
+            # the run ends there (or the tip axis is nearly parallel to the surface):
+            # the lateral tip error itself is the targeting error
             hit = g - t
             M_hit = B @ (-T[rows_end])
         else:
             # where the tip axis crosses the target depth after the horizon (lateral components)
-            lam = float(normal @ (g - t)) / float(normal @ d)
-            Q = np.eye(3) - np.outer(d, normal) / float(normal @ d)
+            lam = float(normal @ (g - t)) / nd
+            Q = np.eye(3) - np.outer(d, normal) / nd
             hit = g - (t + lam * d)
             M_hit = B @ (-Q @ T[rows_end] - lam * Q @ D[rows_end])
         c_hit = B @ hit - M_hit @ plan
@@ -339,13 +370,16 @@ class PredictiveController:
         r0 = 2 * n + N
         if model.state.inserted_length_m > 1e-4 and model.cut_path.count > 1:
             depths = station_depths(model, s.stretch_stations)
-            now = (stretch_vectors(model, depths) @ B.T).ravel()  # (2k,)
+            O = _OCTAGON @ B  # four directions in the lateral plane, 45° apart
+            now = (stretch_vectors(model, depths) @ O.T).ravel()  # (4k,)
             if self._Js is None or self._Js_age >= s.stretch_jacobian_every:
-                self._Js = np.einsum("ij,kjl->kil", B, stretch_jacobian(model, depths)).reshape(-1, 6)  # (2k, 6)
+                self._Js = np.einsum("ij,kjl->kil", O, stretch_jacobian(model, depths)).reshape(-1, 6)  # (4k, 6)
                 self._Js_age = 0
             self._Js_age += 1
             Js = self._Js
-            bound = np.maximum(s.stretch_bound_m, np.abs(now))  # never beyond the bound, or beyond where it is
+            # |o·r| <= b cos(22.5°) in four directions: an octagon inside the circle of radius b;
+            # where the stretch is already beyond it, it may not grow
+            bound = np.maximum(s.stretch_bound_m * math.cos(math.pi / 8), np.abs(now))
             m_st = len(now)
             for j in range(N):  # stretch after step k depends on u_0 .. u_k
                 A[r0 + m_st * j: r0 + m_st * N, 6 * j: 6 * j + 6] = np.tile(Js * dt, (N - j, 1))
@@ -362,7 +396,8 @@ class PredictiveController:
         s = self.settings
         try:
             qp, predicted = self.build_qp(model, target_m, robot_velocity, offset_at)
-        except (FloatingPointError, ValueError, np.linalg.LinAlgError) as exc:
+        except (FloatingPointError, ValueError, ZeroDivisionError, RuntimeError, np.linalg.LinAlgError) as exc:
+            self._plan = None
             return self._fallback(model, target_m, f"fallback: linearisation failed ({exc})", 0, 0.0, t0, math.nan)
         self.last_qp = qp
         # solve in scaled variables z = u / S (S: the speed and rate scales), so that z is O(1)
@@ -374,19 +409,24 @@ class PredictiveController:
             return self._fallback(model, target_m, "fallback: non-finite QP data", 0, 0.0, t0, predicted)
         lo = np.where(np.isfinite(qp.lower), qp.lower, -osqp.constant("OSQP_INFTY"))
         hi = np.where(np.isfinite(qp.upper), qp.upper, osqp.constant("OSQP_INFTY"))
-        if self._solver is None:
-            self._solver = osqp.OSQP()
-            P0 = self._P_pattern.copy()
-            P0.data = Px
-            A0 = self._A_pattern.copy()
-            A0.data = Ax
-            self._solver.setup(P=P0, q=qz, A=A0, l=lo, u=hi, verbose=False, eps_abs=s.eps_abs,
-                               eps_rel=s.eps_rel, max_iter=s.max_iter, warm_starting=True, polishing=False)
-        else:
-            self._solver.update(Px=Px, Ax=Ax, q=qz, l=lo, u=hi)
-            if self._plan is not None:
-                self._solver.warm_start(x=self._plan / S)
-        res = self._solver.solve(raise_error=False)  # the status is checked below
+        try:
+            if self._solver is None:
+                solver = osqp.OSQP()
+                P0 = self._P_pattern.copy()
+                P0.data = Px
+                A0 = self._A_pattern.copy()
+                A0.data = Ax
+                solver.setup(P=P0, q=qz, A=A0, l=lo, u=hi, verbose=False, eps_abs=s.eps_abs, eps_rel=s.eps_rel,
+                             max_iter=s.max_iter, warm_starting=True, polishing=False)
+                self._solver = solver
+            else:
+                self._solver.update(Px=Px, Ax=Ax, q=qz, l=lo, u=hi)
+                if self._plan is not None:
+                    self._solver.warm_start(x=self._plan / S)
+            res = self._solver.solve(raise_error=False)  # the status is checked below
+        except (ValueError, RuntimeError) as exc:
+            self._solver, self._plan = None, None  # set up afresh next time
+            return self._fallback(model, target_m, f"fallback: OSQP error ({exc})", 0, 0.0, t0, predicted)
         status = str(res.info.status)
         iters = int(res.info.iter)
         solve_ms = 1e3 * float(res.info.solve_time)
@@ -397,7 +437,10 @@ class PredictiveController:
         return StepRecord(self._plan[:6].copy(), status, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted)
 
     def _fallback(self, model, target_m, why, iters, solve_ms, t0, predicted) -> StepRecord:
-        cmd = self.fallback.command(model, target_m)
+        try:
+            cmd = self.fallback.command(model, target_m)
+        except (FloatingPointError, ValueError, RuntimeError, np.linalg.LinAlgError):
+            cmd, why = np.zeros(6), why + "; reactive failed: stop"
         return StepRecord(cmd, why, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted)
 
     def reset(self) -> None:

@@ -96,8 +96,9 @@ class MotionStats:
         Integrated rotation angle, rad.
     limits_respected : bool
         Every peak within its limit (1e-9 relative slack for round-off).
-    clipped_commands, ruckig_errors : int
-        Commands beyond the velocity limits (clipped), and ruckig errors (held).
+    clipped_commands, nonfinite_commands, ruckig_errors : int
+        Commands beyond the velocity limits (clipped), non-finite commands
+        (replaced by a stop), and ruckig errors (decelerate and hold).
     """
 
     peak_velocity: np.ndarray
@@ -107,6 +108,7 @@ class MotionStats:
     rotation_rad: float
     limits_respected: bool
     clipped_commands: int
+    nonfinite_commands: int
     ruckig_errors: int
 
 
@@ -140,6 +142,8 @@ class Robot:
         self.position = np.array(position, float)
         self.rotation = np.array(rotation, float)
         self.time_s = 0.0
+        self._goal_s = 0.0
+        self._nonfinite = 0
         self._vel = np.zeros(6)
         self._acc = np.zeros(6)
         self._peak_v = np.zeros(6)
@@ -166,7 +170,7 @@ class Robot:
         v = np.asarray(screw, float).reshape(6)
         if not np.all(np.isfinite(v)):
             v = np.zeros(6)
-            self._clipped += 1
+            self._nonfinite += 1
         clipped = np.clip(v, -self._vmax, self._vmax)
         if np.any(clipped != v):
             self._clipped += 1
@@ -180,7 +184,9 @@ class Robot:
         velocity (translation) and the exponential of the midpoint angular
         velocity (rotation, composed on a unit quaternion).
         """
-        ticks = max(1, int(round(duration_s / self.dt)))
+        # whole ticks up to the requested time, so that rounding does not accumulate
+        self._goal_s += duration_s
+        ticks = int(round((self._goal_s - self.time_s) / self.dt))
         inp, out, dt = self._inp, self._out, self.dt
         px, py, pz = self.position.tolist()
         qw, qx, qy, qz = _quaternion(self.rotation)
@@ -235,4 +241,4 @@ class Robot:
               and np.all(self._peak_a <= np.array(p.max_acceleration) * (1 + 1e-9))
               and np.all(self._peak_j <= np.array(p.max_jerk) * (1 + 1e-6)))
         return MotionStats(self._peak_v.copy(), self._peak_a.copy(), self._peak_j.copy(), self._path, self._angle,
-                           bool(ok), self._clipped, self._errors)
+                           bool(ok), self._clipped, self._nonfinite, self._errors)

@@ -34,7 +34,7 @@ from .phantom import Phantom, PhantomDraw, PhantomSettings
 from .predictive_control import PredictiveController, PredictiveSettings
 from .reactive_control import ReactiveController, ReactiveSettings
 from .robot import Robot, load_robot
-from .tissue_stretch import max_lateral_stretch
+from .tissue_stretch import lateral_basis, max_lateral_stretch
 from .tracking import TrackingSettings, load_experiment_functions, process_variance_for
 
 CONTROLLERS = ("reactive", "predictive")
@@ -127,12 +127,15 @@ class TargetingSettings:
         """Insertion time to the target depth at the nominal speed, s."""
         return self.target_depth_m / self.reactive.tip_speed_m_s
 
-    def target_position(self, surface_point: np.ndarray) -> np.ndarray:
-        """Target position (m, world) below the surface point."""
+    def target_position(self, surface_point: np.ndarray, surface_normal: np.ndarray) -> np.ndarray:
+        """Target position (m, world): ``target_depth_m`` along the normal below the surface point and
+        ``target_lateral_m`` toward ``target_azimuth_deg`` in the surface plane (0° = world +x for a
+        z-normal surface)."""
         a = math.radians(self.target_azimuth_deg)
-        return np.asarray(surface_point, float) + np.array([self.target_lateral_m * math.cos(a),
-                                                            self.target_lateral_m * math.sin(a),
-                                                            self.target_depth_m])
+        n = np.asarray(surface_normal, float) / np.linalg.norm(surface_normal)
+        e1, e2 = lateral_basis(n)
+        return (np.asarray(surface_point, float) + self.target_depth_m * n
+                + self.target_lateral_m * (math.cos(a) * e1 + math.sin(a) * e2))
 
     def to_dict(self) -> dict:
         """JSON-ready dictionary."""
@@ -149,6 +152,9 @@ class TargetingResult:
     phantom : PhantomDraw
     targeting_error_m : float
         Transversal distance true tip – target when the run ended, m.
+    final_depth_error_m : float
+        True tip depth minus target depth when the run ended, m (the run
+        stops on the model tip's depth).
     reached : bool
         The target depth was reached with an error below 1 mm.
     end_reason : str
@@ -158,10 +164,10 @@ class TargetingResult:
         (6), ``command`` (6), ``true_tips_m``, ``model_tips_m``,
         ``measured_tips_m``, ``true_offsets_m``, ``estimated_offsets_m``,
         ``axis_distance_measured_m`` and ``axis_distance_model_m`` (the paper's
-        Fig. 5 quantity), ``depth_m``, ``stretch_m``, ``controller_ms``,
-        ``qp_iterations``.
+        Fig. 5 quantity), ``depth_m``, ``stretch_m`` (phantom), ``controller_ms``
+        (whole step), ``qp_iterations`` and ``qp_solve_ms`` (OSQP).
     qp_status : tuple of str
-        Controller status per step.
+        Controller status per step ("solved", "fallback: …", "reactive", "stopped").
     motion : dict
         Robot motion statistics (peaks, path, limits respected).
     target_m : ndarray
@@ -172,6 +178,7 @@ class TargetingResult:
     settings: TargetingSettings
     phantom: PhantomDraw
     targeting_error_m: float
+    final_depth_error_m: float
     reached: bool
     end_reason: str
     series: dict
@@ -196,6 +203,10 @@ class TargetingResult:
             "controller_ms": {"median": round(float(np.median(ms)), 4), "p95": round(float(np.percentile(ms, 95)), 4)},
             "qp_status_counts": counts,
             "limits_respected": bool(self.motion["limits_respected"]),
+            "clipped_commands": int(self.motion["clipped_commands"]),
+            "nonfinite_commands": int(self.motion["nonfinite_commands"]),
+            "ruckig_errors": int(self.motion["ruckig_errors"]),
+            "final_depth_error_mm": round(self.final_depth_error_m * 1e3, 4),
             "base_path_length_mm": round(self.motion["path_length_m"] * 1e3, 3),
             "peak_velocity": [round(x, 6) for x in self.motion["peak_velocity"]],
             "peak_acceleration": [round(x, 6) for x in self.motion["peak_acceleration"]],
@@ -257,7 +268,7 @@ def run_targeting(settings: TargetingSettings | None = None,
     robot_params = load_robot(s.robot)
     p0, R0 = plant.initial_pose()
     robot = Robot(robot_params, p0, R0)
-    target = s.target_position(plant.model.surface_point)
+    target = s.target_position(plant.model.surface_point, plant.model.surface_normal)
     normal = plant.model.surface_normal
     est = None
     if s.ukf:
@@ -274,7 +285,7 @@ def run_targeting(settings: TargetingSettings | None = None,
     L = needle.length_m
     keys = ("times_s", "base_positions_m", "base_velocity", "command", "true_tips_m", "model_tips_m",
             "measured_tips_m", "true_offsets_m", "estimated_offsets_m", "axis_distance_measured_m",
-            "axis_distance_model_m", "depth_m", "stretch_m", "controller_ms", "qp_iterations")
+            "axis_distance_model_m", "depth_m", "stretch_m", "controller_ms", "qp_iterations", "qp_solve_ms")
     rec: dict = {k: [] for k in keys}
     statuses = []
     t_img = None
@@ -315,17 +326,13 @@ def run_targeting(settings: TargetingSettings | None = None,
         rec["axis_distance_model_m"].append(axis_distance(mst.tip, mst.tip_direction, target))
         rec["depth_m"].append(depth)
         rec["stretch_m"].append(max_lateral_stretch(plant.model))
-        if depth >= s.target_depth_m:
-            end_reason = "target depth reached"
+        if depth >= s.target_depth_m or t >= t_end:
+            if depth >= s.target_depth_m:
+                end_reason = "target depth reached"
             rec["command"].append(np.zeros(6))
             rec["controller_ms"].append(0.0)
             rec["qp_iterations"].append(0)
-            statuses.append("stopped")
-            break
-        if t >= t_end:
-            rec["command"].append(np.zeros(6))
-            rec["controller_ms"].append(0.0)
-            rec["qp_iterations"].append(0)
+            rec["qp_solve_ms"].append(0.0)
             statuses.append("stopped")
             break
         t0 = time.perf_counter()
@@ -333,12 +340,13 @@ def run_targeting(settings: TargetingSettings | None = None,
         if mpc is not None:
             offset_at = (lambda tau, t=t: est.offset_after(t + tau - t_img)) if dynamic else None
             step = mpc.step(model, aim, robot.velocity, offset_at)
-            cmd, status, iters = step.command, step.status, step.iterations
+            cmd, status, iters, solve_ms = step.command, step.status, step.iterations, step.solve_ms
         else:
-            cmd, status, iters = reactive.command(model, aim), "reactive", 0
+            cmd, status, iters, solve_ms = reactive.command(model, aim), "reactive", 0, 0.0
         rec["controller_ms"].append(1e3 * (time.perf_counter() - t0))
         rec["command"].append(cmd)
         rec["qp_iterations"].append(iters)
+        rec["qp_solve_ms"].append(solve_ms)
         statuses.append(status)
         robot.set_command(cmd)
         k += 1
@@ -350,9 +358,11 @@ def run_targeting(settings: TargetingSettings | None = None,
     motion = {"peak_velocity": ms.peak_velocity.tolist(), "peak_acceleration": ms.peak_acceleration.tolist(),
               "peak_jerk": ms.peak_jerk.tolist(), "path_length_m": ms.path_length_m,
               "rotation_rad": ms.rotation_rad, "limits_respected": ms.limits_respected,
-              "clipped_commands": ms.clipped_commands, "ruckig_errors": ms.ruckig_errors,
+              "clipped_commands": ms.clipped_commands, "nonfinite_commands": ms.nonfinite_commands,
+              "ruckig_errors": ms.ruckig_errors,
               "max_velocity": list(robot_params.max_velocity), "max_acceleration": list(robot_params.max_acceleration),
               "max_jerk": list(robot_params.max_jerk)}
+    depth_err = float(normal @ (true_tip - target))
     reached = end_reason == "target depth reached" and err < 1e-3
-    return TargetingResult(s, plant.draw, err, reached, end_reason, series, tuple(statuses), motion, target,
+    return TargetingResult(s, plant.draw, err, depth_err, reached, end_reason, series, tuple(statuses), motion, target,
                            time.perf_counter() - t_wall)
