@@ -26,7 +26,9 @@ __version__ = "0.1.0"
 #: Exported names whose modules import filterpy/scipy.stats, loaded on first use
 #: so that the model alone starts fast.
 _LAZY = {"TissueMotionEstimator": "estimator", "TrackingSettings": "tracking", "run_tracking": "tracking",
-         "TargetingSettings": "targeting", "run_targeting": "targeting"}
+         "TargetingSettings": "targeting", "run_targeting": "targeting", "Phantom": "phantom",
+         "PhantomSettings": "phantom", "StereoTracker": "cameras", "Robot": "robot", "load_robot": "robot",
+         "ReactiveController": "reactive_control", "PredictiveController": "predictive_control"}
 
 
 def __getattr__(name: str):
@@ -38,7 +40,8 @@ def __getattr__(name: str):
 
 __all__ = [
     "Discretisation", "EstimatorSettings", "InsertionRecord", "KtFit", "NeedleModel", "NeedleParams",
-    "ParameterError", "ShapeState", "Step", "TargetingSettings", "TissueLayer", "TissueMotionEstimator",
-    "TissueParams", "TrackingSettings", "available", "fit_kt", "load_needle", "load_tissue", "parse_steps",
+    "ParameterError", "Phantom", "PhantomSettings", "PredictiveController", "ReactiveController", "Robot",
+    "ShapeState", "Step", "StereoTracker", "TargetingSettings", "TissueLayer", "TissueMotionEstimator",
+    "TissueParams", "TrackingSettings", "available", "fit_kt", "load_needle", "load_robot", "load_tissue", "parse_steps",
     "run_steps", "run_targeting", "run_tracking", "__version__",
 ]

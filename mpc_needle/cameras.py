@@ -51,6 +51,12 @@ class StereoTracker:
         count = int(math.floor(inserted / self.spacing_m + 1e-9)) + 1
         return length_m - self.spacing_m * np.arange(count)
 
+    def step(self, phantom, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Film the phantom's needle: measured points (k, 3), m, tip first, and their arc lengths, m."""
+        m = phantom.model
+        arcs = self.arc_lengths(m.needle.length_m, m.state.free_length_m)
+        return self.observe(m.points(arcs), rng), arcs
+
     def observe(self, true_points_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Triangulated measurement of ``true_points_m`` (k, 3), m: front view (y, z), side view (x, z)."""
         p = np.asarray(true_points_m, float).reshape(-1, 3)

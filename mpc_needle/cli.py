@@ -1,4 +1,4 @@
-"""Command-line interface: ``mpc-needle {shape,codegen,bench,fit-kt,track,target,compare}``."""
+"""Command-line interface: ``mpc-needle {shape,codegen,bench,fit-kt,track,target,compare,sweep}``."""
 
 from __future__ import annotations
 
@@ -233,14 +233,14 @@ def cmd_track(args: argparse.Namespace) -> int:
         raise ParameterError("--seeds", args.seeds, "1 <= N <= 1000")
     base = TrackingSettings(seed=args.seed, rates_hz=args.rates, motion_model=args.motion_model,
                             insertion_depth_m=args.depth, phantom=PhantomSettings(motion=args.motion))
+    from .progress import progress
+
     funs = load_experiment_functions(base)
     results = []
-    for i in range(args.seeds):
-        s = dataclasses.replace(base, seed=args.seed + i)
-        results.append(run_tracking(s, functions=funs))
-        if not args.json and args.seeds > 1:
-            print(f"seed {s.seed}: K_T = {results[-1].phantom.stiffness_n_per_m2:.0f} N/m², "
-                  f"{results[-1].seconds:.1f} s", file=sys.stderr)
+    with progress(args.seeds, args.quiet or args.json or args.seeds == 1, "track") as bar:
+        for i in range(args.seeds):
+            results.append(run_tracking(dataclasses.replace(base, seed=args.seed + i), functions=funs))
+            bar.update(1)
     summary = summarise(results)
     if args.out:
         written = save_tracking(results, args.out)
@@ -279,10 +279,16 @@ def cmd_target(args: argparse.Namespace) -> int:
     from .targeting_output import save_targeting
 
     settings = _targeting_settings(args)
+    if args.animate and not args.animate.lower().endswith(".gif"):
+        raise ParameterError("--animate", args.animate, "a .gif file name")
     result = run_targeting(settings)
     summary = result.summary()
     if args.out:
         written = save_targeting(result, args.out)
+    if args.animate:
+        from .targeting_plots import animate_targeting
+
+        animate_targeting(result, args.animate)
     if args.json:
         print(json.dumps(summary, allow_nan=False))
         return 0
@@ -310,7 +316,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     base = _targeting_settings(args)
     settings = ComparisonSettings(seeds=args.seeds, motions=motions, workers=args.workers, base=base)
     t0 = time.perf_counter()
-    result = run_comparison(settings)
+    result = run_comparison(settings, quiet=args.quiet or args.json)
     if args.out:
         written = save_comparison(result, args.out)
     if args.json:
@@ -321,6 +327,44 @@ def cmd_compare(args: argparse.Namespace) -> int:
     print(format_markdown(result))
     if args.out:
         print("wrote " + ", ".join(p.name for p in written) + f" to {args.out}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import make_report
+
+    written = make_report(args.dir)
+    print(f"wrote {written[0]}" + (f" and {len(written) - 1} figures" if len(written) > 1 else ""))
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import format_summary, read_results, run_sweep, summarise_rows
+    from .sweep_spec import load_sweep
+
+    spec = load_sweep(args.spec)
+    if args.workers is not None and not 1 <= args.workers <= 256:
+        raise ParameterError("--workers", args.workers, "1 <= N <= 256")
+    if args.bench:
+        from .sweep import bench_engines
+
+        res = bench_engines(spec)
+        if args.json:
+            print(json.dumps(res))
+        else:
+            for k, v in res.items():
+                print(f"{k:<34} {v:10.3f}")
+        return 0
+    out = args.out or f"sweep-{spec.name}"
+    run = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, dask_local=args.dask_local,
+                    resume=args.resume, series=args.series, quiet=args.quiet)
+    if args.json:
+        print(json.dumps({"ran": run.ran, "skipped": run.skipped, "failed": run.failed, "seconds": run.seconds,
+                          "engine": run.engine, "summary": summarise_rows(read_results(out))}, allow_nan=False))
+        return 0
+    print(f"sweep {spec.name}: {run.total} trials, {run.ran} run ({run.failed} failed), {run.skipped} skipped "
+          f"as finished, {run.seconds:.1f} s on {run.engine}; results in {out}/")
+    print(format_summary(summarise_rows(read_results(out))))
     return 0
 
 
@@ -359,6 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", type=_finite_float("--depth"), default=0.10, help="insertion depth, m [%(default)s]")
     p.add_argument("--out", metavar="DIR", help="write figures (Fig. 3, Fig. 4), .npz time series and JSON")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_track)
 
     p = sub.add_parser("target", help="closed-loop targeting run (paper Section III-C, and MPC)")
@@ -373,8 +418,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="UKF process model [%(default)s]")
     p.add_argument("--robot", default="needle-holder-6dof", help="robot parameter file [%(default)s]")
     p.add_argument("--out", metavar="DIR", help="write Fig. 5, paths, velocity figures, .npz and JSON")
+    p.add_argument("--animate", metavar="FILE.gif", help="save an animation of the insertion (two views)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_target)
+
+    p = sub.add_parser("report", help="Markdown report with tables and figures from saved results")
+    p.add_argument("dir", help="a directory written by track, target, compare or sweep (--out)")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("compare", help="reactive vs predictive, UKF on/off, 30/1 Hz, per motion (the main job)")
     p.add_argument("--seeds", type=int, default=2, help="seeds per configuration [%(default)s]")
@@ -386,7 +436,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", default="compare-results",
                    help="write compare.md, compare.json and Fig. 5 per motion [%(default)s]")
     p.add_argument("--json", action="store_true", help="print the configurations as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("sweep", help="a grid of seeded targeting trials from a TOML file")
+    p.add_argument("spec", help="sweep file (see sims/sweep-smoke.toml)")
+    p.add_argument("--workers", type=int, help="local process pool size [CPU count]")
+    eng = p.add_mutually_exclusive_group()
+    eng.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask scheduler (tcp://host:port)")
+    eng.add_argument("--dask-local", type=int, metavar="N", help="start a Dask LocalCluster of N workers")
+    p.add_argument("--out", metavar="DIR", help="results directory [sweep-<name>]")
+    p.add_argument("--resume", action="store_true", help="continue a sweep, skipping finished trials")
+    p.add_argument("--series", action="store_true", help="also save each trial's time series (.npz)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--bench", action="store_true",
+                   help="measure throughput: local pool with 1 and 2 workers, Dask LocalCluster with 2")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("fit-kt", help="fit K_T to a measured tip deflection curve")
     _add_model_args(p)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -18,6 +18,7 @@ import numpy as np
 
 from .errors import ParameterError
 from .motion_profiles import PROFILES
+from .progress import progress
 from .provenance import provenance, to_jsonable
 from .targeting import CONTROLLERS, TargetingSettings, run_targeting
 
@@ -87,8 +88,8 @@ def _run(settings: TargetingSettings) -> dict:
     return out
 
 
-def run_comparison(settings: ComparisonSettings | None = None) -> dict:
-    """Run every trial and aggregate per configuration.
+def run_comparison(settings: ComparisonSettings | None = None, quiet: bool = False) -> dict:
+    """Run every trial and aggregate per configuration (``quiet``: no progress bar).
 
     Returns
     -------
@@ -100,11 +101,22 @@ def run_comparison(settings: ComparisonSettings | None = None) -> dict:
     s = settings or ComparisonSettings()
     trials = s.trials()
     workers = min(s.workers, os.cpu_count() or 1, len(trials))
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            rows = list(pool.map(_run, trials, chunksize=1))
-    else:
-        rows = [_run(t) for t in trials]
+
+    rows: list = [None] * len(trials)
+    with progress(len(trials), quiet, "compare") as bar:
+        def done(i: int, row: dict) -> None:
+            rows[i] = row
+            bar.update(1)
+            bar.set_postfix(failed=sum(1 for r in rows if r is not None and "error" in r))
+
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futures = {pool.submit(_run, t): i for i, t in enumerate(trials)}
+                for f in as_completed(futures):
+                    done(futures[f], f.result())
+        else:
+            for i, t in enumerate(trials):
+                done(i, _run(t))
     configs = []
     failed = [r for r in rows if "error" in r]
     for key, group in itertools.groupby(rows, key=lambda r: (r["motion"], r["controller"], r["ukf"], r["rate_hz"])):
@@ -160,15 +172,15 @@ def _peak_fractions(rows: list[dict], robot: str) -> dict:
 
 def format_markdown(result: dict) -> str:
     """The comparison table as Markdown (one row per configuration)."""
-    lines = ["| motion | controller | UKF | imaging | error (mm) mean ± std | max | success < 1 mm | "
+    lines = ["| motion | controller | UKF | imaging | error (mm) mean ± std | median | max | success < 1 mm | "
              "max stretch (mm) | base path (mm) | peak v / a / j (of limit) | model tip error (mm) | "
              "controller ms median / p95 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in result["configurations"]:
         e = c["targeting_error_mm"]
         lines.append(
             f"| {c['motion']} | {c['controller']} | {'on' if c['ukf'] else 'off'} | {c['rate_hz']:g} Hz | "
-            f"{e['mean']:.2f} ± {e['std']:.2f} | {e['max']:.2f} | {100 * c['success_rate']:.0f} % | "
+            f"{e['mean']:.2f} ± {e['std']:.2f} | {e['median']:.2f} | {e['max']:.2f} | {100 * c['success_rate']:.0f} % | "
             f"{c['max_tissue_stretch_mm']['mean']:.2f} (max {c['max_tissue_stretch_mm']['max']:.2f}) | "
             f"{c['base_path_length_mm']:.1f} | {c['peak_fraction_of_limit']['velocity']:.2f} / "
             f"{c['peak_fraction_of_limit']['acceleration']:.2f} / {c['peak_fraction_of_limit']['jerk']:.2f}"

@@ -267,6 +267,10 @@ class NeedleModel:
         self._position, self._rotation = p, R
         return self._solve(p, R, L_free)
 
+    def step(self, position: np.ndarray, rotation: np.ndarray) -> ShapeState:
+        """The uniform verb of the simulation loop: same as :meth:`update`."""
+        return self.update(position, rotation)
+
     def _stiffness(self, l_m: np.ndarray) -> np.ndarray | float:
         if self._uniform_k is not None:
             return self._uniform_k

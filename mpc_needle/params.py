@@ -171,6 +171,12 @@ class TissueParams:
                        for la in self.layers)
         return TissueParams(self.name, layers, self.youngs_modulus_pa)
 
+    def scaled(self, factor: float) -> "TissueParams":
+        """Copy with every layer's K_T (and its spread) multiplied by ``factor``."""
+        layers = tuple(TissueLayer(la.stiffness_n_per_m2 * factor, la.thickness_m, la.name,
+                                   la.stiffness_std_n_per_m2 * factor) for la in self.layers)
+        return TissueParams(self.name, layers, self.youngs_modulus_pa)
+
     @property
     def boundaries_m(self) -> np.ndarray:
         """Depths l (m) at which a new layer starts, excluding l = 0."""
@@ -276,13 +282,19 @@ def _resolve(kind: str, name_or_path: str | Path) -> Path:
     return path
 
 
-def _read(path: Path, table: str, allowed: set[str], required: set[str]) -> dict[str, Any]:
+def read_toml(path: Path) -> dict[str, Any]:
+    """Parse a TOML file (data only, nothing executed); unreadable or malformed files are a ParameterError."""
     src = str(path)
     try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
+        with Path(path).open("rb") as fh:
+            return tomllib.load(fh)
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise ParameterError("file", src, f"a readable TOML file ({exc})", src) from None
+
+
+def _read(path: Path, table: str, allowed: set[str], required: set[str]) -> dict[str, Any]:
+    src = str(path)
+    data = read_toml(path)
     extra = set(data) - {table}
     if extra or table not in data:
         raise ParameterError("table", sorted(data), f"exactly one table [{table}]", src)

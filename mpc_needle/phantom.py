@@ -6,7 +6,8 @@ It is deliberately not the estimator's model:
   0.5 mm cut path, against 1 cm / order 3 / 1 mm);
 * its own K_T, drawn per seed from the spread the paper measured over
   insertions at different places of the phantom (3203 ± 1614 N/m²,
-  truncated below at 500 N/m²);
+  truncated below at 500 N/m²); for a layered tissue the first layer's K_T
+  is drawn from its spread and every layer is scaled by the same factor;
 * a lateral motion from :mod:`mpc_needle.motion_profiles`, which no
   estimator motion model matches.
 
@@ -49,6 +50,9 @@ class PhantomSettings:
         Bevel side in the base frame at the start.
     max_offset_m : float
         ``manual`` profile: largest translation, m.
+    stiffness_n_per_m2 : float or None
+        The phantom's (first layer's) K_T, N/m²; None draws it from the
+        tissue file's spread.
     motion_until_s : float or None
         ``manual`` profile: no move starts after this time, s.
     """
@@ -61,10 +65,14 @@ class PhantomSettings:
     bevel_direction: str = "+y"
     max_offset_m: float = 0.01
     motion_until_s: float | None = None
+    stiffness_n_per_m2: float | None = None
 
     def __post_init__(self) -> None:
         if self.motion not in PROFILES:
             raise ParameterError("motion", self.motion, " | ".join(PROFILES), "phantom")
+        k = self.stiffness_n_per_m2
+        if k is not None and not (isinstance(k, (int, float)) and math.isfinite(k) and STIFFNESS_FLOOR <= k <= 1e6):
+            raise ParameterError("stiffness_n_per_m2", k, f"{STIFFNESS_FLOOR:g} <= K_T <= 1e6 N/m², or omitted", "phantom")
 
 
 @dataclass(frozen=True)
@@ -104,9 +112,14 @@ class Phantom:
         base_tissue: TissueParams = load_tissue(s.tissue)
         layer = base_tissue.layers[0]
         kt = -math.inf
-        while kt < STIFFNESS_FLOOR:
+        while kt < STIFFNESS_FLOOR:  # drawn in every case, so that the motion draw does not depend on it
             kt = float(rng.normal(layer.stiffness_n_per_m2, layer.stiffness_std_n_per_m2))
-        self.tissue = base_tissue.with_stiffness(kt)
+        if s.stiffness_n_per_m2 is not None:
+            kt = float(s.stiffness_n_per_m2)
+        if len(base_tissue.layers) == 1:
+            self.tissue = base_tissue.with_stiffness(kt)
+        else:
+            self.tissue = base_tissue.scaled(kt / layer.stiffness_n_per_m2)
         kwargs = {}
         if s.motion == "manual":
             kwargs = {"max_offset_m": s.max_offset_m, "active_until_s": s.motion_until_s}
@@ -127,6 +140,10 @@ class Phantom:
         """Advance to time ``t_s``: the phantom takes its profile's translation, the base the given pose."""
         self.model.tissue_offset = self.profile.at(t_s)
         self.model.update(position, rotation)
+
+    def step(self, t_s: float, position: np.ndarray, rotation: np.ndarray) -> None:
+        """The uniform verb of the simulation loop: same as :meth:`move`."""
+        self.move(t_s, position, rotation)
 
     @property
     def tip(self) -> np.ndarray:

@@ -41,7 +41,7 @@ import scipy.sparse as sps
 
 from .errors import ParameterError
 from .model import NeedleModel
-from .reactive_control import ReactiveController
+from .reactive_control import ReactiveController, StepRecord
 from .geometry import exp_so3, skew
 from .robot import RobotParams
 from .tissue_stretch import lateral_basis, station_depths, stretch_jacobian, stretch_vectors
@@ -99,11 +99,11 @@ class PredictiveSettings:
     stretch_stations: int = 5
     stretch_jacobian_every: int = 5
     axis_error_scale_m: float = 1e-3
-    terminal_weight: float = 5.0
+    terminal_weight: float = 20.0
     speed_scale_m_s: float = 2e-3
     rate_scale_rad_s: float = 0.1
     effort_weight: float = 0.05
-    smoothness_weight: float = 0.5
+    smoothness_weight: float = 0.05
     roll_weight: float = 1.0
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
@@ -146,31 +146,6 @@ class QPData:
     A: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
-
-
-@dataclass(frozen=True)
-class StepRecord:
-    """What one controller step did.
-
-    Attributes
-    ----------
-    command : ndarray, shape (6,)
-        The base screw sent to the robot.
-    status : str
-        OSQP status ("solved", ...) or "fallback: <why>".
-    iterations : int
-    solve_ms, step_ms : float
-        OSQP solve time and the whole step (rollout, linearisation, QP), ms.
-    predicted_axis_error_m : float
-        Transversal distance predicted at the end of the horizon, m.
-    """
-
-    command: np.ndarray
-    status: str
-    iterations: int
-    solve_ms: float
-    step_ms: float
-    predicted_axis_error_m: float
 
 
 class PredictiveController:

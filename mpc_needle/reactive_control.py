@@ -10,6 +10,7 @@ base rotation costs as much as ``rotation_scale_m`` m/s of translation.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +52,31 @@ class ReactiveSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and lo <= v <= hi):
                 raise ParameterError(name, v, f"{lo:g} <= value <= {hi:g}", "reactive controller")
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """What one controller step did.
+
+    Attributes
+    ----------
+    command : ndarray, shape (6,)
+        The base screw sent to the robot.
+    status : str
+        "reactive", or the OSQP status ("solved", ...) or "fallback: <why>".
+    iterations : int
+    solve_ms, step_ms : float
+        OSQP solve time and the whole step (rollout, linearisation, QP), ms.
+    predicted_axis_error_m : float
+        Transversal distance predicted at the end of the horizon, m.
+    """
+
+    command: np.ndarray
+    status: str
+    iterations: int
+    solve_ms: float
+    step_ms: float
+    predicted_axis_error_m: float
 
 
 def bevel_misalignment(model: NeedleModel, target_m: np.ndarray) -> tuple[float, float]:
@@ -106,3 +132,10 @@ class ReactiveController:
         if not np.all(np.isfinite(V)):
             raise FloatingPointError("reactive command is not finite")
         return V
+
+    def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray | None = None,
+             offset_at=None) -> StepRecord:
+        """One control step with the same call as :meth:`PredictiveController.step` (the extra arguments are unused)."""
+        t0 = time.perf_counter()
+        V = self.command(model, target_m)
+        return StepRecord(V, "reactive", 0, 0.0, 1e3 * (time.perf_counter() - t0), math.nan)

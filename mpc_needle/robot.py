@@ -234,6 +234,10 @@ class Robot:
         self._peak_v, self._peak_a, self._peak_j = np.array(pv), np.array(pa), np.array(pj)
         self._path, self._angle = path, angle
 
+    def step(self, duration_s: float) -> None:
+        """Advance the servo loop by ``duration_s`` (the uniform verb of the simulation loop; see :meth:`advance`)."""
+        self.advance(duration_s)
+
     def stats(self) -> MotionStats:
         """Peaks so far and whether they respect the limits."""
         p = self.params

@@ -28,16 +28,20 @@ from .cameras import StereoTracker
 from .codegen import ModelFunctions
 from .errors import ParameterError
 from .estimator import EstimatorSettings, TissueMotionEstimator
+from .estimator_settings import MOTION_MODELS
+from .motion_profiles import PROFILES
 from .model import NeedleModel
-from .params import Discretisation, load_needle, load_tissue
+from .params import Discretisation, load_needle
 from .phantom import Phantom, PhantomDraw, PhantomSettings
 from .predictive_control import PredictiveController, PredictiveSettings
 from .reactive_control import ReactiveController, ReactiveSettings
 from .robot import Robot, load_robot
 from .tissue_stretch import lateral_basis, max_lateral_stretch
-from .tracking import TrackingSettings, load_experiment_functions, process_variance_for
+from .tracking import TrackingSettings, estimator_tissue, load_experiment_functions, process_variance_for
 
 CONTROLLERS = ("reactive", "predictive")
+#: The phantom's cut path is saved every this many control periods (for animations).
+CUT_PATH_EVERY = 10
 
 
 @dataclass(frozen=True)
@@ -105,6 +109,12 @@ class TargetingSettings:
         src = "target"
         if self.controller not in CONTROLLERS:
             raise ParameterError("controller", self.controller, " | ".join(CONTROLLERS), src)
+        if self.motion not in PROFILES:
+            raise ParameterError("motion", self.motion, " | ".join(PROFILES), src)
+        if self.motion_model not in MOTION_MODELS:
+            raise ParameterError("motion_model", self.motion_model, " | ".join(MOTION_MODELS), src)
+        if not isinstance(self.ukf, bool):
+            raise ParameterError("ukf", self.ukf, "true | false", src)
         if not (isinstance(self.seed, (int, np.integer)) and 0 <= self.seed < 2 ** 63):
             raise ParameterError("seed", self.seed, "an integer >= 0", src)
         if not (math.isfinite(self.control_rate_hz) and 1.0 <= self.control_rate_hz <= 1000.0):
@@ -165,12 +175,15 @@ class TargetingResult:
         ``measured_tips_m``, ``true_offsets_m``, ``estimated_offsets_m``,
         ``axis_distance_measured_m`` and ``axis_distance_model_m`` (the paper's
         Fig. 5 quantity), ``depth_m``, ``stretch_m`` (phantom), ``controller_ms``
-        (whole step), ``qp_iterations`` and ``qp_solve_ms`` (OSQP).
+        (whole step), ``qp_iterations`` and ``qp_solve_ms`` (OSQP), and
+        ``needle_points_m`` (the phantom's needle at 40 arc lengths, (K, 40, 3)).
     qp_status : tuple of str
         Controller status per step ("solved", "fallback: …", "reactive", "stopped").
     motion : dict
         Robot motion statistics (peaks, path, limits respected).
     target_m : ndarray
+    cut_paths : tuple of (float, ndarray)
+        The phantom's rest cut path (world, m) every ``CUT_PATH_EVERY`` control periods, with its time (s).
     seconds : float
         Wall time, s.
     """
@@ -185,6 +198,7 @@ class TargetingResult:
     qp_status: tuple
     motion: dict
     target_m: np.ndarray
+    cut_paths: tuple
     seconds: float
 
     def summary(self) -> dict:
@@ -262,7 +276,7 @@ def run_targeting(settings: TargetingSettings | None = None,
     plant = Phantom(replace(s.phantom, motion=s.motion, duration_s=t_end + 1.0, motion_until_s=until), seed=s.seed,
                     functions=plant_funs)
     needle = plant.needle
-    tissue = load_tissue(s.phantom.tissue).with_stiffness(s.model_stiffness_n_per_m2)
+    tissue = estimator_tissue(s.phantom.tissue, s.model_stiffness_n_per_m2)
     model = NeedleModel(needle, tissue, s.discretisation, bevel_direction=s.phantom.bevel_direction,
                         functions=est_funs)
     robot_params = load_robot(s.robot)
@@ -285,11 +299,14 @@ def run_targeting(settings: TargetingSettings | None = None,
     L = needle.length_m
     keys = ("times_s", "base_positions_m", "base_velocity", "command", "true_tips_m", "model_tips_m",
             "measured_tips_m", "true_offsets_m", "estimated_offsets_m", "axis_distance_measured_m",
-            "axis_distance_model_m", "depth_m", "stretch_m", "controller_ms", "qp_iterations", "qp_solve_ms")
+            "axis_distance_model_m", "depth_m", "stretch_m", "controller_ms", "qp_iterations", "qp_solve_ms",
+            "needle_points_m")
     rec: dict = {k: [] for k in keys}
     statuses = []
     t_img = None
     bias = np.zeros(3)  # low-pass of measured minus model tip (offset-free control)
+    shape_s = np.linspace(0.0, L, 40)
+    cut_paths: list = []
     k = 0
     end_reason = "time limit"
     while True:
@@ -326,6 +343,9 @@ def run_targeting(settings: TargetingSettings | None = None,
         rec["axis_distance_model_m"].append(axis_distance(mst.tip, mst.tip_direction, target))
         rec["depth_m"].append(depth)
         rec["stretch_m"].append(max_lateral_stretch(plant.model))
+        rec["needle_points_m"].append(plant.model.points(shape_s))
+        if k % CUT_PATH_EVERY == 0:
+            cut_paths.append((t, plant.model.cut_path_points()[1]))
         if depth >= s.target_depth_m or t >= t_end:
             if depth >= s.target_depth_m:
                 end_reason = "target depth reached"
@@ -365,4 +385,4 @@ def run_targeting(settings: TargetingSettings | None = None,
     depth_err = float(normal @ (true_tip - target))
     reached = end_reason == "target depth reached" and err < 1e-3
     return TargetingResult(s, plant.draw, err, depth_err, reached, end_reason, series, tuple(statuses), motion, target,
-                           time.perf_counter() - t_wall)
+                           tuple(cut_paths), time.perf_counter() - t_wall)

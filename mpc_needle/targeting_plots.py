@@ -90,3 +90,55 @@ def plot_robot_velocity(result: TargetingResult, ax: Sequence[Axes] | None = Non
     axes[0].set_title("robot velocity (solid: ruckig output, dotted: command, dashed: limits)")
     axes[1].set_xlabel("time (s)")
     return fig
+
+
+def animate_targeting(result: TargetingResult, path: str, fps: int = 8, every: int = 15) -> str:
+    """Save a GIF of the insertion: needle, rest cut path, target and tissue displacement, in two views.
+
+    One frame every ``every`` control periods, played at ``fps`` frames/s (Pillow writer).  Returns the path.
+    """
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    s = result.series
+    pts = s["needle_points_m"] * 1e3
+    g = result.target_m * 1e3
+    times = s["times_s"]
+    cuts = result.cut_paths
+    fig = Figure(figsize=(8.0, 5.0), layout="constrained")
+    axes = fig.subplots(1, 2)
+    lo = np.minimum(pts[..., :2].min(axis=(0, 1)), g[:2]) - 2.0
+    hi = np.maximum(pts[..., :2].max(axis=(0, 1)), g[:2]) + 2.0
+    artists = []
+    for a, c, name in ((axes[0], 1, "y"), (axes[1], 0, "x")):
+        needle, = a.plot([], [], color="0.2", lw=2, label="needle")
+        cut, = a.plot([], [], color="tab:green", lw=1, ls="--", label="rest cut path")
+        a.plot([g[c]], [g[2]], "x", color="tab:red", ms=10, mew=2, label="target")
+        a.axhline(0.0, color="tab:brown", lw=0.8)
+        a.set_xlim(lo[c], hi[c])
+        a.set_ylim(g[2] + 10.0, -130.0)
+        a.set_xlabel(f"{name} (mm)")
+        a.set_ylabel("z (mm)")
+        a.set_title(f"{'front' if c == 1 else 'side'} view")
+        a.grid(True, alpha=0.3)
+        artists.append((needle, cut, c))
+    axes[0].legend(fontsize="x-small", loc="lower left")
+    text = fig.suptitle("")
+    frames = list(range(0, len(times), every)) + [len(times) - 1]
+
+    def draw(i: int):
+        cut_pts = None
+        for t_c, p in cuts:
+            if t_c <= times[i] + 1e-9:
+                cut_pts = p
+        off = s["true_offsets_m"][i] * 1e3
+        for needle, cut, c in artists:
+            needle.set_data(pts[i, :, c], pts[i, :, 2])
+            if cut_pts is not None and len(cut_pts):
+                cut.set_data(cut_pts[:, c] * 1e3, cut_pts[:, 2] * 1e3)
+        text.set_text(f"t = {times[i]:.1f} s, depth {s['depth_m'][i] * 1e3:.1f} mm, tissue moved "
+                      f"({off[0]:+.1f}, {off[1]:+.1f}) mm")
+        return [a for n, cu, _ in artists for a in (n, cu)] + [text]
+
+    anim = FuncAnimation(fig, draw, frames=frames, blit=False)
+    anim.save(path, writer=PillowWriter(fps=fps))
+    return path

@@ -38,7 +38,7 @@ from .errors import ParameterError
 from .estimator import MOTION_MODELS, EstimatorSettings, TissueMotionEstimator
 from .layout import ShapeLayout
 from .model import NeedleModel
-from .params import Discretisation, load_needle, load_tissue
+from .params import Discretisation, TissueParams, load_needle, load_tissue
 from .phantom import Phantom, PhantomDraw, PhantomSettings
 
 CASES = {
@@ -403,7 +403,7 @@ def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettin
         pred_err = np.linalg.norm(tips[pred_frames + look] - rec.measured_tips_m[pred_frames + look], axis=1)
         return _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, tuple(np.zeros((0, 3)) for _ in snaps),
                        rejected_frames, 0, t_start)
-    tissue = load_tissue(s.phantom.tissue).with_stiffness(s.model_stiffness_n_per_m2)
+    tissue = estimator_tissue(s.phantom.tissue, s.model_stiffness_n_per_m2)
     model = NeedleModel(needle, tissue, s.discretisation, bevel_direction=s.phantom.bevel_direction,
                         functions=functions)
     uses_ukf, corrects = case in (4, 5), case in (3, 5)
@@ -461,6 +461,13 @@ def _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, cuts, reje
             raise FloatingPointError(f"case {case}: non-finite {name}")
     return CaseRun(case, float(rate_hz), tips, offsets, pos, pos_true, pred_frames, pred_err, cuts, rejected_frames,
                    int(rejected_frames.sum()), int(repairs), time.perf_counter() - t_start)
+
+
+def estimator_tissue(name: str, stiffness_n_per_m2: float) -> TissueParams:
+    """The estimator model's tissue: a single-layer file gets ``stiffness_n_per_m2`` (paper: 3202);
+    a layered one keeps its nominal layers."""
+    tissue = load_tissue(name)
+    return tissue.with_stiffness(stiffness_n_per_m2) if len(tissue.layers) == 1 else tissue
 
 
 def load_experiment_functions(settings: TrackingSettings) -> tuple[ModelFunctions, ModelFunctions]:

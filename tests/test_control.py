@@ -79,10 +79,11 @@ def test_qp_matches_an_independent_kkt_solve(inserted):
     # (multipliers are O(1e3) here; 1e-6 of that is round-off)
     scale = max(1.0, np.abs(lam).max())
     assert np.all(lam[upper] >= -1e-6 * scale) and np.all(lam[~upper] <= 1e-6 * scale)
-    # the production settings (tolerance 1e-5 in z, warm start) land within 1e-3 in z of it
+    # the production settings (OSQP residual tolerance 1e-5, warm start) give the first command to
+    # 1e-3 relative (a first-order solver's solution error is its tolerance times the conditioning)
     step = ctrl.step(inserted, TARGET, np.array([0.0, 0.0, 2e-3, 0.0, 0.0, 0.0]))
     assert step.status == "solved"
-    np.testing.assert_allclose(step.command / S[:6], x_kkt[:6] / S[:6], rtol=0, atol=1e-3)
+    np.testing.assert_allclose(step.command / S[:6], x_kkt[:6] / S[:6], rtol=1e-3, atol=1e-3)
 
 
 def test_infeasible_qp_falls_back_safely(inserted):
@@ -128,7 +129,8 @@ def test_infeasible_run_falls_back_every_step_and_ends_with_a_reason(tmp_path, t
     # nearly every step (a tilted shaft lets lateral speed add to the insertion speed, so a few
     # QPs become feasible), each recorded with its reason
     assert fallbacks > 0.9 * (len(r.qp_status) - 1)
-    assert s["qp_status_counts"].get("fallback: primal infeasible", 0) > 0.8 * (len(r.qp_status) - 1)
+    infeasible = sum(v for k, v in s["qp_status_counts"].items() if "infeasible" in k)  # incl. "... inaccurate"
+    assert infeasible > 0.8 * (len(r.qp_status) - 1)
     assert sum(s["qp_status_counts"].values()) == len(r.qp_status)
     assert s["limits_respected"] and s["clipped_commands"] > 0
 

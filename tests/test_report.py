@@ -1,0 +1,49 @@
+"""``report`` from saved results, and the insertion animation (checked via matplotlib objects and the file)."""
+
+from dataclasses import replace
+
+import pytest
+
+from mpc_needle.cli import main
+from mpc_needle.report import make_report, plot_error_distribution
+from mpc_needle.targeting import TargetingSettings, run_targeting
+from mpc_needle.targeting_output import save_targeting
+
+SHORT = replace(TargetingSettings(controller="reactive", motion="manual", seed=1), target_depth_m=0.02,
+                target_lateral_m=0.002)
+
+
+@pytest.fixture(scope="module")
+def short_run(tracking_functions):
+    return run_targeting(SHORT, functions=tracking_functions)
+
+
+def test_report_from_target_and_compare_results(tmp_path, short_run):
+    save_targeting(short_run, tmp_path)
+    from mpc_needle.comparison import ComparisonSettings, run_comparison, save_comparison
+    res = run_comparison(ComparisonSettings(seeds=2, motions=("still",), controllers=("reactive",), ukf=(True,),
+                                            rates_hz=(30.0,), workers=1, base=replace(SHORT, motion="still")),
+                         quiet=True)
+    save_comparison(res, tmp_path)
+    written = make_report(tmp_path)
+    text = (tmp_path / "report.md").read_text()
+    assert "## Targeting runs" in text and "## Controller comparison" in text
+    assert "target-reactive-ukf-30hz-manual-seed1-fig5.png" in text
+    assert (tmp_path / "report_compare_errors.png") in written
+    assert main(["report", str(tmp_path / "nothing-here")]) == 2
+
+
+def test_error_distribution_plot_is_labelled():
+    fig = plot_error_distribution({"a": [0.1, 0.3, 0.2], "b": [1.2, 0.9]})
+    ax = fig.axes[0]
+    assert ax.get_ylabel() == "targeting error (mm)" and ax.get_xlabel() == "configuration"
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["a", "b"]
+
+
+def test_animation_writes_a_gif(tmp_path, short_run):
+    from PIL import Image
+
+    from mpc_needle.targeting_plots import animate_targeting
+    path = animate_targeting(short_run, str(tmp_path / "a.gif"), every=60)
+    with Image.open(path) as im:
+        assert im.n_frames == len(range(0, len(short_run.series["times_s"]), 60)) + 1
