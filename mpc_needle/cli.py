@@ -281,6 +281,12 @@ def cmd_target(args: argparse.Namespace) -> int:
     settings = _targeting_settings(args)
     if args.animate and not args.animate.lower().endswith(".gif"):
         raise ParameterError("--animate", args.animate, "a .gif file name")
+    if args.animate:
+        from pathlib import Path
+
+        parent = Path(args.animate).resolve().parent
+        if not parent.is_dir():
+            raise ParameterError("--animate", args.animate, f"a file in an existing directory ({parent} is missing)")
     result = run_targeting(settings)
     summary = result.summary()
     if args.out:
@@ -360,11 +366,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                     resume=args.resume, series=args.series, quiet=args.quiet)
     if args.json:
         print(json.dumps({"ran": run.ran, "skipped": run.skipped, "failed": run.failed, "seconds": run.seconds,
-                          "engine": run.engine, "summary": summarise_rows(read_results(out))}, allow_nan=False))
+                          "engine": run.engine, "summary": summarise_rows(read_results(out, spec))}, allow_nan=False))
         return 0
     print(f"sweep {spec.name}: {run.total} trials, {run.ran} run ({run.failed} failed), {run.skipped} skipped "
           f"as finished, {run.seconds:.1f} s on {run.engine}; results in {out}/")
-    print(format_summary(summarise_rows(read_results(out))))
+    print(format_summary(summarise_rows(read_results(out, spec))))
     return 0
 
 

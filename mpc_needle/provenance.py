@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-PACKAGES = ("mpc-needle", "casadi", "numpy", "scipy", "osqp", "ruckig", "filterpy", "matplotlib")
+PACKAGES = ("mpc-needle", "casadi", "numpy", "scipy", "osqp", "ruckig", "filterpy", "matplotlib", "tqdm", "pillow",
+            "distributed")
 
 
 def package_versions() -> dict[str, str]:

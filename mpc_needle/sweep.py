@@ -73,6 +73,20 @@ def run_trial(trial: Trial, series_dir: str | None = None) -> dict:
     return row
 
 
+def _repair(path: Path) -> None:
+    """Cut a results table back to its last complete row (a sweep killed mid-write leaves half a line)."""
+    if not path.is_file():
+        return
+    text = path.read_text()
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    lines = text.splitlines(keepends=True)
+    if lines:
+        n = len(next(csv.reader([lines[0]])))
+        text = "".join([lines[0]] + [ln for ln in lines[1:] if len(next(csv.reader([ln]))) == n])
+    path.write_text(text)
+
+
 def _finished(path: Path) -> set[str]:
     if not path.is_file():
         return set()
@@ -118,7 +132,8 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
     resume : bool
         Keep ``results.csv`` and skip its trials; otherwise an existing table is an error.
     series : bool
-        Also save each trial's time series as ``trials/<id>.npz``.
+        Also save each trial's time series as ``trials/<id>.npz`` (written by the worker: with
+        ``scheduler``, on the workers' file system, so use a shared one).
     quiet : bool
         No progress bar (it is also off when stderr is not a terminal).
     """
@@ -130,16 +145,21 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
     if scheduler and dask_local:
         raise ParameterError("--scheduler", scheduler, "either --scheduler or --dask-local, not both")
     trials = spec.trials()
+    if resume:
+        _repair(table_path)
     done = _finished(table_path)
     todo = [t for t in trials if t.trial_id not in done]
     series_dir = str(out / "trials") if series else None
-    (out / "sweep.json").write_text(json.dumps({"spec": to_jsonable(spec), "provenance": provenance()}, indent=1,
-                                               default=to_jsonable))
+    meta_path = out / "sweep.json"
+    runs = json.loads(meta_path.read_text()).get("runs", []) if resume and meta_path.exists() else []
+    runs.append({"provenance": provenance(), "resume": resume, "trials_to_run": len(todo)})
+    meta_path.write_text(json.dumps({"spec": to_jsonable(spec), "trial_ids": [t.trial_id for t in trials],
+                                     "runs": runs}, indent=1, default=to_jsonable))
     table = _Table(table_path)
     bar = progress(len(trials), quiet, "sweep")
     bar.update(len(trials) - len(todo))
     failed = 0
-    t0 = time.perf_counter()
+    clock = {"t0": time.perf_counter()}
     engine = "local"
 
     def record(row: dict) -> None:
@@ -150,27 +170,41 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
         bar.set_postfix(failed=failed)
 
     try:
-        if scheduler or dask_local:
-            engine = _run_dask(todo, series_dir, record, scheduler, dask_local)
+        if scheduler or dask_local is not None:
+            engine = _run_dask(todo, series_dir, record, scheduler, dask_local, clock)
         else:
             n = workers or os.cpu_count() or 1
             if n <= 1 or len(todo) <= 1:
                 for t in todo:
                     record(run_trial(t, series_dir))
             else:
-                with ProcessPoolExecutor(max_workers=min(n, len(todo))) as pool:
-                    futures = [pool.submit(run_trial, t, series_dir) for t in todo]
+                pool = ProcessPoolExecutor(max_workers=min(n, len(todo)))
+                try:
+                    futures = {pool.submit(run_trial, t, series_dir): t for t in todo}
                     for f in as_completed(futures):
-                        record(f.result())
+                        record(_result_or_error(f, futures[f]))
+                finally:  # on Ctrl-C or an error, do not run the queued trials
+                    pool.shutdown(wait=True, cancel_futures=True)
             engine = f"local ({n} workers)"
     finally:
         table.close()
         bar.close()
-    write_summary(out)
-    return SweepRun(out, len(trials), len(trials) - len(todo), len(todo), failed, time.perf_counter() - t0, engine)
+    write_summary(out, spec)
+    return SweepRun(out, len(trials), len(trials) - len(todo), len(todo), failed, time.perf_counter() - clock["t0"],
+                    engine)
 
 
-def _run_dask(todo: list[Trial], series_dir, record, scheduler: str | None, dask_local: int | None) -> str:
+def _result_or_error(future, trial: Trial) -> dict:
+    """The trial's row, or an error row if its worker died (the trial itself never raises)."""
+    try:
+        return future.result()
+    except Exception as exc:  # noqa: BLE001 - e.g. BrokenProcessPool, KilledWorker
+        return {"trial_id": trial.trial_id, **{k: "" for k in GRID_KEYS}, **trial.row_keys(), "status": "error",
+                "error": f"worker failed: {type(exc).__name__}: {exc}"[:500], "seconds": ""}
+
+
+def _run_dask(todo: list[Trial], series_dir, record, scheduler: str | None, dask_local: int | None,
+              clock: dict) -> str:
     try:
         from distributed import Client, LocalCluster
         from distributed import as_completed as dask_completed
@@ -186,9 +220,11 @@ def _run_dask(todo: list[Trial], series_dir, record, scheduler: str | None, dask
                                silence_logs=logging.ERROR)
         client, engine = Client(cluster), f"dask LocalCluster ({dask_local} workers)"
     try:
+        clock["t0"] = time.perf_counter()  # throughput excludes the cluster's start-up
         futures = [client.submit(run_trial, t, series_dir, pure=False) for t in todo]
+        by_key = {f.key: t for f, t in zip(futures, todo)}
         for f in dask_completed(futures):
-            record(f.result())
+            record(_result_or_error(f, by_key[f.key]))
     finally:
         client.close()
         if cluster is not None:
@@ -196,11 +232,23 @@ def _run_dask(todo: list[Trial], series_dir, record, scheduler: str | None, dask
     return engine
 
 
-def read_results(out_dir: str | Path) -> list[dict]:
-    """Rows of ``results.csv``, typed, sorted by (grid point, seed)."""
-    rows = []
+def _typed_grid(r: dict) -> None:
+    if r.get("rate_hz") not in ("", None):
+        r["rate_hz"] = float(r["rate_hz"])
+    if r.get("ukf") not in ("", None):
+        r["ukf"] = r["ukf"] == "True"
+    k = r.get("phantom_stiffness_n_per_m2")
+    if k not in ("", None, "drawn"):
+        r["phantom_stiffness_n_per_m2"] = float(k)
+
+
+def read_results(out_dir: str | Path, spec: SweepSpec | None = None) -> list[dict]:
+    """Rows of ``results.csv``, typed, the last one per trial.  With a spec: in its trial order, rows of
+    other trials dropped; without: sorted by grid values and seed."""
+    by_id: dict = {}
     with (Path(out_dir) / "results.csv").open(newline="") as fh:
         for r in csv.DictReader(fh):
+            _typed_grid(r)
             for k in ("seed", "clipped_commands", "ruckig_errors"):
                 r[k] = int(r[k]) if r[k] not in ("", None) else None
             for k in ("targeting_error_mm", "final_depth_error_mm", "max_tissue_stretch_mm", "base_path_length_mm",
@@ -208,8 +256,10 @@ def read_results(out_dir: str | Path) -> list[dict]:
                 r[k] = float(r[k]) if r[k] not in ("", None) else None
             for k in ("reached", "limits_respected"):
                 r[k] = r[k] == "True" if r[k] not in ("", None) else None
-            rows.append(r)
-    return sorted(rows, key=lambda r: (tuple(str(r[k]) for k in GRID_KEYS), r["seed"]))
+            by_id[r["trial_id"]] = r
+    if spec is not None:
+        return [by_id[t.trial_id] for t in spec.trials() if t.trial_id in by_id]
+    return sorted(by_id.values(), key=lambda r: (tuple((type(r[k]).__name__, r[k]) for k in GRID_KEYS), r["seed"]))
 
 
 def summarise_rows(rows: list[dict]) -> list[dict]:
@@ -227,9 +277,9 @@ def summarise_rows(rows: list[dict]) -> list[dict]:
                     "error_std_mm": _f(err.std()) if len(ok) else None,
                     "error_median_mm": _f(np.median(err)) if len(ok) else None,
                     "error_max_mm": _f(err.max()) if len(ok) else None,
-                    "success_rate": _f(np.mean([r["reached"] for r in ok])) if len(ok) else None,
+                    "success_rate": _f(np.mean([r["status"] == "ok" and bool(r["reached"]) for r in g])),  # failed = miss
                     "stretch_max_mm": _f(st.max()) if len(ok) else None,
-                    "limits_respected": all(r["limits_respected"] for r in ok)})
+                    "limits_respected": all(r["limits_respected"] for r in ok) if ok else None})
     return out
 
 
@@ -237,10 +287,10 @@ def _f(x) -> float:
     return float(x) if math.isfinite(float(x)) else None
 
 
-def write_summary(out_dir: str | Path) -> list[Path]:
+def write_summary(out_dir: str | Path, spec: SweepSpec | None = None) -> list[Path]:
     """Write ``summary.json``, ``summary.csv`` and ``summary.md`` from ``results.csv``."""
     out = Path(out_dir)
-    summary = summarise_rows(read_results(out))
+    summary = summarise_rows(read_results(out, spec))
     paths = [out / "summary.json", out / "summary.csv", out / "summary.md"]
     paths[0].write_text(json.dumps(summary, indent=1, allow_nan=False))
     if summary:
@@ -267,7 +317,8 @@ def format_summary(summary: list[dict]) -> str:
                      f" | {s['trials']} | {s['failed']} | {num(s['error_mean_mm'])} ± {num(s['error_std_mm'])} | "
                      f"{num(s['error_median_mm'])} | {num(s['error_max_mm'])} | "
                      f"{num(s['success_rate'] and 100 * s['success_rate'], '{:.0f} %')} | "
-                     f"{num(s['stretch_max_mm'])} | {'ok' if s['limits_respected'] else 'EXCEEDED'} |")
+                     f"{num(s['stretch_max_mm'])} | "
+                     f"{'n/a' if s['limits_respected'] is None else 'ok' if s['limits_respected'] else 'EXCEEDED'} |")
     return "\n".join(lines)
 
 

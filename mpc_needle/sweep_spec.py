@@ -33,7 +33,8 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 from .errors import ParameterError
-from .params import read_toml
+from .params import load_tissue, read_toml
+from .robot import load_robot
 from .phantom import PhantomSettings
 from .targeting import TargetingSettings
 
@@ -79,28 +80,33 @@ class SweepSpec:
             point = tuple(zip(keys, values))
             for seed in range(self.first_seed, self.first_seed + self.seeds):
                 settings = _settings_for(dict(point), seed, dict(self.fixed), self.source)
-                text = ",".join(f"{k}={v}" for k, v in point) + f",seed={seed}"
-                tid = hashlib.sha256(text.encode()).hexdigest()[:16]
+                # the id covers every setting, so results of an edited spec are never mixed in on --resume
+                tid = hashlib.sha256(repr(settings).encode()).hexdigest()[:16]
                 out.append(Trial(tid, point, seed, settings))
         return out
 
 
 def _settings_for(point: dict, seed: int, fixed: dict, source: str) -> TargetingSettings:
-    ph = PhantomSettings()
-    if "needle" in point:
-        ph = replace(ph, needle=point["needle"])
-    if "tissue" in point:
-        ph = replace(ph, tissue=point["tissue"])
-    k = point.get("phantom_stiffness_n_per_m2", "drawn")
-    if k != "drawn":
-        ph = replace(ph, stiffness_n_per_m2=float(k))
-    kw = {key: point[key] for key in ("motion", "controller", "ukf", "motion_model") if key in point}
-    if "rate_hz" in point:
-        kw["rate_hz"] = float(point["rate_hz"])
     try:
-        return TargetingSettings(seed=seed, phantom=ph, **kw, **fixed)
+        ph = PhantomSettings()
+        if "needle" in point:
+            ph = replace(ph, needle=point["needle"])
+        if "tissue" in point:
+            load_tissue(point["tissue"])
+            ph = replace(ph, tissue=point["tissue"])
+        k = point.get("phantom_stiffness_n_per_m2", "drawn")
+        if k != "drawn":
+            ph = replace(ph, stiffness_n_per_m2=float(k))
+        kw = {key: point[key] for key in ("motion", "controller", "ukf", "motion_model") if key in point}
+        if "rate_hz" in point:
+            kw["rate_hz"] = float(point["rate_hz"])
+        settings = TargetingSettings(seed=seed, phantom=ph, **kw, **fixed)
+        load_robot(settings.robot)
+        return settings
     except ParameterError as exc:
         raise ParameterError(exc.field, exc.value, exc.allowed, source) from None
+    except (TypeError, ValueError) as exc:  # e.g. a string where a number belongs in [fixed]
+        raise ParameterError("fixed", fixed, f"values of the right type ({exc})", source) from None
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
@@ -111,14 +117,17 @@ def load_sweep(path: str | Path) -> SweepSpec:
     extra = set(data) - {"sweep", "grid", "fixed"}
     if extra or "sweep" not in data or "grid" not in data:
         raise ParameterError("tables", sorted(data), "[sweep], [grid] and optionally [fixed]", src)
+    for table in ("sweep", "grid", "fixed"):
+        if table in data and not isinstance(data[table], dict):
+            raise ParameterError(table, data[table], f"a [{table}] table", src)
     head = data["sweep"]
     unknown = set(head) - _SWEEP_KEYS
     if unknown:
         raise ParameterError(f"sweep.{sorted(unknown)[0]}", "unknown key", ", ".join(sorted(_SWEEP_KEYS)), src)
     seeds, first = head.get("seeds", 1), head.get("first_seed", 0)
-    if not (isinstance(seeds, int) and 1 <= seeds <= 100_000):
+    if not (isinstance(seeds, int) and not isinstance(seeds, bool) and 1 <= seeds <= 100_000):
         raise ParameterError("sweep.seeds", seeds, "integer 1 <= seeds <= 100000", src)
-    if not (isinstance(first, int) and first >= 0):
+    if not (isinstance(first, int) and not isinstance(first, bool) and first >= 0):
         raise ParameterError("sweep.first_seed", first, "integer >= 0", src)
     grid = []
     for key, values in data["grid"].items():
@@ -126,6 +135,8 @@ def load_sweep(path: str | Path) -> SweepSpec:
             raise ParameterError(f"grid.{key}", "unknown key", ", ".join(GRID_KEYS), src)
         if not isinstance(values, list) or not values:
             raise ParameterError(f"grid.{key}", values, "a non-empty list", src)
+        if len(set(map(repr, values))) != len(values):
+            raise ParameterError(f"grid.{key}", values, "a list without repeated values", src)
         for v in values:
             ok = (isinstance(v, bool) if key == "ukf" else
                   (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))

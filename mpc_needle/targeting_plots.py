@@ -123,7 +123,9 @@ def animate_targeting(result: TargetingResult, path: str, fps: int = 8, every: i
         artists.append((needle, cut, c))
     axes[0].legend(fontsize="x-small", loc="lower left")
     text = fig.suptitle("")
-    frames = list(range(0, len(times), every)) + [len(times) - 1]
+    frames = list(range(0, len(times), every))
+    if frames[-1] != len(times) - 1:
+        frames.append(len(times) - 1)
 
     def draw(i: int):
         cut_pts = None

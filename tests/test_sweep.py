@@ -65,6 +65,10 @@ def test_local_pool_and_dask_local_cluster_give_identical_results(tmp_path):
     sb = json.loads((tmp_path / "dask" / "summary.json").read_text())
     assert sa == sb and len(sa) == 4
     assert "| still | 30.0 | reactive | True |" in (tmp_path / "local" / "summary.md").read_text()
+    from mpc_needle.report import make_report
+    make_report(tmp_path / "local")
+    assert "## Sweep" in (tmp_path / "local" / "report.md").read_text()
+    assert (tmp_path / "local" / "report_sweep_errors.png").stat().st_size > 10_000
 
 
 def test_resume_runs_only_the_missing_trials(tmp_path):
@@ -75,7 +79,7 @@ def test_resume_runs_only_the_missing_trials(tmp_path):
     out = tmp_path / "cut"
     out.mkdir()
     lines = (tmp_path / "full" / "results.csv").read_text().splitlines(keepends=True)
-    (out / "results.csv").write_text("".join(lines[:3]))
+    (out / "results.csv").write_text("".join(lines[:3]) + lines[3][:25])  # killed mid-row
     with pytest.raises(ParameterError, match="resume"):
         run_sweep(spec, out, workers=1, quiet=True)
     again = run_sweep(spec, out, workers=1, resume=True, quiet=True)
@@ -101,5 +105,6 @@ def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path, monkeypatch)
     bad = [r for r in rows if r["status"] == "error"]
     assert len(bad) == 1 and bad[0]["seed"] == "1" and "injected failure" in bad[0]["error"]
     summary = summarise_rows(read_results(tmp_path / "out"))
-    one_hz = [s for s in summary if s["rate_hz"] == "1.0"][0]
+    one_hz = [s for s in summary if s["rate_hz"] == 1.0][0]
     assert one_hz["trials"] == 2 and one_hz["failed"] == 1 and one_hz["error_mean_mm"] is not None
+    assert one_hz["success_rate"] <= 0.5  # the failed trial counts as a miss

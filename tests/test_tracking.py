@@ -80,6 +80,10 @@ def test_save_writes_series_settings_and_labelled_figures(short_run, tmp_path):
     assert fig.axes[-1].get_xlabel() == "time (s)"
     fig4 = plot_cut_paths(short_run)
     assert all(ax.get_xlabel().endswith("(mm)") and ax.get_ylabel() == "z (mm)" for ax in fig4.axes)
+    from mpc_needle.report import make_report
+    make_report(tmp_path)
+    text = (tmp_path / "report.md").read_text()
+    assert "## Tracking experiment (Table II)" in text and "fig3_errors.png" in text
 
 
 def test_track_cli_json(capsys):
