@@ -216,10 +216,17 @@ def _run_dask(todo: list[Trial], series_dir, record, scheduler: str | None, dask
     else:
         if not (isinstance(dask_local, int) and 1 <= dask_local <= 256):
             raise ParameterError("--dask-local", dask_local, "integer 1 <= N <= 256")
-        cluster = LocalCluster(n_workers=dask_local, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR)
+        import dask
+
+        # hand out one trial at a time, as the local pool does (trials last seconds; queueing on the
+        # scheduler keeps the last ones from waiting behind a busy worker)
+        with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
+            cluster = LocalCluster(n_workers=dask_local, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=logging.ERROR)
         client, engine = Client(cluster), f"dask LocalCluster ({dask_local} workers)"
     try:
+        if todo:  # import the package and load the generated code on every worker first
+            client.run(_warm_worker, todo[0].settings)
         clock["t0"] = time.perf_counter()  # throughput excludes the cluster's start-up
         futures = [client.submit(run_trial, t, series_dir, pure=False) for t in todo]
         by_key = {f.key: t for f, t in zip(futures, todo)}
@@ -240,6 +247,13 @@ def _typed_grid(r: dict) -> None:
     k = r.get("phantom_stiffness_n_per_m2")
     if k not in ("", None, "drawn"):
         r["phantom_stiffness_n_per_m2"] = float(k)
+
+
+def _warm_worker(settings) -> None:
+    """Import the simulation code and load the generated functions of a trial's layouts, in a worker."""
+    from .tracking import TrackingSettings, load_experiment_functions
+
+    load_experiment_functions(TrackingSettings(discretisation=settings.discretisation, phantom=settings.phantom))
 
 
 def read_results(out_dir: str | Path, spec: SweepSpec | None = None) -> list[dict]:
