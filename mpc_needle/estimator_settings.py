@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from .errors import ParameterError
+from .errors import ParameterError, check_positive
 
 MOTION_MODELS = ("random-walk", "constant-velocity", "random-walk-3d", "periodic")
 
@@ -73,9 +72,7 @@ class EstimatorSettings:
             raise ParameterError("motion_model", self.motion_model, " | ".join(MOTION_MODELS), src)
         for name in ("process_variance_m2", "measurement_std_m", "initial_std_m", "alpha", "acceleration_psd_m2_s3",
                      "frequency_hz", "frequency_std_hz", "oscillation_std_m", "frequency_drift_hz"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ParameterError(name, v, "a finite number > 0", src)
+            check_positive(name, getattr(self, name), src)
         if not 0.0 < self.gate_probability < 1.0:
             raise ParameterError("gate_probability", self.gate_probability, "0 < p < 1", src)
 

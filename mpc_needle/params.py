@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ParameterError
+from .errors import ParameterError, check_finite, check_positive
 
 TIP_TYPES = ("bevel", "symmetric")
 #: Largest accepted interaction stiffness K_T, N/m².  Soft tissues and phantoms
@@ -65,16 +65,16 @@ class NeedleParams:
 
     def __post_init__(self) -> None:
         src = f"needle {self.name!r}"
-        _positive("youngs_modulus_pa", self.youngs_modulus_pa, src)
-        _positive("outer_diameter_m", self.outer_diameter_m, src)
-        _finite("inner_diameter_m", self.inner_diameter_m, src)
+        check_positive("youngs_modulus_pa", self.youngs_modulus_pa, src)
+        check_positive("outer_diameter_m", self.outer_diameter_m, src)
+        check_finite("inner_diameter_m", self.inner_diameter_m, src)
         if not 0.0 <= self.inner_diameter_m < self.outer_diameter_m:
             raise ParameterError("inner_diameter_m", self.inner_diameter_m,
                                  f"0 <= inner_diameter_m < outer_diameter_m ({self.outer_diameter_m})", src)
-        _positive("length_m", self.length_m, src)
+        check_positive("length_m", self.length_m, src)
         if self.tip not in TIP_TYPES:
             raise ParameterError("tip", self.tip, " or ".join(TIP_TYPES), src)
-        _finite("tip_angle_deg", self.tip_angle_deg, src)
+        check_finite("tip_angle_deg", self.tip_angle_deg, src)
         if not 0.0 < self.tip_angle_deg < 90.0:
             raise ParameterError("tip_angle_deg", self.tip_angle_deg, "0 < tip_angle_deg < 90", src)
 
@@ -147,16 +147,16 @@ class TissueParams:
         if not self.layers:
             raise ParameterError("layers", [], "at least one layer", src)
         for i, layer in enumerate(self.layers):
-            _positive(f"layers[{i}].stiffness_n_per_m2", layer.stiffness_n_per_m2, src)
+            check_positive(f"layers[{i}].stiffness_n_per_m2", layer.stiffness_n_per_m2, src)
             if not layer.stiffness_n_per_m2 <= KT_MAX:
                 raise ParameterError(f"layers[{i}].stiffness_n_per_m2", layer.stiffness_n_per_m2,
                                      f"0 < K_T <= {KT_MAX:g} N/m² (soft tissue)", src)
             if i < len(self.layers) - 1:
-                _positive(f"layers[{i}].thickness_m", layer.thickness_m, src)
+                check_positive(f"layers[{i}].thickness_m", layer.thickness_m, src)
             elif layer.thickness_m != math.inf:
                 raise ParameterError(f"layers[{i}].thickness_m", layer.thickness_m,
                                      "omitted on the last layer (it extends to any depth)", src)
-            _finite(f"layers[{i}].stiffness_std_n_per_m2", layer.stiffness_std_n_per_m2, src)
+            check_finite(f"layers[{i}].stiffness_std_n_per_m2", layer.stiffness_std_n_per_m2, src)
             if not layer.stiffness_std_n_per_m2 >= 0:
                 raise ParameterError(f"layers[{i}].stiffness_std_n_per_m2", layer.stiffness_std_n_per_m2, ">= 0", src)
 
@@ -217,8 +217,8 @@ class Discretisation:
 
     def __post_init__(self) -> None:
         src = "discretisation"
-        _positive("segment_length_m", self.segment_length_m, src)
-        _positive("cut_segment_length_m", self.cut_segment_length_m, src)
+        check_positive("segment_length_m", self.segment_length_m, src)
+        check_positive("cut_segment_length_m", self.cut_segment_length_m, src)
         if not isinstance(self.order, (int, np.integer)) or self.order < 3:
             raise ParameterError("order", self.order, "integer r >= 3", src)
         if self.order > 9:
@@ -239,17 +239,6 @@ class Discretisation:
 
 # ---------------------------------------------------------------------------
 # parameter files
-
-def _finite(name: str, value: Any, src: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value):
-        raise ParameterError(name, value, "a finite number", src)
-
-
-def _positive(name: str, value: Any, src: str) -> None:
-    _finite(name, value, src)
-    if not value > 0:
-        raise ParameterError(name, value, "> 0", src)
-
 
 def models_dir() -> Path:
     """Directory holding the shipped parameter files (``needles/``, ``tissues/``).
@@ -348,7 +337,7 @@ def load_tissue(name_or_path: str | Path) -> TissueParams:
             raise ParameterError(f"layers[{i}].stiffness_n_per_m2", "missing", "a positive number (N/m²)", str(path))
         for key in ("stiffness_n_per_m2", "thickness_m", "stiffness_std_n_per_m2"):
             if key in la:
-                _finite(f"layers[{i}].{key}", la[key], str(path))
+                check_finite(f"layers[{i}].{key}", la[key], str(path))
         layers.append(TissueLayer(stiffness_n_per_m2=la["stiffness_n_per_m2"],
                                   thickness_m=la.get("thickness_m", math.inf),
                                   name=la.get("name", ""),

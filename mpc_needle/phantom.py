@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .errors import ParameterError
+from .errors import ParameterError, check_seed
 from .model import NeedleModel
 from .motion_profiles import PROFILES, MotionProfile, make_profile
 from .params import Discretisation, NeedleParams, TissueParams, load_needle, load_tissue
@@ -105,8 +105,7 @@ class Phantom:
 
     def __init__(self, settings: PhantomSettings | None = None, seed: int = 0, functions=None) -> None:
         self.settings = s = settings or PhantomSettings()
-        if not (isinstance(seed, (int, np.integer)) and 0 <= seed < 2 ** 63):
-            raise ParameterError("seed", seed, "an integer >= 0", "phantom")
+        check_seed(seed, "phantom")
         rng = np.random.default_rng([int(seed), 0xFA7])
         self.needle: NeedleParams = load_needle(s.needle)
         base_tissue: TissueParams = load_tissue(s.tissue)

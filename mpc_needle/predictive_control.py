@@ -39,7 +39,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sps
 
-from .errors import ParameterError
+from .errors import ParameterError, check_finite, check_positive
 from .model import NeedleModel
 from .reactive_control import ReactiveController, StepRecord
 from .geometry import exp_so3, skew
@@ -119,12 +119,11 @@ class PredictiveSettings:
             raise ParameterError("stretch_stations", self.stretch_stations, "integer 1 <= k <= 50", src)
         for name in ("horizon_insertion_m", "insertion_speed_m_s", "max_insertion_speed_m_s", "stretch_bound_m",
                      "axis_error_scale_m", "speed_scale_m_s", "rate_scale_rad_s", "eps_abs", "eps_rel"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ParameterError(name, v, "a finite number > 0", src)
+            check_positive(name, getattr(self, name), src)
         for name in ("terminal_weight", "effort_weight", "smoothness_weight", "roll_weight"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
+            check_finite(name, v, src)
+            if not v >= 0:
                 raise ParameterError(name, v, "a finite number >= 0", src)
         if not (math.isfinite(self.min_insertion_speed_m_s)
                 and self.min_insertion_speed_m_s <= self.insertion_speed_m_s <= self.max_insertion_speed_m_s):

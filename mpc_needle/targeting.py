@@ -26,7 +26,7 @@ import numpy as np
 
 from .cameras import StereoTracker
 from .codegen import ModelFunctions
-from .errors import ParameterError
+from .errors import ParameterError, check_seed
 from .estimator import EstimatorSettings, TissueMotionEstimator
 from .estimator_settings import MOTION_MODELS
 from .motion_profiles import PROFILES
@@ -115,8 +115,7 @@ class TargetingSettings:
             raise ParameterError("motion_model", self.motion_model, " | ".join(MOTION_MODELS), src)
         if not isinstance(self.ukf, bool):
             raise ParameterError("ukf", self.ukf, "true | false", src)
-        if not (isinstance(self.seed, (int, np.integer)) and 0 <= self.seed < 2 ** 63):
-            raise ParameterError("seed", self.seed, "an integer >= 0", src)
+        check_seed(self.seed, src)
         if not (math.isfinite(self.control_rate_hz) and 1.0 <= self.control_rate_hz <= 1000.0):
             raise ParameterError("control_rate_hz", self.control_rate_hz, "1 <= rate <= 1000 Hz", src)
         ratio = self.control_rate_hz / self.rate_hz if self.rate_hz > 0 else math.inf

@@ -34,7 +34,7 @@ import numpy as np
 
 from .cameras import StereoTracker
 from .codegen import ModelFunctions, load_functions
-from .errors import ParameterError
+from .errors import ParameterError, check_seed
 from .estimator import MOTION_MODELS, EstimatorSettings, TissueMotionEstimator
 from .layout import ShapeLayout
 from .model import NeedleModel
@@ -117,8 +117,7 @@ class TrackingSettings:
 
     def __post_init__(self) -> None:
         src = "track"
-        if not (isinstance(self.seed, (int, np.integer)) and 0 <= self.seed < 2 ** 63):
-            raise ParameterError("seed", self.seed, "an integer >= 0", src)
+        check_seed(self.seed, src)
         for t in self.snapshot_times_s:
             if not (math.isfinite(t) and 0.0 <= t <= 20.0):
                 raise ParameterError("snapshot_times_s", t, "0 <= t <= 20 s (instants of a 20 s insertion)", src)
