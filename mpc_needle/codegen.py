@@ -8,16 +8,44 @@ Cache
 -----
 Libraries live in ``$MPC_NEEDLE_CACHE`` (default ``$XDG_CACHE_HOME/mpc-needle``
 or ``~/.cache/mpc-needle``), one directory per key.  The key is a SHA-256 of
-everything that determines the code: the discretisation layout, the source of
-the modules that write the expressions, the CasADi version, the compiler and
-its flags.  A build compiles to a temporary file and renames it into place
-(atomic), under a file lock so that concurrent processes build once.  Each
-entry records the SHA-256 of its library; a missing, truncated or modified
-library is detected on load and rebuilt.
+everything that determines the library: the discretisation layout, the source
+of the modules that write the expressions, the CasADi, NumPy and SciPy
+versions, the code-generator options, the compiler, its flags and the entry
+format.  A build writes into a temporary ``build-*`` directory of the entry and
+renames its results into place (atomic), holding an exclusive
+:func:`fcntl.flock` on ``<entry>/.lock``, so that concurrent processes build
+once: the others wait for the lock and load the result.  Each entry's
+``manifest.json`` records the SHA-256 of its library.
 
-When no C compiler is found (or ``MPC_NEEDLE_NO_COMPILE=1``), or the cache is
-not writable, the functions are evaluated by CasADi's virtual machine instead,
-with one warning.
+Faults
+------
+Every fault below still gives correct results.  Each call of
+:func:`load_functions` emits at most one :class:`CodegenWarning` (of the
+subclass named), and the same message only once per process.
+
+* **No compiler**: none of cc, gcc, clang on ``PATH``; ``$CC`` set but not an
+  executable program (``$CC`` is then not replaced by another compiler); or
+  ``MPC_NEEDLE_NO_COMPILE=1``.  Also a compiler that fails or cannot be run.
+  CasADi's virtual machine evaluates the same expression graphs
+  (:class:`VMFallbackWarning`).  A failed build is remembered for the rest of
+  the process and not retried on every call.
+* **Corrupt entry**: a manifest that is not a valid manifest (garbage JSON), a
+  missing or unreadable library, a library whose checksum does not match
+  (truncated or modified), or one that passes the checksum but does not load
+  (:func:`casadi.external` fails).  The entry is rebuilt under the lock
+  (:class:`CacheRebuiltWarning`).  An entry without a manifest is a cold
+  entry (or a first build that crashed before finishing) and is built
+  without a warning.
+* **Crashed builds**: ``flock`` locks are released by the kernel when their
+  process dies, so a leftover ``.lock`` file never blocks; ``build-*``
+  directories found while holding the lock belong to crashed builds (builds
+  only run under the lock) and are removed.
+* **Cache not writable**: a valid entry is loaded as it is (loading writes
+  nothing, so no warning).  Otherwise the entry is loaded or built in the
+  private cache ``<tempfile.gettempdir()>/mpc-needle-<uid>`` (a directory of
+  mode 0700 owned by the user, checked, since libraries are loaded from it),
+  with a :class:`CacheFallbackWarning` naming both directories; if that fails
+  too, the VM is used (:class:`VMFallbackWarning`).
 """
 
 from __future__ import annotations
@@ -27,7 +55,9 @@ import fcntl
 import hashlib
 import json
 import os
+import re
 import shutil
+import stat
 import subprocess
 import tempfile
 import time
@@ -45,16 +75,78 @@ from .layout import ShapeLayout
 #: runs as fast as with -O2 (measured on the order-5 layout) and compiles 4× faster.
 CFLAGS = ("-O1", "-fPIC", "-shared", "-fno-fast-math")
 
-_SOURCES = ("symbolic_model.py", "symbolic_lu.py", "quadrature.py", "spline_basis.py", "layout.py", "codegen.py")
-_warned: set[str] = set()
+#: Libraries linked after the source; part of the cache key.
+_LIBS = ("-lm",)
+
+#: Options of :class:`casadi.CodeGenerator`; part of the cache key.
+_CODEGEN_OPTIONS = {"with_header": False}
+
+#: Version of the entry layout (file names, manifest fields, symbol names looked
+#: up on load); part of the cache key.  Bump it when any of these changes.
+_FORMAT = 2
+
+#: Modules whose source is hashed into the cache key: they write the expressions,
+#: hence the generated C.  This module is deliberately not among them: what it
+#: contributes to a library is the code-generator options, the compiler command
+#: (compiler identity, CFLAGS, _LIBS) and the entry layout, and each of those is
+#: hashed explicitly (_CODEGEN_OPTIONS, _compiler_id, CFLAGS, _LIBS, _FORMAT).  The
+#: rest of this file (locking, fault detection, fallbacks, warnings) does not
+#: change a library, and hashing it would make every edit of that plumbing
+#: recompile every cached layout (~40 s each).
+_SOURCES = ("symbolic_model.py", "symbolic_lu.py", "quadrature.py", "spline_basis.py", "layout.py")
+
+#: Seconds a compilation may take before it counts as failed.
+_COMPILE_TIMEOUT_S = 1800
+
+_warned: set[str] = set()  # messages already warned about in this process
+_failed: dict[str, str] = {}  # cache entry -> why its build failed in this process (not retried)
 
 
 class CodegenWarning(UserWarning):
-    """Generated code could not be used; CasADi's VM is used instead."""
+    """Base class: the cached generated code could not be used as it was; results are still correct."""
+
+
+class VMFallbackWarning(CodegenWarning):
+    """Generated code could not be built or loaded; CasADi's VM evaluates the same functions (slower)."""
+
+
+class CacheRebuiltWarning(CodegenWarning):
+    """A corrupt cache entry was found and rebuilt."""
+
+
+class CacheFallbackWarning(CodegenWarning):
+    """The code cache is not writable; a private cache of the user is used instead."""
+
+
+class _Unwritable(Exception):
+    """A cache directory cannot be created, locked or written into.
+
+    ``corrupt`` says what is wrong with the entry if it exists but is corrupt.
+    """
+
+    def __init__(self, why: str) -> None:
+        super().__init__(why)
+        self.why = why
+        self.corrupt = ""
+
+
+class _BuildFailed(Exception):
+    """Code generation, compilation or loading of a fresh build failed."""
+
+    def __init__(self, why: str) -> None:
+        super().__init__(why)
+        self.why = why
 
 
 def cache_dir() -> Path:
-    """Root directory of the compiled-code cache."""
+    """Root directory of the compiled-code cache.
+
+    Returns
+    -------
+    Path
+        ``$MPC_NEEDLE_CACHE``, else ``$XDG_CACHE_HOME/mpc-needle``, else
+        ``~/.cache/mpc-needle``.  It need not exist or be writable.
+    """
     env = os.environ.get("MPC_NEEDLE_CACHE")
     if env:
         return Path(env)
@@ -62,27 +154,73 @@ def cache_dir() -> Path:
     return Path(base) / "mpc-needle"
 
 
-def find_compiler() -> str | None:
-    """Path of the C compiler to use (``$CC``, then cc, gcc, clang), or None."""
+def private_cache_dir() -> Path:
+    """Per-user fallback cache used when :func:`cache_dir` is not writable.
+
+    Returns
+    -------
+    Path
+        ``<tempfile.gettempdir()>/mpc-needle-<uid>`` (not created here).
+    """
+    return Path(tempfile.gettempdir()) / f"mpc-needle-{os.getuid()}"
+
+
+def _find_compiler() -> tuple[str | None, str]:
+    """The C compiler to use: (path, "") or (None, why there is none)."""
     if os.environ.get("MPC_NEEDLE_NO_COMPILE", "") not in ("", "0"):
-        return None
-    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if name and shutil.which(name):
-            return shutil.which(name)
-    return None
+        return None, "compilation disabled by MPC_NEEDLE_NO_COMPILE"
+    cc = os.environ.get("CC", "").strip()
+    if cc:
+        # an explicit $CC is the user's choice: never silently replace it by another compiler
+        path = shutil.which(cc)
+        return (path, "") if path else (None, f"CC={cc!r} is not an executable program")
+    for name in ("cc", "gcc", "clang"):
+        path = shutil.which(name)
+        if path:
+            return path, ""
+    return None, "no C compiler found (install gcc or clang, or set CC)"
+
+
+def find_compiler() -> str | None:
+    """Path of the C compiler to use, or None.
+
+    Returns
+    -------
+    str or None
+        ``$CC`` if set (None if it is not an executable program), else the first
+        of cc, gcc, clang on ``PATH``; None if ``MPC_NEEDLE_NO_COMPILE`` is set
+        to anything but ``0``.
+    """
+    return _find_compiler()[0]
 
 
 def _compiler_id(compiler: str) -> str:
+    """First line of ``compiler --version`` (the path if it prints nothing); part of the cache key."""
     try:
-        out = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=30).stdout
+        out = subprocess.run([compiler, "--version"], capture_output=True, text=True, errors="replace",
+                             timeout=30).stdout
     except (OSError, subprocess.SubprocessError):
         out = ""
-    return out.splitlines()[0] if out else compiler
+    return out.splitlines()[0] if out.strip() else compiler
 
 
 def cache_key(layout: ShapeLayout, compiler: str | None) -> str:
-    """Content hash identifying the generated library of a layout."""
+    """Content hash identifying the generated library of a layout.
+
+    Parameters
+    ----------
+    layout : ShapeLayout
+        The discretisation.
+    compiler : str or None
+        Path of the C compiler (its ``--version`` line is hashed), or None.
+
+    Returns
+    -------
+    str
+        20 hexadecimal digits; the name of the entry directory.
+    """
     h = hashlib.sha256()
+    h.update(f"entry format {_FORMAT}\n".encode())
     h.update(repr(layout).encode())
     import scipy
 
@@ -91,9 +229,10 @@ def cache_key(layout: ShapeLayout, compiler: str | None) -> str:
     here = Path(__file__).resolve().parent
     for name in _SOURCES:
         h.update((here / name).read_bytes())
+    h.update(repr(sorted(_CODEGEN_OPTIONS.items())).encode())
     if compiler:
         h.update(_compiler_id(compiler).encode())
-    h.update(" ".join(CFLAGS).encode())
+    h.update(" ".join(CFLAGS + _LIBS).encode())
     return h.hexdigest()[:20]
 
 
@@ -154,59 +293,144 @@ class BoundCalls:
     buffers: tuple
 
 
+_Loaded = tuple[ca.Function, ca.Function, Path]
+
+
 def _sha(path: Path) -> str:
+    """SHA-256 of a file's bytes, hexadecimal."""
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-@contextlib.contextmanager
-def _locked(path: Path) -> Iterator[None]:
-    with open(path, "a+") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+def _strerror(exc: OSError) -> str:
+    """The system's message for an OSError, with the file name if known."""
+    where = f" ({exc.filename})" if exc.filename else ""
+    return f"{exc.strerror or exc}{where}"
 
 
-def _load(entry: Path, layout: ShapeLayout) -> tuple[ca.Function, ca.Function, Path] | None:
-    manifest = entry / "manifest.json"
+def _dl_error(exc: Exception, lib: Path) -> str:
+    """The loader's message for ``lib`` out of CasADi's long error text."""
+    text = str(exc)
+    found = re.findall(rf"Error code: {re.escape(str(lib))}: (.*)", text)
+    if found:
+        return found[-1].strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return (lines[-1] if lines else type(exc).__name__)[:200]
+
+
+def _check(entry: Path, layout: ShapeLayout) -> _Loaded | str:
+    """Load a cache entry.
+
+    Returns
+    -------
+    tuple or str
+        (shape, tip_jacobian, library) if the entry is valid; otherwise what is
+        wrong with it, or "" if it has no manifest (never built, or a first
+        build that did not finish).
+    """
     try:
-        meta = json.loads(manifest.read_text())
-        lib = entry / Path(meta["library"]).name
-        if meta.get("sha256") != _sha(lib):
-            return None
-        key = layout.key()
+        text = (entry / "manifest.json").read_bytes()
+    except FileNotFoundError:
+        return ""
+    except OSError as exc:
+        return f"manifest.json cannot be read: {_strerror(exc)}"
+    try:
+        meta = json.loads(text)
+        name = Path(meta["library"]).name
+        expected = str(meta["sha256"])
+    except (ValueError, KeyError, TypeError):
+        return "manifest.json is not a valid manifest"
+    lib = entry / name
+    try:
+        actual = _sha(lib)
+    except FileNotFoundError:
+        return f"library {name} is missing"
+    except OSError as exc:
+        return f"library {name} cannot be read: {_strerror(exc)}"
+    if actual != expected:
+        return f"library {name} does not match its checksum (truncated or modified)"
+    key = layout.key()
+    try:
         return ca.external(f"shape_{key}", str(lib)), ca.external(f"tipjac_{key}", str(lib)), lib
-    except (OSError, ValueError, KeyError, TypeError, RuntimeError):
-        return None
+    except RuntimeError as exc:
+        return f"library {name} does not load: {_dl_error(exc, lib)}"
+
+
+@contextlib.contextmanager
+def _locked(entry: Path) -> Iterator[None]:
+    """Hold the exclusive build lock of an entry, creating the entry if needed.
+
+    Raises
+    ------
+    _Unwritable
+        If the entry or its lock file cannot be created, or the lock not taken.
+    """
+    try:
+        entry.mkdir(parents=True, exist_ok=True)
+        # read-only is enough for flock, and works on a lock file created by another user
+        fd = os.open(entry / ".lock", os.O_RDONLY | os.O_CREAT | os.O_CLOEXEC, 0o666)
+    except OSError as exc:
+        raise _Unwritable(exc.strerror or str(exc)) from exc
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as exc:
+            raise _Unwritable(f"cannot lock: {exc.strerror or exc}") from exc
+        yield
+    finally:
+        os.close(fd)  # releases the lock (so does the death of the process)
 
 
 def _build(entry: Path, layout: ShapeLayout, compiler: str) -> None:
+    """Generate and compile the library of ``layout`` into ``entry`` (lock held).
+
+    Raises
+    ------
+    _Unwritable
+        If no temporary build directory can be created in the entry.
+    _BuildFailed
+        If code generation, compilation or installing the result fails.
+    """
     from .symbolic_model import build_functions
 
-    funs = build_functions(layout)
-    entry.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix="build-", dir=entry))
+    for old in entry.glob("build-*"):  # left by crashed builds: none is running, we hold the lock
+        shutil.rmtree(old, ignore_errors=True)
     try:
-        gen = ca.CodeGenerator("model.c", {"with_header": False})
-        gen.add(funs["shape"])
-        gen.add(funs["tip_jacobian"])
-        gen.generate(str(tmp) + os.sep)
-        src = tmp / "model.c"
-        out = tmp / "model.so"
-        proc = subprocess.run([compiler, *CFLAGS, "-o", str(out), str(src), "-lm"],
-                              capture_output=True, text=True, timeout=1800)
-        if proc.returncode != 0:
-            raise RuntimeError(f"compilation failed: {proc.stderr[-2000:]}")
+        tmp = Path(tempfile.mkdtemp(prefix="build-", dir=entry))
+    except OSError as exc:
+        raise _Unwritable(exc.strerror or str(exc)) from exc
+    try:
+        funs = build_functions(layout)
+        src, out = tmp / "model.c", tmp / "model.so"
+        try:
+            gen = ca.CodeGenerator("model.c", dict(_CODEGEN_OPTIONS))
+            gen.add(funs["shape"])
+            gen.add(funs["tip_jacobian"])
+            gen.generate(str(tmp) + os.sep)
+        except RuntimeError as exc:
+            raise _BuildFailed(f"CasADi's code generator failed: {str(exc).strip()[-300:]}") from exc
+        try:
+            proc = subprocess.run([compiler, *CFLAGS, "-o", str(out), str(src), *_LIBS], capture_output=True,
+                                  text=True, errors="replace", timeout=_COMPILE_TIMEOUT_S)
+        except subprocess.TimeoutExpired as exc:
+            raise _BuildFailed(f"the C compiler {compiler} timed out after {_COMPILE_TIMEOUT_S} s") from exc
+        except OSError as exc:
+            raise _BuildFailed(f"the C compiler {compiler} cannot be run: {exc.strerror or exc}") from exc
+        if proc.returncode != 0 or not out.is_file():
+            tail = (proc.stderr.strip() or proc.stdout.strip())[-300:] or "no output"
+            raise _BuildFailed(f"the C compiler {compiler} failed (exit status {proc.returncode}): {tail}")
         # a fresh file name per build: the dynamic loader identifies libraries by
         # path, so a rebuilt library must not reuse the name of one already loaded
         name = f"model-{tmp.name[len('build-'):]}.so"
         meta = {"sha256": _sha(out), "library": name, "layout": repr(layout), "compiler": _compiler_id(compiler),
-                "cflags": list(CFLAGS), "casadi": ca.__version__, "built": time.strftime("%Y-%m-%dT%H:%M:%S")}
-        os.replace(src, entry / "model.c")
-        os.replace(out, entry / name)
-        (tmp / "manifest.json").write_text(json.dumps(meta, indent=1))
-        os.replace(tmp / "manifest.json", entry / "manifest.json")
+                "cflags": list(CFLAGS), "casadi": ca.__version__, "format": _FORMAT,
+                "built": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        try:
+            os.replace(src, entry / "model.c")
+            os.replace(out, entry / name)
+            (tmp / "manifest.json").write_text(json.dumps(meta, indent=1))
+            os.replace(tmp / "manifest.json", entry / "manifest.json")
+        except OSError as exc:
+            raise _BuildFailed(f"cannot install the built library in {entry}: {_strerror(exc)}") from exc
         for old in entry.glob("model-*.so"):
             if old.name != name:
                 old.unlink(missing_ok=True)  # safe on POSIX even if mapped elsewhere
@@ -214,15 +438,86 @@ def _build(entry: Path, layout: ShapeLayout, compiler: str) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _warn_once(reason: str) -> None:
-    if reason not in _warned:
-        _warned.add(reason)
-        warnings.warn(f"mpc_needle: using CasADi's virtual machine instead of generated C code: {reason}",
-                      CodegenWarning, stacklevel=3)
+def _load_or_build(entry: Path, layout: ShapeLayout, compiler: str) -> tuple[_Loaded, bool, str]:
+    """Functions of a cache entry, built under its lock if it is missing or corrupt.
+
+    Returns
+    -------
+    loaded : tuple
+        (shape, tip_jacobian, library).
+    built : bool
+        Whether this call built the library.
+    problem : str
+        What was wrong with the entry if it was corrupt and has been rebuilt, else "".
+
+    Raises
+    ------
+    _Unwritable
+        If the entry must be built and cannot be written.
+    _BuildFailed
+        If the build fails or the fresh library does not load.
+    """
+    found = _check(entry, layout)
+    if not isinstance(found, str):
+        return found, False, ""  # valid: nothing is written, so this works in a read-only cache
+    try:
+        with _locked(entry):
+            found = _check(entry, layout)  # under the lock: another process may have built it meanwhile
+            if not isinstance(found, str):
+                return found, False, ""
+            _build(entry, layout, compiler)
+            loaded = _check(entry, layout)
+            if isinstance(loaded, str):
+                raise _BuildFailed(f"the freshly built library does not load: {loaded}")
+            return loaded, True, found
+    except _Unwritable as exc:
+        exc.corrupt = found
+        raise
+
+
+def _private_cache() -> Path:
+    """Create (or check) the private fallback cache.
+
+    Raises
+    ------
+    _Unwritable
+        If it cannot be created, or is not a directory of mode 0700 owned by this user
+        (libraries are loaded from it: another user must not be able to plant one).
+    """
+    path = private_cache_dir()
+    try:
+        path.mkdir(mode=0o700, exist_ok=True)
+        st = path.lstat()
+    except OSError as exc:
+        raise _Unwritable(exc.strerror or str(exc)) from exc
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
+        raise _Unwritable(f"{path} is not a directory of mode 0700 owned by uid {os.getuid()}")
+    return path
+
+
+def _warn_once(category: type[CodegenWarning], message: str, stacklevel: int) -> None:
+    """Warn, unless the same message was already given in this process."""
+    text = f"mpc_needle: {message}"
+    if text not in _warned:
+        _warned.add(text)
+        warnings.warn(text, category, stacklevel=stacklevel + 1)
 
 
 def vm_functions(layout: ShapeLayout, reason: str = "requested") -> ModelFunctions:
-    """Functions evaluated by CasADi's VM (no compilation)."""
+    """Functions evaluated by CasADi's VM (no compilation).
+
+    Parameters
+    ----------
+    layout : ShapeLayout
+        The discretisation.
+    reason : str
+        Recorded in the report.
+
+    Returns
+    -------
+    ModelFunctions
+        With ``report.backend == "vm"``.
+    """
     from .symbolic_model import build_functions
 
     t0 = time.perf_counter()
@@ -231,47 +526,83 @@ def vm_functions(layout: ShapeLayout, reason: str = "requested") -> ModelFunctio
                           BuildReport("vm", False, time.perf_counter() - t0, "", reason))
 
 
+def _vm_fallback(layout: ShapeLayout, backend: str, reason: str) -> ModelFunctions:
+    """VM functions with one :class:`VMFallbackWarning`, or RuntimeError if ``backend == "compiled"``."""
+    if backend == "compiled":
+        raise RuntimeError(f"generated code unavailable: {reason}")
+    _warn_once(VMFallbackWarning, f"using CasADi's virtual machine instead of generated C code (same results, "
+               f"slower): {reason}", stacklevel=3)
+    return vm_functions(layout, reason)
+
+
 def load_functions(layout: ShapeLayout, backend: str = "auto") -> ModelFunctions:
     """Load compiled functions for a layout, building them if needed.
 
     Parameters
     ----------
     layout : ShapeLayout
+        The discretisation.
     backend : {"auto", "compiled", "vm"}
-        ``"auto"`` compiles when a compiler is available and falls back to the
-        VM (with one warning) otherwise; ``"compiled"`` raises instead of
-        falling back; ``"vm"`` never compiles.
+        ``"auto"`` compiles when it can and falls back to the VM (with one
+        warning) otherwise; ``"compiled"`` raises instead of falling back;
+        ``"vm"`` never compiles.
+
+    Returns
+    -------
+    ModelFunctions
+        The functions and a :class:`BuildReport` of what was done.
+
+    Raises
+    ------
+    RuntimeError
+        With ``backend="compiled"``, if no compiled library can be had.
+
+    Warns
+    -----
+    CacheRebuiltWarning
+        A corrupt cache entry was rebuilt.
+    CacheFallbackWarning
+        The cache is not writable; the private cache was used.
+    VMFallbackWarning
+        No compiler, the build failed, or no cache is writable: the VM is used.
     """
     if backend not in ("auto", "compiled", "vm"):
         raise ValueError(f"backend must be 'auto', 'compiled' or 'vm', not {backend!r}")
     if backend == "vm":
         return vm_functions(layout)
     t0 = time.perf_counter()
-    compiler = find_compiler()
+    compiler, why = _find_compiler()
     if compiler is None:
-        if backend == "compiled":
-            raise RuntimeError("no C compiler found (set CC or install gcc)")
-        _warn_once("no C compiler found")
-        return vm_functions(layout, "no C compiler found")
-    entry = cache_dir() / cache_key(layout, compiler)
-    built = False
+        return _vm_fallback(layout, backend, why)
+    root = cache_dir()
+    key = cache_key(layout, compiler)
+    entry = root / key
+    if str(entry) in _failed:  # already failed (and warned) in this process: do not retry
+        return _vm_fallback(layout, backend, _failed[str(entry)])
+    note: tuple[type[CodegenWarning], str] | None = None
     try:
-        entry.mkdir(parents=True, exist_ok=True)
-        loaded = _load(entry, layout)
-        if loaded is None:
-            with _locked(entry / ".lock"):
-                loaded = _load(entry, layout)  # another process may have built it meanwhile
-                if loaded is None:
-                    _build(entry, layout, compiler)
-                    built = True
-                    loaded = _load(entry, layout)
-        if loaded is None:
-            raise RuntimeError("the freshly built library does not load")
-    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-        if backend == "compiled":
-            raise
-        reason = f"{type(exc).__name__}: {exc}"[:300]
-        _warn_once(reason)
-        return vm_functions(layout, reason)
+        try:
+            loaded, built, problem = _load_or_build(entry, layout, compiler)
+            if problem:
+                note = CacheRebuiltWarning, f"the code cache entry {entry} was corrupt ({problem}); rebuilt it"
+        except _Unwritable as exc:
+            unwritable = f"the code cache {root} is not writable ({exc.why})"
+            if exc.corrupt:
+                unwritable = (f"the code cache entry {entry} is corrupt ({exc.corrupt}) and cannot be rebuilt: "
+                              f"{unwritable}")
+            try:
+                private = _private_cache()
+                loaded, built, _ = _load_or_build(private / key, layout, compiler)
+            except _Unwritable as exc2:
+                raise _BuildFailed(f"{unwritable}, nor is the private cache {private_cache_dir()} ({exc2.why})"
+                                   ) from exc2
+            note = CacheFallbackWarning, f"{unwritable}; using the private cache {private}"
+    except (_BuildFailed, OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        # _BuildFailed carries a message; anything else is unexpected, so name its type
+        why = exc.why if isinstance(exc, _BuildFailed) else f"{type(exc).__name__}: {exc}"[:300]
+        _failed[str(entry)] = why
+        return _vm_fallback(layout, backend, why)
+    if note is not None:
+        _warn_once(*note, stacklevel=2)
     report = BuildReport("compiled", built, time.perf_counter() - t0, str(loaded[2]))
     return ModelFunctions(layout, loaded[0], loaded[1], report)
