@@ -10,6 +10,7 @@ import math
 import sys
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -227,12 +228,15 @@ def _rates(text: str) -> tuple[float, ...]:
 def cmd_track(args: argparse.Namespace) -> int:
     from .phantom import PhantomSettings
     from .tracking import TrackingSettings, load_experiment_functions, run_tracking, summarise
-    from .tracking_output import format_table, save_tracking
+    from .tracking_output import format_fault_counts, format_table, save_tracking
+
+    from .faults import faults_from_names
 
     if not 1 <= args.seeds <= 1000:
         raise ParameterError("--seeds", args.seeds, "1 <= N <= 1000")
     base = TrackingSettings(seed=args.seed, rates_hz=args.rates, motion_model=args.motion_model,
-                            insertion_depth_m=args.depth, phantom=PhantomSettings(motion=args.motion))
+                            insertion_depth_m=args.depth, phantom=PhantomSettings(motion=args.motion),
+                            faults=faults_from_names(args.faults))
     from .progress import progress
 
     funs = load_experiment_functions(base)
@@ -257,6 +261,8 @@ def cmd_track(args: argparse.Namespace) -> int:
           f"{r0.settings.insertion_speed_m_s * 1e3:.0f} mm/s, motion {args.motion}, UKF {args.motion_model}, "
           f"{seeds}; {kt}")
     print(format_table(summary, args.rates))
+    if base.faults.active:
+        print(format_fault_counts(summary, args.rates, args.faults))
     print(f"wall time {summary['seconds']:.1f} s")
     if args.out:
         print(f"wrote {len(written)} files to {args.out}")
@@ -274,11 +280,22 @@ def _targeting_settings(args: argparse.Namespace, **over):
                              robot=args.robot)
 
 
+def _target_settings(args: argparse.Namespace):
+    """Settings of ``target``: the ``--scenario`` file (or the defaults), then the options given on the command line."""
+    from .scenario import load_scenario
+    from .targeting import TargetingSettings
+
+    base = load_scenario(args.scenario) if args.scenario else TargetingSettings()
+    given = {"controller": args.controller, "ukf": args.ukf, "rate_hz": args.rate, "motion": args.motion,
+             "seed": args.seed, "motion_model": args.motion_model, "robot": args.robot}
+    return dataclasses.replace(base, **{k: v for k, v in given.items() if v is not None})
+
+
 def cmd_target(args: argparse.Namespace) -> int:
     from .targeting import run_targeting
     from .targeting_output import save_targeting
 
-    settings = _targeting_settings(args)
+    settings = _target_settings(args)
     if args.animate and not args.animate.lower().endswith(".gif"):
         raise ParameterError("--animate", args.animate, "a .gif file name")
     if args.animate:
@@ -334,6 +351,46 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.out:
         print("wrote " + ", ".join(p.name for p in written) + f" to {args.out}")
     return 0
+
+
+def cmd_soak(args: argparse.Namespace) -> int:
+    from .faults import faults_from_names
+    from .progress import progress
+    from .soak import SoakSettings, run_soak
+
+    faults = faults_from_names(args.faults)
+    settings = SoakSettings(duration_s=args.duration, seed=args.seed, motion_model=args.motion_model,
+                            faults=dataclasses.replace(faults, dropout_every_s=args.dropout_every,
+                                                       dropout_s=args.dropout))
+    total = int(math.ceil((settings.duration_s * settings.frame_rate_hz + 1)
+                          / round(settings.window_s * settings.frame_rate_hz)))
+    with progress(total, args.quiet or args.json, "soak (simulated minutes)") as bar:
+        result = run_soak(settings, on_window=lambda done, n: bar.update(1))
+    summary = result.summary()
+    if args.out:
+        from .provenance import provenance, to_jsonable
+
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        np.savez(out / "soak-windows.npz", **result.windows)
+        (out / "soak.json").write_text(json.dumps(to_jsonable({"summary": summary, "settings": settings.to_dict(),
+                                                               "provenance": provenance()}), indent=1))
+    if args.json:
+        print(json.dumps(summary, allow_nan=False))
+    else:
+        off, tip = summary["offset_error_mm"], summary["tip_error_mm"]
+        print(f"soak: {settings.duration_s:g} s simulated ({summary['frames']} frames, {settings.motion}, "
+              f"UKF {settings.motion_model}, {args.dropout:g} s dropout every {args.dropout_every:g} s, "
+              f"faults {args.faults}), wall {summary['seconds']:.0f} s")
+        print(f"  lateral estimate error: mean {off['mean']:.3f} mm, worst minute {off['worst_window_mean']:.3f} mm, "
+              f"max {off['max']:.3f} mm; drift {summary['drift_mm']:+.3f} mm (bound {summary['drift_bound_mm']:g})")
+        print(f"  model tip error: mean {tip['mean']:.3f} mm, max {tip['max']:.3f} mm; estimate std "
+              f"{summary['offset_std_mm'][0]:.3f}..{summary['offset_std_mm'][1]:.3f} mm")
+        print(f"  resident memory {summary['rss_mb'][0]:.1f} -> {summary['rss_mb'][1]:.1f} MB "
+              f"(growth {summary['memory_growth_mb']:.2f} MB, bound {summary['memory_bound_mb']:g})")
+        print(f"  estimator: {summary['estimator_log']}")
+        print("  PASSED" if result.passed else "  FAILED")
+    return 0 if result.passed else 1
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -407,26 +464,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motion-model", choices=MOTION_MODELS, default="random-walk",
                    help="UKF process model [%(default)s]")
     p.add_argument("--depth", type=_finite_float("--depth"), default=0.10, help="insertion depth, m [%(default)s]")
+    p.add_argument("--faults", default="none", metavar="NAMES",
+                   help="inject tracking faults: comma-separated among dropouts, outliers, nonfinite, spurious, "
+                        "latency, or all [%(default)s]")
     p.add_argument("--out", metavar="DIR", help="write figures (Fig. 3, Fig. 4), .npz time series and JSON")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_track)
 
-    p = sub.add_parser("target", help="closed-loop targeting run (paper Section III-C, and MPC)")
-    p.add_argument("--controller", choices=("reactive", "predictive"), default="predictive",
-                   help="controller [%(default)s]")
-    p.add_argument("--ukf", action=argparse.BooleanOptionalAction, default=True,
+    p = sub.add_parser("target", help="closed-loop targeting run (paper Section III-C, and MPC)",
+                       description="Options given override the --scenario file; the others take its values "
+                                   "(or the defaults in brackets).")
+    p.add_argument("--scenario", metavar="FILE.toml",
+                   help="targeting scenario file, e.g. sims/scenarios/breathing-1hz.toml [defaults]")
+    p.add_argument("--controller", choices=("reactive", "predictive"), help="controller [predictive]")
+    p.add_argument("--ukf", action=argparse.BooleanOptionalAction,
                    help="update the model's tissue motion with the UKF [on]")
-    p.add_argument("--rate", type=_finite_float("--rate"), default=30.0, help="imaging rate, Hz [%(default)s]")
-    p.add_argument("--motion", choices=PROFILES, default="manual", help="phantom motion [%(default)s]")
-    p.add_argument("--seed", type=int, default=0, help="seed of the phantom and the camera noise [%(default)s]")
-    p.add_argument("--motion-model", choices=MOTION_MODELS, default="random-walk",
-                   help="UKF process model [%(default)s]")
-    p.add_argument("--robot", default="needle-holder-6dof", help="robot parameter file [%(default)s]")
+    p.add_argument("--rate", type=_finite_float("--rate"), help="imaging rate, Hz [30]")
+    p.add_argument("--motion", choices=PROFILES, help="phantom motion [manual]")
+    p.add_argument("--seed", type=int, help="seed of the phantom and the camera noise [0]")
+    p.add_argument("--motion-model", choices=MOTION_MODELS, help="UKF process model [random-walk]")
+    p.add_argument("--robot", help="robot parameter file [needle-holder-6dof]")
     p.add_argument("--out", metavar="DIR", help="write Fig. 5, paths, velocity figures, .npz and JSON")
     p.add_argument("--animate", metavar="FILE.gif", help="save an animation of the insertion (two views)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_target)
+
+    p = sub.add_parser("soak", help="hours of tracking in breathing tissue with periodic dropouts (reliability)")
+    p.add_argument("--duration", type=_finite_float("--duration"), default=3600.0,
+                   help="simulated time, s [%(default)s]")
+    p.add_argument("--seed", type=int, default=0, help="seed [%(default)s]")
+    p.add_argument("--motion-model", choices=MOTION_MODELS, default="periodic", help="UKF process model [%(default)s]")
+    p.add_argument("--dropout-every", type=_finite_float("--dropout-every"), default=60.0,
+                   help="a tracking dropout starts every this many s [%(default)s]")
+    p.add_argument("--dropout", type=_finite_float("--dropout"), default=5.0, help="dropout length, s [%(default)s]")
+    p.add_argument("--faults", default="none", metavar="NAMES",
+                   help="further faults, as for track --faults [%(default)s]")
+    p.add_argument("--out", metavar="DIR", help="write soak.json and soak-windows.npz")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_soak)
 
     p = sub.add_parser("report", help="Markdown report with tables and figures from saved results")
     p.add_argument("dir", help="a directory written by track, target, compare or sweep (--out)")

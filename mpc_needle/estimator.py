@@ -8,17 +8,36 @@ its odometry pose, and the needle points at the measured arc lengths are
 returned (one generated-code solve per sigma point).
 
 The number of points and their arc lengths may change every frame; zero
-points means predict only.  Non-finite points are dropped and points whose
-Mahalanobis distance to their prediction exceeds a chi-square gate are
-rejected (both recorded); when more than half the points of a frame are
-beyond the gate the frame is used ungated and the bypass logged, so fast
-motion cannot lock the filter out.  P is kept symmetric positive definite; a
-failed factorisation is repaired and logged, never raised.
+points means predict only.  Faults are handled, counted and logged, never
+raised:
+
+* non-finite points are dropped;
+* points reported at an arc length outside the needle, [0, L], are dropped
+  (a detection beyond the tip or behind the holder cannot be a needle point);
+* points whose Mahalanobis distance to their prediction exceeds a chi-square
+  gate are rejected (outliers, points off the needle or outside the tissue);
+  when more than half the points of a frame (and at least three) are beyond
+  the gate *with residuals that agree* -- the tissue moved faster than the
+  process model allows -- the frame is used ungated and the bypass logged, so
+  fast motion cannot lock the filter out while scattered outliers still
+  cannot pull it;
+* a near-singular innovation covariance (condition number above
+  :data:`MAX_INNOVATION_CONDITION`) is regularised by inflating the
+  measurement noise before the update;
+* P is kept symmetric positive definite: a failed sigma-point square root or
+  a non-positive-definite P after a step is projected onto the SPD matrices,
+  and a non-finite state is reset.
+
+The log keeps counters of every kind of event and the last
+:data:`LOG_MESSAGES` messages, so memory stays bounded on long runs.
+Frames that arrive late or out of order are handled by
+:class:`mpc_needle.measurement_timeline.MeasurementTimeline`.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,7 +50,20 @@ from .errors import ParameterError
 from .estimator_settings import MOTION_MODELS, EstimatorSettings
 from .model import NeedleModel
 
-__all__ = ["MOTION_MODELS", "EstimatorLog", "EstimatorSettings", "TissueMotionEstimator", "UpdateReport"]
+__all__ = ["MOTION_MODELS", "EstimatorLog", "EstimatorSettings", "TissueMotionEstimator", "UpdateReport",
+           "MAX_INNOVATION_CONDITION", "LOG_MESSAGES"]
+
+#: Largest accepted condition number of the innovation covariance S.  Beyond it
+#: the inverse loses more than 6 of float64's 16 digits and the gain can break
+#: P's symmetry and positivity; R is inflated until S is this well conditioned.
+MAX_INNOVATION_CONDITION = 1e10
+#: Messages kept in :attr:`EstimatorLog.messages` (counters are kept for all).
+LOG_MESSAGES = 200
+ARC_TOLERANCE_M = 1e-9
+#: The gate is bypassed (see :meth:`TissueMotionEstimator.step`) only for at least this many
+#: points beyond it, whose residuals agree to this ratio of |mean| to mean norm.
+JUMP_MIN_POINTS = 3
+JUMP_COHERENCE = 0.8
 
 @dataclass(frozen=True)
 class UpdateReport:
@@ -42,12 +74,16 @@ class UpdateReport:
     used, rejected_nonfinite, rejected_gate : int
         Numbers of points used, dropped as non-finite, and rejected by the gate.
     mahalanobis2 : ndarray
-        Squared Mahalanobis distance of each finite point (before gating).
+        Squared Mahalanobis distance of each finite, in-range point (before gating).
     repaired : bool
         True if P had to be repaired to stay positive definite.
     gate_bypassed : bool
         True if more than half the points were beyond the gate, so that the
         frame was used ungated (the motion outran the process model).
+    rejected_range : int
+        Points dropped because their arc length is outside the needle, [0, L].
+    regularised : bool
+        True if the innovation covariance was near-singular and R was inflated.
     """
 
     used: int
@@ -56,15 +92,51 @@ class UpdateReport:
     mahalanobis2: np.ndarray
     repaired: bool
     gate_bypassed: bool = False
+    rejected_range: int = 0
+    regularised: bool = False
+
+    @property
+    def rejected(self) -> int:
+        """All points not used: non-finite, out of range and gated."""
+        return self.rejected_nonfinite + self.rejected_range + self.rejected_gate
 
 
 @dataclass
 class EstimatorLog:
-    """Running counters of rejected points and covariance repairs."""
+    """Running counters of rejected points and filter repairs, and the latest messages.
+
+    Attributes
+    ----------
+    rejected_nonfinite, rejected_range, rejected_gate : int
+        Points dropped as non-finite, outside [0, L], and by the gate.
+    repair_count : int
+        Covariance repairs (failed square root, P not SPD, state reset).
+    gate_bypasses : int
+        Frames used ungated because most points were beyond the gate.
+    regularisations : int
+        Updates whose near-singular innovation covariance was regularised.
+    repairs : deque of str
+        The last :data:`LOG_MESSAGES` messages of all these events.
+    """
 
     rejected_nonfinite: int = 0
     rejected_gate: int = 0
-    repairs: list[str] = field(default_factory=list)
+    rejected_range: int = 0
+    repair_count: int = 0
+    gate_bypasses: int = 0
+    regularisations: int = 0
+    repairs: deque = field(default_factory=lambda: deque(maxlen=LOG_MESSAGES))
+
+    @property
+    def events(self) -> int:
+        """Repairs, gate bypasses and regularisations together."""
+        return self.repair_count + self.gate_bypasses + self.regularisations
+
+    def add(self, kind: str, message: str) -> None:
+        """Count an event of ``kind`` ("repair", "bypass" or "regularisation") and keep its message."""
+        attr = {"repair": "repair_count", "bypass": "gate_bypasses", "regularisation": "regularisations"}[kind]
+        setattr(self, attr, getattr(self, attr) + 1)
+        self.repairs.append(message)
 
 
 class TissueMotionEstimator:
@@ -134,7 +206,7 @@ class TissueMotionEstimator:
             return scipy.linalg.cholesky(P, lower=False)
         except (np.linalg.LinAlgError, ValueError):
             fixed = self._nearest_spd(P)
-            self.log.repairs.append("sigma-point square root failed; P projected onto SPD matrices")
+            self.log.add("repair", "sigma-point square root failed; P projected onto SPD matrices")
             return scipy.linalg.cholesky(fixed, lower=False)
 
     def _nearest_spd(self, P: np.ndarray) -> np.ndarray:
@@ -167,6 +239,12 @@ class TissueMotionEstimator:
     def offset_after(self, seconds: float) -> np.ndarray:
         """Translation (m) the motion model predicts ``seconds`` after the last step, without measurements."""
         return self.offset_of(self._fx(self.ukf.x, float(seconds)))
+
+    def offset_covariance(self) -> np.ndarray:
+        """Covariance (m², 3 x 3) of the estimated translation :attr:`offset` (a linear function of the state)."""
+        n = len(self.ukf.x)
+        J = np.column_stack([self.offset_of(e) for e in np.eye(n)])
+        return J @ self.ukf.P @ J.T
 
     @property
     def covariance(self) -> np.ndarray:
@@ -207,29 +285,34 @@ class TissueMotionEstimator:
             raise ParameterError("arc_lengths_m", len(arcs), f"one arc length per point ({len(pts)})")
         finite = np.all(np.isfinite(pts), axis=1) & np.isfinite(arcs)
         bad = int((~finite).sum())
+        length = self.model.needle.length_m
+        in_range = finite & (arcs >= -ARC_TOLERANCE_M) & (arcs <= length + ARC_TOLERANCE_M)
+        out = int((finite & ~in_range).sum())
         self.log.rejected_nonfinite += bad
-        pts, arcs = pts[finite], arcs[finite]
+        self.log.rejected_range += out
+        pts, arcs = pts[in_range], np.clip(arcs[in_range], 0.0, length)
         if len(pts) == 0:
             self.model.tissue_offset = self.offset
-            return UpdateReport(0, bad, 0, np.zeros(0), repaired, False)
+            return UpdateReport(0, bad, 0, np.zeros(0), repaired, False, out)
         sig = ukf.sigmas_f
         offsets = np.array([self.offset_of(x) for x in sig])
         H = self.model.points_for_offsets(arcs, offsets).reshape(len(sig), -1)  # (n_sigma, 3k)
         s = self.settings
         R_full = np.eye(3 * len(pts)) * s.measurement_std_m ** 2
         zp, S = unscented_transform(H, ukf.Wm, ukf.Wc, R_full)
+        R_full, S, regularised = self._condition(R_full, S)
         r = (pts.ravel() - zp).reshape(-1, 3)
         k = len(pts)
         blocks = S.reshape(k, 3, k, 3)[np.arange(k), :, np.arange(k), :]  # (k, 3, 3) diagonal blocks
         d2 = np.einsum("ki,ki->k", r, np.linalg.solve(blocks, r[:, :, None])[:, :, 0])
         keep = d2 <= self._gate
-        bypassed = 2 * int((~keep).sum()) > len(keep)
+        bypassed = self._coherent_jump(r[~keep], len(keep))
         if bypassed:
-            # most points disagree with the prediction: the tissue moved faster than the
-            # process model allows, not a burst of outliers; gating them all would lock
-            # the filter out, so this frame is used ungated
-            self.log.repairs.append(f"gate bypassed: {int((~keep).sum())} of {len(keep)} points beyond it "
-                                    "(motion faster than the process model)")
+            # most points disagree with the prediction in the same way: the tissue moved
+            # faster than the process model allows, not a burst of outliers; gating them
+            # all would lock the filter out, so this frame is used ungated
+            self.log.add("bypass", f"gate bypassed: {int((~keep).sum())} of {len(keep)} points beyond it "
+                                   "(motion faster than the process model)")
             keep = np.ones_like(keep)
         gated = int((~keep).sum())
         self.log.rejected_gate += gated
@@ -239,21 +322,64 @@ class TissueMotionEstimator:
             ukf.update(pts[keep].ravel(), R=R_full[np.ix_(cols, cols)], hx=lambda _x: next(rows))
             repaired |= self._keep_spd()
         self.model.tissue_offset = self.offset
-        return UpdateReport(int(keep.sum()), bad, gated, d2, repaired, bypassed)
+        return UpdateReport(int(keep.sum()), bad, gated, d2, repaired, bypassed, out, regularised)
+
+    @staticmethod
+    def _coherent_jump(residuals: np.ndarray, count: int) -> bool:
+        """True if more than half of ``count`` points, and at least :data:`JUMP_MIN_POINTS`, are beyond the gate
+        with residuals (m) that agree: the norm of their mean is at least :data:`JUMP_COHERENCE` of their mean norm.
+
+        Outliers point in unrelated directions (for three random directions the ratio is
+        about 0.5); a tissue translation shifts all points alike (ratio near 1).
+        """
+        n = len(residuals)
+        if n < JUMP_MIN_POINTS or 2 * n <= count:
+            return False
+        mean_norm = float(np.mean(np.linalg.norm(residuals, axis=1)))
+        return float(np.linalg.norm(residuals.mean(axis=0))) >= JUMP_COHERENCE * mean_norm
+
+    def _condition(self, R: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Inflate R (and S) when S is near-singular or not positive definite; log it."""
+        w = np.linalg.eigvalsh(0.5 * (S + S.T)) if np.all(np.isfinite(S)) else np.array([-1.0, 1.0])
+        top = float(np.max(np.abs(w))) if np.all(np.isfinite(w)) else 1.0
+        if w.min() > 0 and top / w.min() <= MAX_INNOVATION_CONDITION:
+            return R, S, False
+        # diagonal loading: the smallest eigenvalue becomes top / MAX_INNOVATION_CONDITION
+        load = max(top / MAX_INNOVATION_CONDITION - float(w.min()), self.settings.measurement_std_m ** 2 * 1e-6)
+        R = R + np.eye(len(R)) * load
+        S = S + np.eye(len(S)) * load
+        self.log.add("regularisation", f"innovation covariance near-singular (eigenvalues {w.min():.3g}.."
+                                       f"{top:.3g} m²); R inflated by {load:.3g} m²")
+        return R, S, True
 
     def _keep_spd(self) -> bool:
-        P = self.ukf.P
-        P = 0.5 * (P + P.T)
+        """Symmetrise P, project it onto the SPD matrices if needed, reset a non-finite state; True if repaired."""
+        P = 0.5 * (self.ukf.P + self.ukf.P.T)
+        repaired = False
         try:
             if not np.all(np.isfinite(P)):
                 raise np.linalg.LinAlgError("non-finite P")
             np.linalg.cholesky(P)
             self.ukf.P = P
-            return False
         except np.linalg.LinAlgError as exc:
             self.ukf.P = self._nearest_spd(P)
-            self.log.repairs.append(f"P not positive definite ({exc}); projected onto SPD matrices")
-            if not np.all(np.isfinite(self.ukf.x)):
-                self.ukf.x = np.zeros_like(self.ukf.x)
-                self.log.repairs.append("non-finite state reset to zero")
-            return True
+            self.log.add("repair", f"P not positive definite ({exc}); projected onto SPD matrices")
+            repaired = True
+        if not np.all(np.isfinite(self.ukf.x)):
+            self.ukf.x = np.zeros_like(self.ukf.x)
+            if self.settings.motion_model == "periodic":
+                self.ukf.x[6] = 2 * math.pi * self.settings.frequency_hz
+            self.ukf.P = np.eye(len(self.ukf.x)) * self.settings.initial_std_m ** 2
+            self.log.add("repair", "non-finite state reset to the initial estimate")
+            repaired = True
+        return repaired
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the filter's state x and covariance P (for :meth:`set_state`)."""
+        return self.ukf.x.copy(), self.ukf.P.copy()
+
+    def set_state(self, x: np.ndarray, P: np.ndarray) -> None:
+        """Return the filter to a state saved by :meth:`state`."""
+        self.ukf.x = np.array(x, float)
+        self.ukf.P = np.array(P, float)
+        self.model.tissue_offset = self.offset

@@ -314,7 +314,11 @@ class NeedleModel:
         st = stations(self.needle.length_m, L_free, l_open, self.layout.segments, self.layout.open_segments,
                       self._rules[0], self._rules[1], NUMPY, self._bounds)
         l_reg = st.s_regular.ravel() - L_free
-        pts, tans = self.cut_path.sample(l_reg)
+        if self.cut_path.count:
+            pts, tans = self.cut_path.sample(l_reg)
+        else:  # nothing cut yet: the path is the entry point (rest frame), not the world origin
+            entry = p + L_free * R[:, 2] + R @ self._offset_local - self._tissue_offset
+            pts, tans = np.broadcast_to(entry, (len(l_reg), 3)), np.zeros((len(l_reg), 3))
         z[sl["cut_points"]] = (pts + self._tissue_offset).ravel()
         self._filled_offset = self._tissue_offset.copy()
         z[sl["cut_tangents"]] = tans.ravel()

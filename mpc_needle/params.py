@@ -12,20 +12,23 @@ path separator or ends in ``.toml``) is read from disk instead.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from .errors import ParameterError, check_finite, check_positive
+from .schema import Field, Table, describe, load_toml, read_toml, toml_file
 
 TIP_TYPES = ("bevel", "symmetric")
 #: Largest accepted interaction stiffness K_T, N/m².  Soft tissues and phantoms
 #: are fitted at 1e2-1e4 N/m²; beyond 1e6 the tissue term dwarfs the needle's
 #: bending stiffness over a 1 mm cut segment and the model is meaningless.
 KT_MAX = 1.0e6
+#: Highest polynomial order r of a needle segment.  The basis is built with
+#: scipy's ``PPoly.from_spline``, whose FITPACK evaluation supports low degrees
+#: only: orders 8 and 9 crash the interpreter (found by tests/test_properties.py).
+MAX_ORDER = 7
 
 
 @dataclass(frozen=True)
@@ -221,8 +224,8 @@ class Discretisation:
         check_positive("cut_segment_length_m", self.cut_segment_length_m, src)
         if not isinstance(self.order, (int, np.integer)) or self.order < 3:
             raise ParameterError("order", self.order, "integer r >= 3", src)
-        if self.order > 9:
-            raise ParameterError("order", self.order, "integer 3 <= r <= 9", src)
+        if self.order > MAX_ORDER:
+            raise ParameterError("order", self.order, f"integer 3 <= r <= {MAX_ORDER}", src)
         if self.segments is not None and (not isinstance(self.segments, (int, np.integer)) or not 1 <= self.segments <= 400):
             raise ParameterError("segments", self.segments, "integer 1 <= n <= 400", src)
 
@@ -259,95 +262,98 @@ def available(kind: str) -> list[str]:
 
 
 def _resolve(kind: str, name_or_path: str | Path) -> Path:
+    """The file of a shipped model name, or a user path (which must be an existing ``.toml`` file)."""
     text = str(name_or_path)
     if isinstance(name_or_path, Path) or "/" in text or "\\" in text or text.endswith(".toml"):
-        path = Path(text)
-        if not path.is_file():
-            raise ParameterError(kind[:-1], text, "an existing TOML file", "file")
-        return path
+        return toml_file(kind[:-1], text)
     path = models_dir() / kind / f"{text}.toml"
     if not path.is_file():
         raise ParameterError(kind[:-1], text, "one of " + ", ".join(available(kind)) + " or a path to a .toml file")
     return path
 
 
-def read_toml(path: Path) -> dict[str, Any]:
-    """Parse a TOML file (data only, nothing executed); unreadable or malformed files are a ParameterError."""
-    src = str(path)
-    try:
-        with Path(path).open("rb") as fh:
-            return tomllib.load(fh)
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ParameterError("file", src, f"a readable TOML file ({exc})", src) from None
+def _located(exc: ParameterError, table: str, source: str) -> ParameterError:
+    """The error of a dataclass check, re-addressed to the file and the table the value came from."""
+    return ParameterError(f"{table}.{exc.field}", exc.value, exc.allowed, source)
 
 
-def _read(path: Path, table: str, allowed: set[str], required: set[str]) -> dict[str, Any]:
-    src = str(path)
-    data = read_toml(path)
-    extra = set(data) - {table}
-    if extra or table not in data:
-        raise ParameterError("table", sorted(data), f"exactly one table [{table}]", src)
-    body = data[table]
-    unknown = set(body) - allowed
-    if unknown:
-        raise ParameterError(", ".join(sorted(unknown)), "unknown key", "keys among " + ", ".join(sorted(allowed)), src)
-    missing = required - set(body)
-    if missing:
-        raise ParameterError(", ".join(sorted(missing)), "missing", "required keys " + ", ".join(sorted(required)), src)
-    return body
+_TEXT = (Field("name", "str", required=True, doc="identifier"),
+         Field("description", "str", doc="free text"))
 
+#: Schema of ``models/needles/*.toml``.
+NEEDLE_SCHEMA = Table("", (Table("needle", (
+    *_TEXT,
+    Field("youngs_modulus_pa", "float", required=True, minimum=1e9, maximum=1e12, unit="Pa",
+          doc="Young's modulus E of the shaft: polymers ~3e9, nitinol ~5e10, steel ~2e11, tungsten ~4e11"),
+    Field("outer_diameter_m", "float", required=True, minimum=1e-4, maximum=5e-3, unit="m",
+          doc="outer diameter OD (34G is 0.18 mm, 10G 3.4 mm)"),
+    Field("inner_diameter_m", "float", required=True, minimum=0.0, maximum=5e-3, exclusive_maximum=True, unit="m",
+          doc="inner diameter, 0 for a solid stylet; below the outer diameter"),
+    Field("length_m", "float", required=True, minimum=0.0, exclusive_minimum=True, maximum=0.5, unit="m",
+          doc="free length between the holder and the tip"),
+    Field("tip", "str", required=True, choices=TIP_TYPES, doc="bevel: cuts at the sharp point; symmetric: on the axis"),
+    Field("tip_angle_deg", "float", required=True, minimum=0.0, maximum=90.0, exclusive_minimum=True,
+          exclusive_maximum=True, unit="deg", doc="bevel or facet angle"),
+    Field("tip_style", "str", doc="manufacturer's name of the tip (chiba, trocar, ...)"),
+    Field("reference", "str", doc="catalogue reference"),
+), required=True, doc="one needle"),))
 
-_NEEDLE_KEYS = {"name", "description", "youngs_modulus_pa", "outer_diameter_m", "inner_diameter_m",
-                "length_m", "tip", "tip_angle_deg", "tip_style", "reference"}
+#: Schema of ``models/tissues/*.toml``.
+TISSUE_SCHEMA = Table("", (Table("tissue", (
+    *_TEXT,
+    Field("youngs_modulus_pa", "float", minimum=1e2, maximum=1e7, unit="Pa",
+          doc="Young's modulus of the tissue (fat ~1e3, gelatin ~5e4, skin up to ~1e6); informative"),
+    Table("layers", (
+        Field("name", "str", doc="label (skin, fat, ...)"),
+        Field("note", "str", doc="free text"),
+        Field("stiffness_n_per_m2", "float", required=True, minimum=0.0, exclusive_minimum=True, maximum=KT_MAX,
+              unit="N/m²", doc="interaction stiffness per unit length K_T (soft tissues: 1e2-1e4)"),
+        Field("thickness_m", "float", minimum=0.0, exclusive_minimum=True, maximum=1.0, unit="m",
+              doc="extent along the needle's curvilinear coordinate; required on every layer but the last, "
+                  "omitted on the last (it extends to any depth)"),
+        Field("stiffness_std_n_per_m2", "float", minimum=0.0, maximum=KT_MAX, unit="N/m²",
+              doc="reported spread of K_T (one standard deviation), 0 if unknown"),
+    ), required=True, array=True, min_length=1, doc="layers from the surface down"),
+), required=True, doc="one tissue"),))
 
 
 def load_needle(name_or_path: str | Path) -> NeedleParams:
-    """Load a needle by shipped name (e.g. ``"chiba-22g"``) or from a TOML path."""
+    """Load a needle by shipped name (e.g. ``"chiba-22g"``) or from a TOML path.
+
+    The file is checked against :data:`NEEDLE_SCHEMA`, then by :class:`NeedleParams` (inner < outer diameter).
+    """
     path = _resolve("needles", name_or_path)
-    body = _read(path, "needle", _NEEDLE_KEYS, _NEEDLE_KEYS - {"description", "tip_style", "reference"})
+    body = load_toml(path, NEEDLE_SCHEMA)["needle"]
     body.pop("description", None)
     try:
         return NeedleParams(**body)
     except ParameterError as exc:
-        raise ParameterError(exc.field, exc.value, exc.allowed, str(path)) from None
-    except TypeError as exc:
-        raise ParameterError("needle", body, str(exc), str(path)) from None
-
-
-_TISSUE_KEYS = {"name", "description", "youngs_modulus_pa", "layers"}
-_LAYER_KEYS = {"name", "stiffness_n_per_m2", "thickness_m", "stiffness_std_n_per_m2", "note"}
+        raise _located(exc, "needle", str(path)) from None
 
 
 def load_tissue(name_or_path: str | Path) -> TissueParams:
-    """Load a tissue by shipped name (e.g. ``"gelatin-phantom"``) or from a TOML path."""
+    """Load a tissue by shipped name (e.g. ``"gelatin-phantom"``) or from a TOML path.
+
+    The file is checked against :data:`TISSUE_SCHEMA`; a layer above the last needs ``thickness_m``.
+    """
     path = _resolve("tissues", name_or_path)
-    body = _read(path, "tissue", _TISSUE_KEYS, {"name", "layers"})
-    layers_raw = body["layers"]
-    if not isinstance(layers_raw, list) or not layers_raw:
-        raise ParameterError("layers", layers_raw, "a non-empty array of [[tissue.layers]] tables", str(path))
-    layers = []
-    for i, la in enumerate(layers_raw):
-        if not isinstance(la, dict):
-            raise ParameterError(f"layers[{i}]", la, "a [[tissue.layers]] table", str(path))
-        unknown = set(la) - _LAYER_KEYS
-        if unknown:
-            raise ParameterError(f"layers[{i}].{sorted(unknown)[0]}", "unknown key",
-                                 "keys among " + ", ".join(sorted(_LAYER_KEYS)), str(path))
-        if "stiffness_n_per_m2" not in la:
-            raise ParameterError(f"layers[{i}].stiffness_n_per_m2", "missing", "a positive number (N/m²)", str(path))
-        for key in ("stiffness_n_per_m2", "thickness_m", "stiffness_std_n_per_m2"):
-            if key in la:
-                check_finite(f"layers[{i}].{key}", la[key], str(path))
-        layers.append(TissueLayer(stiffness_n_per_m2=la["stiffness_n_per_m2"],
-                                  thickness_m=la.get("thickness_m", math.inf),
-                                  name=la.get("name", ""),
-                                  stiffness_std_n_per_m2=la.get("stiffness_std_n_per_m2", 0.0)))
+    body = load_toml(path, TISSUE_SCHEMA)["tissue"]
+    layers = body["layers"]
+    for i, la in enumerate(layers[:-1]):
+        if "thickness_m" not in la:
+            field = TISSUE_SCHEMA.field("tissue").field("layers").field("thickness_m")
+            raise ParameterError(f"tissue.layers[{i}].thickness_m", "missing",
+                                 f"required on every layer but the last: {describe(field)}", str(path))
     try:
-        return TissueParams(name=body["name"], layers=tuple(layers),
-                            youngs_modulus_pa=body.get("youngs_modulus_pa", math.nan))
+        return TissueParams(name=body["name"], youngs_modulus_pa=body.get("youngs_modulus_pa", math.nan),
+                            layers=tuple(TissueLayer(stiffness_n_per_m2=la["stiffness_n_per_m2"],
+                                                     thickness_m=la.get("thickness_m", math.inf),
+                                                     name=la.get("name", ""),
+                                                     stiffness_std_n_per_m2=la.get("stiffness_std_n_per_m2", 0.0))
+                                         for la in layers))
     except ParameterError as exc:
-        raise ParameterError(exc.field, exc.value, exc.allowed, str(path)) from None
+        raise _located(exc, "tissue", str(path)) from None
 
 
 __all__ = ["NeedleParams", "TissueLayer", "TissueParams", "Discretisation", "load_needle", "load_tissue",
-           "available", "models_dir", "TIP_TYPES"]
+           "available", "models_dir", "read_toml", "TIP_TYPES", "NEEDLE_SCHEMA", "TISSUE_SCHEMA"]

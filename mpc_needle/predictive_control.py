@@ -47,6 +47,9 @@ from .robot import RobotParams
 from .tissue_stretch import lateral_basis, station_depths, stretch_jacobian, stretch_vectors
 
 
+#: A stretch row of the QP within this distance (m) of its bound is active: 2 × the default OSQP eps_abs.
+STRETCH_ACTIVE_M = 2e-5
+
 #: Unit directions 0°, 45°, 90°, 135° in the lateral plane (rows, in lateral-basis coordinates).
 _OCTAGON = np.array([[1.0, 0.0], [math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0], [-math.sqrt(0.5), math.sqrt(0.5)]])
 
@@ -365,7 +368,21 @@ class PredictiveController:
 
     def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
              offset_at: Callable[[float], np.ndarray] | None = None) -> StepRecord:
-        """Plan and return the first command; falls back to the reactive law if the QP is not solved."""
+        """Plan and return the first command; falls back to the reactive law if the QP is not solved.
+
+        Only OSQP's "solved" is accepted.  Every other status falls back to the
+        reactive command (a stop if that fails too), recorded as
+        "fallback: <status>"; so do non-finite QP data ("fallback: non-finite
+        QP data"), a failed rollout or linearisation ("fallback: linearisation
+        failed (…)") and an OSQP exception ("fallback: OSQP error (…)").
+        "solved inaccurate" (the iteration limit reached with the residuals
+        only within OSQP's relaxed tolerances) is not accepted either: its
+        acceleration and stretch rows may be violated by more than the
+        tolerance the plan relies on, while the reactive command, behind the
+        run's stretch guard, is a known safe step (it happens in 2 of ~1270
+        steps of the default run).  The record's ``stretch_limited`` tells
+        whether a stretch constraint is active in the plan.
+        """
         t0 = time.perf_counter()
         s = self.settings
         try:
@@ -408,13 +425,28 @@ class PredictiveController:
             self._plan = None
             return self._fallback(model, target_m, f"fallback: {status}", iters, solve_ms, t0, predicted)
         self._plan = np.array(res.x) * S
-        return StepRecord(self._plan[:6].copy(), status, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted)
+        return StepRecord(self._plan[:6].copy(), status, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted,
+                          self._stretch_active(qp, self._plan))
+
+    def _stretch_active(self, qp: QPData, plan: np.ndarray) -> bool:
+        """Whether a tissue-stretch row of the QP is at its bound in ``plan``.
+
+        A row counts as active within :data:`STRETCH_ACTIVE_M` of a bound: twice
+        OSQP's absolute tolerance (the stretch rows are in metres, not scaled,
+        and OSQP meets each row to about eps_abs = 1e-5 m).
+        """
+        s = self.settings
+        r0 = 2 * self._n + s.horizon_steps
+        lo, hi = qp.lower[r0:], qp.upper[r0:]
+        Au = qp.A[r0:] @ plan
+        gap = np.minimum(np.where(np.isfinite(hi), hi - Au, np.inf), np.where(np.isfinite(lo), Au - lo, np.inf))
+        return bool(np.any(gap < STRETCH_ACTIVE_M))
 
     def _fallback(self, model, target_m, why, iters, solve_ms, t0, predicted) -> StepRecord:
-        try:
-            cmd = self.fallback.command(model, target_m)
-        except (FloatingPointError, ValueError, RuntimeError, np.linalg.LinAlgError):
-            cmd, why = np.zeros(6), why + "; reactive failed: stop"
+        """The reactive command (or a stop if it fails too), with the reason in the status."""
+        cmd, failed = self.fallback.safe_command(model, target_m)
+        if failed:
+            why += "; reactive failed: stop"
         return StepRecord(cmd, why, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted)
 
     def reset(self) -> None:

@@ -63,12 +63,17 @@ class StepRecord:
     command : ndarray, shape (6,)
         The base screw sent to the robot.
     status : str
-        "reactive", or the OSQP status ("solved", ...) or "fallback: <why>".
+        "reactive" or "reactive failed: stop", or the OSQP status ("solved")
+        or "fallback: <why>" (the reactive command, or a stop if that failed
+        too: "fallback: <why>; reactive failed: stop").
     iterations : int
     solve_ms, step_ms : float
         OSQP solve time and the whole step (rollout, linearisation, QP), ms.
     predicted_axis_error_m : float
-        Transversal distance predicted at the end of the horizon, m.
+        Transversal distance predicted at the end of the horizon, m (nan for the reactive law).
+    stretch_limited : bool
+        The controller's own tissue-stretch constraints were active in its
+        plan (the predictive controller; the reactive law has none).
     """
 
     command: np.ndarray
@@ -77,6 +82,7 @@ class StepRecord:
     solve_ms: float
     step_ms: float
     predicted_axis_error_m: float
+    stretch_limited: bool = False
 
 
 def bevel_misalignment(model: NeedleModel, target_m: np.ndarray) -> tuple[float, float]:
@@ -133,9 +139,18 @@ class ReactiveController:
             raise FloatingPointError("reactive command is not finite")
         return V
 
+    def safe_command(self, model: NeedleModel, target_m: np.ndarray) -> tuple[np.ndarray, bool]:
+        """:meth:`command`, or a stop (zero screw) if it fails (e.g. a non-finite Jacobian); and whether it failed."""
+        try:
+            return self.command(model, target_m), False
+        except (FloatingPointError, ValueError, RuntimeError, np.linalg.LinAlgError):
+            return np.zeros(6), True
+
     def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray | None = None,
              offset_at=None) -> StepRecord:
-        """One control step with the same call as :meth:`PredictiveController.step` (the extra arguments are unused)."""
+        """One control step with the same call as :meth:`PredictiveController.step` (the extra arguments are
+        unused); a failed command becomes a stop, status "reactive failed: stop"."""
         t0 = time.perf_counter()
-        V = self.command(model, target_m)
-        return StepRecord(V, "reactive", 0, 0.0, 1e3 * (time.perf_counter() - t0), math.nan)
+        V, failed = self.safe_command(model, target_m)
+        return StepRecord(V, "reactive failed: stop" if failed else "reactive", 0, 0.0,
+                          1e3 * (time.perf_counter() - t0), math.nan)

@@ -5,6 +5,14 @@ frame, ω about the base point).  Every command goes through ruckig's online
 trajectory generation (velocity control interface) at the servo rate, with
 per-axis velocity, acceleration and jerk limits; the base pose is integrated
 from ruckig's output, never from the raw command.
+
+Faults: a non-finite command is replaced by a stop.  When ruckig fails on a
+servo tick (an error result, or the ``RuckigError`` its Python binding raises
+on invalid input, e.g. a non-finite target that slipped into its input), the
+target becomes zero velocity (the robot decelerates and holds until the next
+command) and ruckig is asked again; if it fails again, that tick is computed by
+:func:`brake_tick`, a jerk-limited stop within the same limits, from the
+robot's own last velocity and acceleration (which also repairs ruckig's input).
 """
 
 from __future__ import annotations
@@ -14,10 +22,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from .errors import ParameterError
-from .params import _read, _resolve
+from .params import _TEXT, _located, _resolve
+from .schema import Field, Table, load_toml
 
 AXES = ("vx", "vy", "vz", "wx", "wy", "wz")
 
@@ -51,22 +60,32 @@ class RobotParams:
                 raise ParameterError(field, list(v), "6 finite numbers > 0 (vx, vy, vz, wx, wy, wz)", src)
 
 
-_ROBOT_KEYS = {"name", "description", "servo_rate_hz", "max_velocity", "max_acceleration", "max_jerk"}
+#: Schema of ``models/robots/*.toml``.
+ROBOT_SCHEMA = Table("", (Table("robot", (
+    *_TEXT,
+    Field("servo_rate_hz", "float", required=True, minimum=10.0, maximum=100_000.0, unit="Hz",
+          doc="rate of the trajectory generator and of the pose integration"),
+    *(Field(key, "array", item="float", length=len(AXES), required=True, minimum=0.0, exclusive_minimum=True,
+            unit=unit, doc=f"{what} limit per axis ({', '.join(AXES)})")
+      for key, what, unit in (("max_velocity", "velocity", "m/s for vx, vy, vz; rad/s for wx, wy, wz"),
+                              ("max_acceleration", "acceleration", "m/s² for vx, vy, vz; rad/s² for wx, wy, wz"),
+                              ("max_jerk", "jerk", "m/s³ for vx, vy, vz; rad/s³ for wx, wy, wz"))),
+), required=True, doc="limits of the 6-DoF base motion"),))
 
 
 def load_robot(name_or_path: str | Path) -> RobotParams:
-    """Load robot limits by shipped name (e.g. ``"needle-holder-6dof"``) or from a TOML path."""
+    """Load robot limits by shipped name (e.g. ``"needle-holder-6dof"``) or from a TOML path.
+
+    The file is checked against :data:`ROBOT_SCHEMA`.
+    """
     path = _resolve("robots", name_or_path)
-    body = _read(path, "robot", _ROBOT_KEYS, _ROBOT_KEYS - {"description"})
-    body.pop("description", None)
+    body = load_toml(path, ROBOT_SCHEMA)["robot"]
     try:
-        return RobotParams(name=body["name"], servo_rate_hz=float(body["servo_rate_hz"]),
+        return RobotParams(name=body["name"], servo_rate_hz=body["servo_rate_hz"],
                            max_velocity=tuple(body["max_velocity"]), max_acceleration=tuple(body["max_acceleration"]),
                            max_jerk=tuple(body["max_jerk"]))
     except ParameterError as exc:
-        raise ParameterError(exc.field, exc.value, exc.allowed, str(path)) from None
-    except (TypeError, ValueError) as exc:
-        raise ParameterError("robot", body, str(exc), str(path)) from None
+        raise _located(exc, "robot", str(path)) from None
 
 
 def _quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -81,6 +100,46 @@ def _rotation_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def brake_tick(velocity: float, acceleration: float, max_acceleration: float, max_jerk: float,
+               dt: float) -> tuple[float, float]:
+    """One servo tick of a jerk-limited stop of one axis, without ruckig (its fallback).
+
+    The acceleration moves by at most ``max_jerk * dt`` per tick toward
+    ``-max_acceleration`` times the sign of the rest velocity (the velocity
+    reached if the acceleration were ramped to zero now at full jerk,
+    v + a|a|/(2 j_max)), or toward zero once that is within ``max_jerk * dt²``
+    of zero (the velocity change of one tick at full jerk, the resolution of
+    the discrete stop); below that the axis is put at rest.
+
+    Parameters
+    ----------
+    velocity, acceleration : float
+        Current state, m/s and m/s² (or rad/s, rad/s²).
+    max_acceleration, max_jerk : float
+        Limits of the axis, m/s², m/s³ (or rad/s², rad/s³).
+    dt : float
+        Servo period, s.
+
+    Returns
+    -------
+    (float, float)
+        Velocity and acceleration after the tick.  The acceleration stays
+        within its limit and changes by at most ``max_jerk * dt``; the speed
+        never exceeds max(|v|, |v_rest|), which is within the velocity limit
+        whenever the trajectory being stopped was (ramping the acceleration
+        down at full jerk is the smallest possible overshoot).
+    """
+    v, a = float(velocity), float(acceleration)
+    step_a = max_jerk * dt
+    resolution = max_jerk * dt * dt
+    if abs(v) <= resolution and abs(a) <= step_a:
+        return 0.0, 0.0  # at rest (a jump of at most one tick at full jerk)
+    v_rest = v + a * abs(a) / (2.0 * max_jerk)
+    goal = -math.copysign(max_acceleration, v_rest) if abs(v_rest) > resolution else 0.0
+    a_new = min(max(a + min(max(goal - a, -step_a), step_a), -max_acceleration), max_acceleration)
+    return v + 0.5 * (a + a_new) * dt, a_new
 
 
 @dataclass(frozen=True)
@@ -98,7 +157,10 @@ class MotionStats:
         Every peak within its limit (1e-9 relative slack for round-off).
     clipped_commands, nonfinite_commands, ruckig_errors : int
         Commands beyond the velocity limits (clipped), non-finite commands
-        (replaced by a stop), and ruckig errors (decelerate and hold).
+        (replaced by a stop), and servo ticks on which ruckig failed (the
+        robot then decelerates and holds).
+    braked_ticks : int
+        Servo ticks computed by :func:`brake_tick` because ruckig failed twice.
     """
 
     peak_velocity: np.ndarray
@@ -110,6 +172,7 @@ class MotionStats:
     clipped_commands: int
     nonfinite_commands: int
     ruckig_errors: int
+    braked_ticks: int = 0
 
 
 class Robot:
@@ -138,7 +201,18 @@ class Robot:
         inp.max_velocity = list(params.max_velocity)
         inp.max_acceleration = list(params.max_acceleration)
         inp.max_jerk = list(params.max_jerk)
+        # the same limits for previews (offline trajectories, never the servo loop's own generator)
+        self._planner = Ruckig(6)
+        self._plan_inp = InputParameter(6)
+        self._plan_inp.control_interface = ControlInterface.Velocity
+        for key in ("max_velocity", "max_acceleration", "max_jerk"):
+            setattr(self._plan_inp, key, list(getattr(params, key)))
+        self._plan_inp.target_acceleration = [0.0] * 6
+        self._trajectory = Trajectory(6)
         self._vmax = np.array(params.max_velocity)
+        self._amax = list(params.max_acceleration)
+        self._amax_a = np.array(params.max_acceleration)
+        self._jmax = list(params.max_jerk)
         self.position = np.array(position, float)
         self.rotation = np.array(rotation, float)
         self.time_s = 0.0
@@ -153,12 +227,19 @@ class Robot:
         self._angle = 0.0
         self._clipped = 0
         self._errors = 0
+        self._braked = 0
         self.command = np.zeros(6)
 
     @property
     def velocity(self) -> np.ndarray:
         """Current base screw (v, ω) from ruckig, m/s and rad/s."""
         return self._vel.copy()
+
+    @property
+    def at_rest(self) -> bool:
+        """Velocity and acceleration zero on every axis, to 1e-9 of the limits (ruckig ends a stop within
+        ~1e-14 of them, round-off; :func:`brake_tick` exactly at zero)."""
+        return bool(np.all(np.abs(self._vel) <= 1e-9 * self._vmax) and np.all(np.abs(self._acc) <= 1e-9 * self._amax_a))
 
     @property
     def acceleration(self) -> np.ndarray:
@@ -176,6 +257,53 @@ class Robot:
             self._clipped += 1
         self.command = clipped
         self._inp.target_velocity = clipped.tolist()
+
+    def preview(self, command: np.ndarray, duration_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Where the base would go, without moving it: ``command`` for ``duration_s``, then a stop.
+
+        The same jerk-limited ruckig profiles as :meth:`advance` (offline, from
+        the present velocity and acceleration; the command clipped as by
+        :meth:`set_command`, a non-finite one taken as a stop).
+
+        Parameters
+        ----------
+        command : array_like, shape (6,)
+            Velocity screw (v, ω), m/s and rad/s.
+        duration_s : float
+            How long the command is followed before the stop, s.
+
+        Returns
+        -------
+        after, rest : ndarray, shape (6,)
+            Displacements of the base after ``duration_s`` and where it comes
+            to rest: translation (m) and the integral of ω (rad, world frame;
+            the rotation is exp of it, which is the composed rotation to second
+            order in the angle).
+
+        Raises
+        ------
+        RuntimeError
+            If ruckig cannot compute a profile.
+        """
+        v = np.asarray(command, float).reshape(6)
+        v = np.clip(v, -self._vmax, self._vmax) if np.all(np.isfinite(v)) else np.zeros(6)
+        inp, traj = self._plan_inp, self._trajectory
+        inp.current_position = [0.0] * 6
+        inp.current_velocity = self._vel.tolist()
+        inp.current_acceleration = self._acc.tolist()
+        inp.target_velocity = v.tolist()
+        try:
+            if self._planner.calculate(inp, traj) not in (Result.Working, Result.Finished):
+                raise RuntimeError("ruckig could not plan the preview")
+            after, vel, acc = traj.at_time(float(duration_s))  # beyond the profile: at the commanded velocity
+            inp.current_position, inp.current_velocity, inp.current_acceleration = after, vel, acc
+            inp.target_velocity = [0.0] * 6
+            if self._planner.calculate(inp, traj) not in (Result.Working, Result.Finished):
+                raise RuntimeError("ruckig could not plan the preview's stop")
+            rest = traj.at_time(traj.duration)[0]
+        except RuckigError as exc:
+            raise RuntimeError(f"ruckig could not plan the preview ({exc})") from None
+        return np.array(after), np.array(rest)
 
     def advance(self, duration_s: float) -> None:
         """Run the servo loop for ``duration_s`` (rounded to whole ticks) and integrate the base pose.
@@ -195,15 +323,20 @@ class Robot:
         pv, pa, pj = self._peak_v.tolist(), self._peak_a.tolist(), self._peak_j.tolist()
         path, angle = self._path, self._angle
         for _ in range(ticks):
-            res = self._otg.update(inp, out)
-            if res not in (Result.Working, Result.Finished):
+            braked = False
+            if not self._ruckig_tick():
                 self._errors += 1
+                self.command = np.zeros(6)
                 inp.target_velocity = [0.0] * 6  # decelerate within the limits and hold
-                res = self._otg.update(inp, out)
-                if res not in (Result.Working, Result.Finished):
-                    continue  # keep the last state: the robot holds
-            v_new = out.new_velocity
-            a_new = out.new_acceleration
+                braked = not self._ruckig_tick()
+            if braked:  # ruckig cannot stop it either: stop without ruckig, from the robot's own state
+                self._braked += 1
+                v_new, a_new = [0.0] * 6, [0.0] * 6
+                for i in range(6):
+                    v_new[i], a_new[i] = brake_tick(vel[i], acc[i], self._amax[i], self._jmax[i], dt)
+            else:
+                v_new = out.new_velocity
+                a_new = out.new_acceleration
             for i in range(6):
                 j = abs(a_new[i] - acc[i]) / dt
                 if j > pj[i]:
@@ -224,8 +357,11 @@ class Robot:
                 ax, ay, az = wx * sn, wy * sn, wz * sn  # world-frame rotation: q <- dq * q
                 qw, qx, qy, qz = (c * qw - ax * qx - ay * qy - az * qz, c * qx + ax * qw + ay * qz - az * qy,
                                   c * qy - ax * qz + ay * qw + az * qx, c * qz + ax * qy - ay * qx + az * qw)
+            if braked:
+                inp.current_velocity, inp.current_acceleration = list(v_new), list(a_new)  # repair ruckig's input
+            else:
+                out.pass_to_input(inp)
             vel, acc = list(v_new), list(a_new)
-            out.pass_to_input(inp)
             self.time_s += dt
         norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         self.position = np.array([px, py, pz])
@@ -233,6 +369,14 @@ class Robot:
         self._vel, self._acc = np.array(vel), np.array(acc)
         self._peak_v, self._peak_a, self._peak_j = np.array(pv), np.array(pa), np.array(pj)
         self._path, self._angle = path, angle
+
+    def _ruckig_tick(self) -> bool:
+        """One ruckig update into the output parameter; False if it failed (error result or ``RuckigError``)."""
+        try:
+            res = self._otg.update(self._inp, self._out)
+        except RuckigError:  # the Python binding raises on invalid input (e.g. a non-finite target)
+            return False
+        return res in (Result.Working, Result.Finished)
 
     def step(self, duration_s: float) -> None:
         """Advance the servo loop by ``duration_s`` (the uniform verb of the simulation loop; see :meth:`advance`)."""
@@ -245,4 +389,4 @@ class Robot:
               and np.all(self._peak_a <= np.array(p.max_acceleration) * (1 + 1e-9))
               and np.all(self._peak_j <= np.array(p.max_jerk) * (1 + 1e-6)))
         return MotionStats(self._peak_v.copy(), self._peak_a.copy(), self._peak_j.copy(), self._path, self._angle,
-                           bool(ok), self._clipped, self._nonfinite, self._errors)
+                           bool(ok), self._clipped, self._nonfinite, self._errors, self._braked)

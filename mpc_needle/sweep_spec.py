@@ -19,32 +19,59 @@ Example (``sims/sweep-smoke.toml``)::
     [fixed]               # any other TargetingSettings field with a scalar value
     target_depth_m = 0.02
 
-Unknown tables or keys are errors naming the file and the key; values are
-checked by the settings classes, whose errors name the field and its range.
-Nothing in the file is executed.
+The file is validated against :data:`SWEEP_SCHEMA`: unknown tables or keys,
+wrong types and out-of-range values are errors naming the file, the field and
+its range; every trial's settings are then built (and checked by the settings
+classes) before anything runs.  Nothing in the file is executed.
 """
 
 from __future__ import annotations
 
 import hashlib
 import itertools
-import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .errors import ParameterError
-from .params import load_tissue, read_toml
+from .params import load_tissue
 from .robot import load_robot
 from .phantom import PhantomSettings
+from .scenario import PHANTOM_TABLE, SETTINGS_FIELDS
+from .schema import Field, Table, load_toml, toml_file
 from .targeting import TargetingSettings
 
 #: Grid keys and how each sets a trial (all lists in the file).
 GRID_KEYS = ("needle", "tissue", "phantom_stiffness_n_per_m2", "motion", "rate_hz", "controller", "ukf",
              "motion_model")
-_SWEEP_KEYS = {"name", "description", "seeds", "first_seed"}
-_FIXED_ALLOWED = {f.name for f in fields(TargetingSettings)} - {"controller", "ukf", "rate_hz", "motion", "seed",
-                                                                 "motion_model", "phantom", "reactive", "predictive",
-                                                                 "discretisation", "tracker"}
+
+
+def _grid_field(f: Field, name: str | None = None, **over) -> Field:
+    """A grid key: a non-empty list without repeats of values allowed for the setting ``f``."""
+    return replace(f, name=name or f.name, kind="array", item=f.kind, required=False, min_length=1, unique=True,
+                   doc=f"list of: {f.doc}", **over)
+
+
+_SETTINGS = {f.name: f for f in SETTINGS_FIELDS}
+_PHANTOM = {f.name: f for f in PHANTOM_TABLE.fields}
+
+#: Schema of ``sims/sweep-*.toml``.
+SWEEP_SCHEMA = Table("", (
+    Table("sweep", (
+        Field("name", "str", doc="name of the sweep (default: the file name)"),
+        Field("description", "str", doc="free text"),
+        Field("seeds", "int", minimum=1, maximum=100_000, doc="seeds per grid point (default 1)"),
+        Field("first_seed", "int", minimum=0, maximum=2 ** 63, exclusive_maximum=True,
+              doc="seeds first_seed .. first_seed + seeds - 1 (default 0)"),
+    ), required=True, doc="the sweep"),
+    Table("grid", (
+        _grid_field(_PHANTOM["needle"]),
+        _grid_field(_PHANTOM["tissue"]),
+        _grid_field(_PHANTOM["stiffness_n_per_m2"], "phantom_stiffness_n_per_m2", alternatives=("drawn",)),
+        *(_grid_field(_SETTINGS[key]) for key in ("motion", "rate_hz", "controller", "ukf", "motion_model")),
+    ), required=True, doc="every combination of these lists is run"),
+    Table("fixed", tuple(f for f in SETTINGS_FIELDS if f.name not in GRID_KEYS and f.name != "seed"),
+          doc="settings shared by every trial"),
+))
 
 
 @dataclass(frozen=True)
@@ -110,54 +137,11 @@ def _settings_for(point: dict, seed: int, fixed: dict, source: str) -> Targeting
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
-    """Read and validate a sweep TOML file (see the module docstring)."""
-    p = Path(path)
-    src = str(p)
-    data = read_toml(p)
-    extra = set(data) - {"sweep", "grid", "fixed"}
-    if extra or "sweep" not in data or "grid" not in data:
-        raise ParameterError("tables", sorted(data), "[sweep], [grid] and optionally [fixed]", src)
-    for table in ("sweep", "grid", "fixed"):
-        if table in data and not isinstance(data[table], dict):
-            raise ParameterError(table, data[table], f"a [{table}] table", src)
-    head = data["sweep"]
-    unknown = set(head) - _SWEEP_KEYS
-    if unknown:
-        raise ParameterError(f"sweep.{sorted(unknown)[0]}", "unknown key", ", ".join(sorted(_SWEEP_KEYS)), src)
-    seeds, first = head.get("seeds", 1), head.get("first_seed", 0)
-    if not (isinstance(seeds, int) and not isinstance(seeds, bool) and 1 <= seeds <= 100_000):
-        raise ParameterError("sweep.seeds", seeds, "integer 1 <= seeds <= 100000", src)
-    if not (isinstance(first, int) and not isinstance(first, bool) and first >= 0):
-        raise ParameterError("sweep.first_seed", first, "integer >= 0", src)
-    grid = []
-    for key, values in data["grid"].items():
-        if key not in GRID_KEYS:
-            raise ParameterError(f"grid.{key}", "unknown key", ", ".join(GRID_KEYS), src)
-        if not isinstance(values, list) or not values:
-            raise ParameterError(f"grid.{key}", values, "a non-empty list", src)
-        if len(set(map(repr, values))) != len(values):
-            raise ParameterError(f"grid.{key}", values, "a list without repeated values", src)
-        for v in values:
-            ok = (isinstance(v, bool) if key == "ukf" else
-                  (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
-                  if key == "rate_hz" else
-                  (v == "drawn" or (isinstance(v, (int, float)) and not isinstance(v, bool)))
-                  if key == "phantom_stiffness_n_per_m2" else isinstance(v, str))
-            if not ok:
-                raise ParameterError(f"grid.{key}", v, _GRID_TYPES[key], src)
-        grid.append((key, tuple(values)))
-    fixed = data.get("fixed", {})
-    for key, value in fixed.items():
-        if key not in _FIXED_ALLOWED:
-            raise ParameterError(f"fixed.{key}", "unknown key", ", ".join(sorted(_FIXED_ALLOWED)), src)
-        if not isinstance(value, (int, float, str, bool)):
-            raise ParameterError(f"fixed.{key}", value, "a number, string or boolean", src)
-    spec = SweepSpec(str(head.get("name", p.stem)), src, seeds, first, tuple(grid), tuple(sorted(fixed.items())))
+    """Read and validate a sweep TOML file (see the module docstring and :data:`SWEEP_SCHEMA`)."""
+    p = toml_file("spec", path)
+    data = load_toml(p, SWEEP_SCHEMA)
+    head, grid = data["sweep"], tuple((key, tuple(values)) for key, values in data["grid"].items())
+    spec = SweepSpec(str(head.get("name", p.stem)), str(p), head.get("seeds", 1), head.get("first_seed", 0), grid,
+                     tuple(sorted(data.get("fixed", {}).items())))
     spec.trials()  # validates every trial's settings now, before anything runs
     return spec
-
-
-_GRID_TYPES = {"needle": "needle names (strings)", "tissue": "tissue names (strings)",
-               "phantom_stiffness_n_per_m2": '"drawn" or numbers (N/m²)', "motion": "manual | breathing | still",
-               "rate_hz": "imaging rates (Hz)", "controller": "reactive | predictive", "ukf": "true | false",
-               "motion_model": "UKF motion models (strings)"}

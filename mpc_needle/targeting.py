@@ -9,11 +9,18 @@ Loop, every control period (default 30 Hz):
 3. the estimator's model takes the odometry pose (and, with the UKF, the
    motion model's prediction of the tissue translation); on image frames
    (every frame at 30 Hz, one in 30 at 1 Hz) the UKF updates it;
-4. the controller (reactive or predictive) computes the next base screw.
+4. the controller (reactive or predictive) computes the next base screw;
+5. the tissue-safety monitor (:class:`~mpc_needle.tissue_stretch.StretchGuard`)
+   limits it so that the model's lateral stretch stays within
+   ``max_stretch_m`` over the next period, whatever the controller.
 
-The run ends when the model tip reaches the target depth (or the time limit);
-the targeting error is the transversal distance between the *true* tip and the
-target, in the plane perpendicular to the surface normal.
+The run ends (``end_reason``) when the model tip reaches the target depth, at
+the time limit, or, once the stretch bound has held the controller back for
+``unreachable_after_s`` while the predicted miss stayed above the 1 mm reach
+tolerance, as "target unreachable within the tissue-stretch bound (…)"; the
+robot then stops, decelerating within its limits.  The targeting error is the
+transversal distance between the *true* tip and the target, in the plane
+perpendicular to the surface normal.
 """
 
 from __future__ import annotations
@@ -36,12 +43,19 @@ from .phantom import Phantom, PhantomDraw, PhantomSettings
 from .predictive_control import PredictiveController, PredictiveSettings
 from .reactive_control import ReactiveController, ReactiveSettings
 from .robot import Robot, load_robot
-from .tissue_stretch import lateral_basis, max_lateral_stretch
+from .tissue_stretch import StretchGuard, lateral_basis, max_lateral_stretch
 from .tracking import TrackingSettings, estimator_tissue, load_experiment_functions, process_variance_for
 
 CONTROLLERS = ("reactive", "predictive")
 #: The phantom's cut path is saved every this many control periods (for animations).
 CUT_PATH_EVERY = 10
+#: A run reaches the target when its transversal error at the target depth is below this, m.
+REACH_TOLERANCE_M = 1e-3
+
+
+def unreachable_reason(bound_m: float) -> str:
+    """The ``end_reason`` of a run stopped by the tissue-stretch bound ``bound_m`` (m)."""
+    return f"target unreachable within the tissue-stretch bound ({bound_m * 1e3:.1f} mm)"
 
 
 @dataclass(frozen=True)
@@ -78,6 +92,23 @@ class TargetingSettings:
         target (offset-free control); 0 disables it.
     time_limit_factor : float
         The run stops after this many times the nominal insertion time.
+    max_stretch_m : float
+        Tissue-safety bound on the lateral stretch of the estimator's model, m
+        (default 6 mm: a hard limit at twice the predictive controller's 3 mm
+        planning bound, since the model's stretch also moves with the UKF's
+        estimate -- it peaks at 4.8-4.9 mm in the paper's still and manual
+        scenarios under predictive control).  The stretch guard limits every
+        command of either controller to it, one control period ahead; the
+        predictive controller plans within the smaller of this and its own
+        ``stretch_bound_m``.
+    unreachable_after_s : float
+        The run ends as "target unreachable within the tissue-stretch bound"
+        once, for this long without a break, the bound held the controller
+        back (the guard changed the command, or the predictive controller's
+        stretch constraints were active in its plan) while the predicted miss
+        (the MPC's predicted error at the target depth; for the reactive law
+        the distance from the target to the model tip's axis) stayed above
+        ``REACH_TOLERANCE_M`` or the guard had to stop the robot, s.
     discretisation : Discretisation
         Estimator model resolution.
     phantom : PhantomSettings
@@ -101,6 +132,8 @@ class TargetingSettings:
     model_stiffness_n_per_m2: float = 3202.0
     tip_bias_time_s: float = 1.0
     time_limit_factor: float = 2.0
+    max_stretch_m: float = 6e-3
+    unreachable_after_s: float = 1.0
     discretisation: Discretisation = field(default_factory=Discretisation)
     phantom: PhantomSettings = field(default_factory=PhantomSettings)
     tracker: StereoTracker = field(default_factory=StereoTracker)
@@ -130,6 +163,10 @@ class TargetingSettings:
             raise ParameterError("tip_bias_time_s", self.tip_bias_time_s, "0 <= time constant <= 100 s", src)
         if not (math.isfinite(self.time_limit_factor) and 1.0 <= self.time_limit_factor <= 10.0):
             raise ParameterError("time_limit_factor", self.time_limit_factor, "1 <= factor <= 10", src)
+        if not (math.isfinite(self.max_stretch_m) and 1e-4 <= self.max_stretch_m <= 0.1):
+            raise ParameterError("max_stretch_m", self.max_stretch_m, "1e-4 <= bound <= 0.1 m", src)
+        if not (math.isfinite(self.unreachable_after_s) and 0.1 <= self.unreachable_after_s <= 1000.0):
+            raise ParameterError("unreachable_after_s", self.unreachable_after_s, "0.1 <= time <= 1000 s", src)
 
     @property
     def nominal_duration_s(self) -> float:
@@ -165,19 +202,32 @@ class TargetingResult:
         True tip depth minus target depth when the run ended, m (the run
         stops on the model tip's depth).
     reached : bool
-        The target depth was reached with an error below 1 mm.
+        The target depth was reached with an error below ``REACH_TOLERANCE_M`` (1 mm).
     end_reason : str
-        "target depth reached" or "time limit".
+        "target depth reached" (the model tip reached the target depth),
+        "time limit" (``time_limit_factor`` times the nominal insertion time),
+        or "target unreachable within the tissue-stretch bound (6.0 mm) with the default bound" (see
+        ``TargetingSettings.unreachable_after_s``; the robot then decelerates
+        to rest within its limits, the stop recorded as "stopped" steps).
     series : dict of ndarray
         Per control period: ``times_s``, ``base_positions_m``, ``base_velocity``
         (6), ``command`` (6), ``true_tips_m``, ``model_tips_m``,
         ``measured_tips_m``, ``true_offsets_m``, ``estimated_offsets_m``,
         ``axis_distance_measured_m`` and ``axis_distance_model_m`` (the paper's
-        Fig. 5 quantity), ``depth_m``, ``stretch_m`` (phantom), ``controller_ms``
-        (whole step), ``qp_iterations`` and ``qp_solve_ms`` (OSQP), and
-        ``needle_points_m`` (the phantom's needle at 40 arc lengths, (K, 40, 3)).
+        Fig. 5 quantity), ``depth_m``, ``stretch_m`` (the phantom's, true,
+        lateral stretch), ``model_stretch_m`` (the model's, which the guard
+        bounds), ``model_stretch_moved_m`` (the model's after the robot's
+        motion, before the estimator's update: what the commands did),
+        ``stretch_lookahead_m`` (the model's after one period of the
+        sent command), ``stretch_limited`` (the guard scaled the command),
+        ``stretch_bound_active`` (the guard or the MPC's stretch constraints
+        held the controller back), ``controller_ms`` (whole step),
+        ``qp_iterations`` and ``qp_solve_ms`` (OSQP), and ``needle_points_m``
+        (the phantom's needle at 40 arc lengths, (K, 40, 3)).
     qp_status : tuple of str
-        Controller status per step ("solved", "fallback: …", "reactive", "stopped").
+        Controller status per step ("solved", "fallback: …", "reactive",
+        "reactive failed: stop", "stopped"; see
+        :class:`~mpc_needle.reactive_control.StepRecord`).
     motion : dict
         Robot motion statistics (peaks, path, limits respected).
     target_m : ndarray
@@ -213,12 +263,17 @@ class TargetingResult:
             "reached": bool(self.reached),
             "end_reason": self.end_reason,
             "max_tissue_stretch_mm": round(float(np.max(s["stretch_m"])) * 1e3, 4),
+            "max_model_stretch_mm": round(float(np.max(s["model_stretch_m"])) * 1e3, 4),
+            "stretch_bound_mm": round(self.settings.max_stretch_m * 1e3, 4),
+            "stretch_limited_steps": int(np.sum(s["stretch_limited"])),
+            "stretch_bound_active_steps": int(np.sum(s["stretch_bound_active"])),
             "controller_ms": {"median": round(float(np.median(ms)), 4), "p95": round(float(np.percentile(ms, 95)), 4)},
             "qp_status_counts": counts,
             "limits_respected": bool(self.motion["limits_respected"]),
             "clipped_commands": int(self.motion["clipped_commands"]),
             "nonfinite_commands": int(self.motion["nonfinite_commands"]),
             "ruckig_errors": int(self.motion["ruckig_errors"]),
+            "braked_ticks": int(self.motion.get("braked_ticks", 0)),
             "final_depth_error_mm": round(self.final_depth_error_m * 1e3, 4),
             "base_path_length_mm": round(self.motion["path_length_m"] * 1e3, 3),
             "peak_velocity": [round(x, 6) for x in self.motion["peak_velocity"]],
@@ -291,14 +346,24 @@ def run_targeting(settings: TargetingSettings | None = None,
                                     dt=1.0 / s.rate_hz)
     dynamic = est is not None and s.motion_model in ("constant-velocity", "periodic")
     reactive = ReactiveController(s.reactive)
-    mpc = PredictiveController(robot_params, s.predictive, fallback=reactive) if s.controller == "predictive" else None
+    predictive = s.predictive
+    if predictive.stretch_bound_m > s.max_stretch_m:  # the MPC plans within the run's safety bound
+        predictive = replace(predictive, stretch_bound_m=s.max_stretch_m)
+    controller = PredictiveController(robot_params, predictive, fallback=reactive) \
+        if s.controller == "predictive" else reactive
     rng = np.random.default_rng([int(s.seed), 0x7A5])
     dt = 1.0 / s.control_rate_hz
+    guard = StretchGuard(s.max_stretch_m, dt)
+    held_needed = int(math.ceil(s.unreachable_after_s / dt - 1e-9))  # control steps held back, in a row
+    held = 0
+    stopping = False
     every = int(round(s.control_rate_hz / s.rate_hz))
     L = needle.length_m
     keys = ("times_s", "base_positions_m", "base_velocity", "command", "true_tips_m", "model_tips_m",
             "measured_tips_m", "true_offsets_m", "estimated_offsets_m", "axis_distance_measured_m",
-            "axis_distance_model_m", "depth_m", "stretch_m", "controller_ms", "qp_iterations", "qp_solve_ms",
+            "axis_distance_model_m", "depth_m", "stretch_m", "model_stretch_m", "model_stretch_moved_m",
+            "stretch_lookahead_m",
+            "stretch_limited", "stretch_bound_active", "controller_ms", "qp_iterations", "qp_solve_ms",
             "needle_points_m")
     rec: dict = {k: [] for k in keys}
     statuses = []
@@ -320,7 +385,9 @@ def run_targeting(settings: TargetingSettings | None = None,
         if dynamic and t_img is not None:
             model.tissue_offset = est.offset_after(t - t_img)
         model.update(p, R)
+        moved_stretch = None  # the model's stretch after the motion, before the estimator moves its tissue
         if est is not None and k % every == 0:
+            moved_stretch = guard.stretch(model)
             est.step(pts, arcs, dt=1.0 / s.rate_hz if t_img is None else t - t_img)
             t_img = t
             model.refresh()
@@ -345,29 +412,51 @@ def run_targeting(settings: TargetingSettings | None = None,
         rec["needle_points_m"].append(plant.model.points(shape_s))
         if k % CUT_PATH_EVERY == 0:
             cut_paths.append((t, plant.model.cut_path_points()[1]))
-        if depth >= s.target_depth_m or t >= t_end:
-            if depth >= s.target_depth_m:
+        model_stretch = guard.stretch(model)
+        rec["model_stretch_m"].append(model_stretch)
+        rec["model_stretch_moved_m"].append(model_stretch if moved_stretch is None else moved_stretch)
+        if not stopping and held >= held_needed:  # the bound has held the controller back for too long: stop
+            stopping, end_reason = True, unreachable_reason(s.max_stretch_m)
+        if stopping or depth >= s.target_depth_m or t >= t_end:
+            if not stopping and depth >= s.target_depth_m:
                 end_reason = "target depth reached"
             rec["command"].append(np.zeros(6))
             rec["controller_ms"].append(0.0)
             rec["qp_iterations"].append(0)
             rec["qp_solve_ms"].append(0.0)
+            rec["stretch_lookahead_m"].append(model_stretch)
+            rec["stretch_limited"].append(False)
+            rec["stretch_bound_active"].append(False)
             statuses.append("stopped")
-            break
+            # a safety stop: the robot decelerates to rest within its limits, and the motion is recorded
+            # (the other ends leave the needle where it is)
+            if not stopping or robot.at_rest:
+                break
+            robot.set_command(np.zeros(6))
+            k += 1
+            continue
         t0 = time.perf_counter()
         aim = target - bias  # the model tip aims here so that the measured tip reaches the target
-        if mpc is not None:
-            offset_at = (lambda tau, t=t: est.offset_after(t + tau - t_img)) if dynamic else None
-            step = mpc.step(model, aim, robot.velocity, offset_at)
-            cmd, status, iters, solve_ms = step.command, step.status, step.iterations, step.solve_ms
-        else:
-            cmd, status, iters, solve_ms = reactive.command(model, aim), "reactive", 0, 0.0
+        offset_at = (lambda tau, t=t: est.offset_after(t + tau - t_img)) if dynamic else None
+        step = controller.step(model, aim, robot.velocity, offset_at)
         rec["controller_ms"].append(1e3 * (time.perf_counter() - t0))
-        rec["command"].append(cmd)
-        rec["qp_iterations"].append(iters)
-        rec["qp_solve_ms"].append(solve_ms)
-        statuses.append(status)
-        robot.set_command(cmd)
+        safe = guard.limit(model, step.command, robot)
+        rec["command"].append(safe.command)
+        rec["qp_iterations"].append(step.iterations)
+        rec["qp_solve_ms"].append(step.solve_ms)
+        rec["stretch_lookahead_m"].append(safe.predicted_m)
+        rec["stretch_limited"].append(safe.limited)
+        bound_active = safe.limited or step.stretch_limited
+        rec["stretch_bound_active"].append(bound_active)
+        statuses.append(step.status if not safe.reason else f"{step.status}; stretch guard {safe.reason}")
+        miss = step.predicted_axis_error_m
+        if not math.isfinite(miss):
+            miss = axis_distance(mst.tip, mst.tip_direction, aim)
+        # held back: the bound keeps the controller from its command while the target is not being
+        # reached, or the guard has to stop the robot (no way on within the bound)
+        stopped_by_guard = safe.limited and not safe.command.any()
+        held = held + 1 if bound_active and (miss > REACH_TOLERANCE_M or stopped_by_guard) else 0
+        robot.set_command(safe.command)
         k += 1
     series = {key: np.array(v) for key, v in rec.items()}
     true_tip = series["true_tips_m"][-1]
@@ -378,10 +467,10 @@ def run_targeting(settings: TargetingSettings | None = None,
               "peak_jerk": ms.peak_jerk.tolist(), "path_length_m": ms.path_length_m,
               "rotation_rad": ms.rotation_rad, "limits_respected": ms.limits_respected,
               "clipped_commands": ms.clipped_commands, "nonfinite_commands": ms.nonfinite_commands,
-              "ruckig_errors": ms.ruckig_errors,
+              "ruckig_errors": ms.ruckig_errors, "braked_ticks": ms.braked_ticks,
               "max_velocity": list(robot_params.max_velocity), "max_acceleration": list(robot_params.max_acceleration),
               "max_jerk": list(robot_params.max_jerk)}
     depth_err = float(normal @ (true_tip - target))
-    reached = end_reason == "target depth reached" and err < 1e-3
+    reached = end_reason == "target depth reached" and err < REACH_TOLERANCE_M
     return TargetingResult(s, plant.draw, err, depth_err, reached, end_reason, series, tuple(statuses), motion, target,
                            tuple(cut_paths), time.perf_counter() - t_wall)

@@ -25,7 +25,7 @@ def save_targeting(result: TargetingResult, out_dir: str | Path, figures: bool =
     name = run_name(result)
     written = []
     p = out / f"{name}.npz"
-    statuses = np.array(result.qp_status, dtype="U64")
+    statuses = np.array(result.qp_status, dtype=str)  # as wide as the longest status
     np.savez_compressed(p, target_m=result.target_m, qp_status=statuses, **result.series)
     written.append(p)
     doc = {"summary": result.summary(), "settings": result.settings.to_dict(), "motion": result.motion,

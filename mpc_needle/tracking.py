@@ -36,7 +36,9 @@ from .cameras import StereoTracker
 from .codegen import ModelFunctions, load_functions
 from .errors import ParameterError, check_seed
 from .estimator import MOTION_MODELS, EstimatorSettings, TissueMotionEstimator
+from .faults import FaultInjector, TrackingFaults
 from .layout import ShapeLayout
+from .measurement_timeline import MeasurementTimeline
 from .model import NeedleModel
 from .params import Discretisation, TissueParams, load_needle, load_tissue
 from .phantom import Phantom, PhantomDraw, PhantomSettings
@@ -56,6 +58,9 @@ PAPER_TABLE_II = {
     4: {30: ((0.6, 0.3), (2.0, 1.4)), 1: ((0.9, 0.5), (2.5, 1.8))},
     5: {30: ((0.4, 0.2), (1.9, 1.4)), 1: ((0.7, 0.5), (2.3, 1.7))},
 }
+#: Case 3 has no filter: a measured tip farther than this from the model tip (m) is
+#: taken for a false detection and does not move the cut-path end.
+TIP_GATE_M = 0.01
 #: Paper's process noise σ_w² (m²) per filter step at 30 Hz and at 1 Hz.
 PAPER_PROCESS_VARIANCE = {30.0: 1e-8, 1.0: 3e-6}
 
@@ -99,6 +104,12 @@ class TrackingSettings:
     snapshot_times_s : tuple of float
         Instants at which the cut paths are saved (paper Fig. 4), s, given
         for a 20 s insertion in [0, 20] and scaled to the actual duration.
+    faults : TrackingFaults
+        Faults injected into the frames the estimator receives (dropouts,
+        outliers, NaN/inf, false detections, latency); none by default.  The
+        errors are still taken against the clean measured tip.
+    max_delay_s : float
+        Frames arriving later than this after their capture are dropped, s.
     """
 
     seed: int = 0
@@ -114,10 +125,15 @@ class TrackingSettings:
     phantom: PhantomSettings = field(default_factory=PhantomSettings)
     tracker: StereoTracker = field(default_factory=StereoTracker)
     snapshot_times_s: tuple[float, ...] = (0.5, 6.0, 13.0, 18.0)
+    faults: TrackingFaults = field(default_factory=TrackingFaults)
+    max_delay_s: float = 0.5
 
     def __post_init__(self) -> None:
         src = "track"
         check_seed(self.seed, src)
+        if not (isinstance(self.max_delay_s, (int, float)) and math.isfinite(self.max_delay_s)
+                and 0 <= self.max_delay_s <= 10):
+            raise ParameterError("max_delay_s", self.max_delay_s, "0 <= delay <= 10 s", src)
         for t in self.snapshot_times_s:
             if not (math.isfinite(t) and 0.0 <= t <= 20.0):
                 raise ParameterError("snapshot_times_s", t, "0 <= t <= 20 s (instants of a 20 s insertion)", src)
@@ -175,9 +191,10 @@ class Recording:
     base_rotation : ndarray, shape (3, 3)
         Constant base rotation (insertion along the shaft).
     true_offsets_m, true_tips_m, measured_tips_m : ndarray, shape (K+1, 3)
-        Phantom translation, true tip and measured tip per frame, m.
+        Phantom translation, true tip and (clean) measured tip per frame, m.
     points_m : tuple of ndarray
-        Measured points per frame, (k_i, 3), tip first.
+        Points per frame as the estimator receives them, (k_i, 3), tip first
+        (with the settings' faults injected, if any).
     arc_lengths_m : tuple of ndarray
         Their arc lengths from the base, m.
     snapshot_frames : ndarray of int
@@ -186,6 +203,8 @@ class Recording:
         The plant's rest cut path (world) at each snapshot time.
     true_needles_m : tuple of ndarray
         The plant needle's points (world) at each snapshot time.
+    arrival_times_s : ndarray, shape (K+1,)
+        When each frame reaches the estimator, s (its capture time without latency).
     """
 
     times_s: np.ndarray
@@ -199,6 +218,12 @@ class Recording:
     snapshot_frames: np.ndarray
     true_cut_paths_m: tuple
     true_needles_m: tuple
+    arrival_times_s: np.ndarray | None = None
+
+    @property
+    def arrivals_s(self) -> np.ndarray:
+        """Arrival time of each frame, s."""
+        return self.times_s if self.arrival_times_s is None else self.arrival_times_s
 
 
 @dataclass(frozen=True)
@@ -226,9 +251,13 @@ class CaseRun:
     rejected_per_frame : ndarray of int, shape (K+1,)
         Points the estimator dropped (non-finite) or gated at each frame.
     rejected_points, covariance_repairs : int
-        Estimator log totals (0 without UKF); repairs include gate bypasses.
+        Estimator log totals (0 without UKF); repairs include gate bypasses
+        and regularisations of the innovation covariance.
     seconds : float
         Wall time of this run, s.
+    timeline : dict
+        :class:`~mpc_needle.measurement_timeline.TimelineStats` of the UKF
+        cases (frames received, rewinds for out-of-order arrival, late drops).
     """
 
     case: int
@@ -244,6 +273,7 @@ class CaseRun:
     rejected_points: int
     covariance_repairs: int
     seconds: float
+    timeline: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -300,6 +330,9 @@ def summarise(results: list[TrackingResult]) -> dict:
             "rejected_points": int(sum(c.rejected_points for c in runs)),
             "covariance_repairs": int(sum(c.covariance_repairs for c in runs)),
         }
+        if runs[0].timeline:
+            cases[str(case)][rate_key(rate)]["timeline"] = {
+                k: (max if k == "max_delay_s" else sum)(c.timeline[k] for c in runs) for k in runs[0].timeline}
     phantom = first.phantom.to_dict() if len(results) == 1 else {"per_seed": [r.phantom.to_dict() for r in results]}
     return {"cases": cases, "phantom": phantom, "seeds": [r.settings.seed for r in results],
             "motion": first.settings.phantom.motion, "motion_model": first.settings.motion_model,
@@ -336,20 +369,26 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
     snaps = _snapshot_frames(s, K)
     true_off, true_tip, meas_tip = (np.zeros((K + 1, 3)) for _ in range(3))
     pts_all, arcs_all, cuts, needles = [], [], [], []
+    arrivals = times.copy()
     L = plant.needle.length_m
+    injector = FaultInjector(s.faults, s.seed, L, plant.model.surface_point, plant.model.surface_normal) \
+        if s.faults.active else None
     for k in range(K + 1):
         plant.move(times[k], positions[k], R)
         st = plant.model.state
         arcs = s.tracker.arc_lengths(L, st.free_length_m)
         pts = s.tracker.observe(plant.model.points(arcs), rng)
         true_off[k], true_tip[k], meas_tip[k] = plant.offset, st.tip, pts[0]
+        if injector is not None:
+            frame = injector.apply(times[k], pts, arcs)
+            pts, arcs, arrivals[k] = frame.points_m, frame.arc_lengths_m, frame.arrival_s
         pts_all.append(pts)
         arcs_all.append(arcs)
         if k in snaps:
             cuts.append(plant.model.cut_path_points()[1])
             needles.append(plant.model.points(np.linspace(0.0, L, 60)))
     rec = Recording(times, positions, R, true_off, true_tip, meas_tip, tuple(pts_all), tuple(arcs_all),
-                    np.array(sorted(snaps)), tuple(cuts), tuple(needles))
+                    np.array(sorted(snaps)), tuple(cuts), tuple(needles), arrivals)
     return rec, plant.draw
 
 
@@ -413,24 +452,43 @@ def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettin
                                                              measurement_std_m=s.tracker.noise_std_m),
                                     dt=1.0 / rate_hz)
     dynamic = uses_ukf and s.motion_model in ("constant-velocity", "periodic")
+    timeline = MeasurementTimeline(est, s.max_delay_s, first_dt_s=1.0 / rate_hz) if uses_ukf else None
     h_t = s.discretisation.cut_segment_length_m
     sub = max(1, int(math.ceil(s.prediction_depth_m / h_t - 1e-9)))
-    t_img = None
+    arrivals = rec.arrivals_s
+    deliveries = sorted(range(0, K + 1, every), key=lambda j: (arrivals[j], j))  # arrival order
+    nxt, last_corrected = 0, -1
     for k in range(K + 1):
         t = rec.times_s[k]
+        t_img = timeline.time_s if timeline is not None else None
         if dynamic and t_img is not None:
-            model.tissue_offset = est.offset_after(t - t_img)
+            model.tissue_offset = timeline.offset_at(t)
         model.update(rec.base_positions_m[k], R)
-        if case >= 3 and k % every == 0:
-            pts, arcs = rec.points_m[k], rec.arc_lengths_m[k]
-            if uses_ukf:
-                rep = est.step(pts, arcs, dt=1.0 / rate_hz if t_img is None else t - t_img)
-                rejected_frames[k] = rep.rejected_nonfinite + rep.rejected_gate
-                t_img = t
-            tip_seen = len(arcs) > 0 and abs(arcs[0] - L) < 1e-9 and np.all(np.isfinite(pts[0]))
-            if corrects and tip_seen:
-                model.correct_cut_end(pts[0])
-            model.refresh()
+        if case >= 3:
+            if timeline is not None and k % every == 0:
+                timeline.record_model(t)
+            delivered = False
+            while nxt < len(deliveries) and arrivals[deliveries[nxt]] <= t + 1e-9:
+                j = deliveries[nxt]
+                nxt += 1
+                delivered = True
+                pts, arcs = rec.points_m[j], rec.arc_lengths_m[j]
+                if timeline is not None:
+                    rep = timeline.receive(rec.times_s[j], pts, arcs, arrival_s=t)
+                    if rep is not None:
+                        rejected_frames[j] = rep.rejected
+                tip_seen = len(arcs) > 0 and abs(arcs[0] - L) < 1e-9 and np.all(np.isfinite(pts[0]))
+                if corrects and tip_seen and j > last_corrected:
+                    # a late tip is carried forward by the model tip's motion since its capture
+                    tip = pts[0] + (model.state.tip - tips[j]) if j < k else pts[0]
+                    if np.linalg.norm(tip - model.state.tip) < TIP_GATE_M:
+                        model.correct_cut_end(tip)
+                        last_corrected = j
+            if delivered:
+                if timeline is not None:
+                    model.tissue_offset = timeline.offset_at(t)
+                model.refresh()
+        t_img = timeline.time_s if timeline is not None else None
         tips[k] = model.state.tip
         offsets[k] = model.tissue_offset
         if k in snaps:
@@ -446,20 +504,21 @@ def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettin
                              R)
             pred_err[k] = np.linalg.norm(model.state.tip - rec.measured_tips_m[k + look])
             model.restore(snap)
-    repairs = len(est.log.repairs) if est else 0
+    repairs = est.log.events if est else 0
+    stats = timeline.stats().to_dict() if timeline is not None else {}
     return _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, tuple(cuts), rejected_frames, repairs,
-                   t_start)
+                   t_start, stats)
 
 
 def _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, cuts, rejected_frames, repairs,
-            t_start) -> CaseRun:
+            t_start, timeline: dict | None = None) -> CaseRun:
     pos = np.linalg.norm(tips - rec.measured_tips_m, axis=1)
     pos_true = np.linalg.norm(tips - rec.true_tips_m, axis=1)
     for name, v in (("position error", pos), ("prediction error", pred_err)):
         if not np.all(np.isfinite(v)):
             raise FloatingPointError(f"case {case}: non-finite {name}")
     return CaseRun(case, float(rate_hz), tips, offsets, pos, pos_true, pred_frames, pred_err, cuts, rejected_frames,
-                   int(rejected_frames.sum()), int(repairs), time.perf_counter() - t_start)
+                   int(rejected_frames.sum()), int(repairs), time.perf_counter() - t_start, timeline or {})
 
 
 def estimator_tissue(name: str, stiffness_n_per_m2: float) -> TissueParams:

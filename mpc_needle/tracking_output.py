@@ -66,6 +66,22 @@ def save_tracking(results: list[TrackingResult], out_dir: str | Path, figures: b
     return written
 
 
+def format_fault_counts(summary: dict, rates: tuple[float, ...], faults: str) -> str:
+    """What the UKF cases did with the injected faults: points rejected, repairs, late and reordered frames."""
+    lines = [f"faults injected: {faults}"]
+    for case in ("4", "5"):
+        for r in rates:
+            c = summary["cases"].get(case, {}).get(rate_key(r))
+            if not c:
+                continue
+            tl = c.get("timeline", {})
+            lines.append(f"case {case}, {rate_key(r)} Hz: {c['rejected_points']} points rejected, "
+                         f"{c['covariance_repairs']} filter repairs/bypasses, {tl.get('rewinds', 0)} frames "
+                         f"out of order (filter rewound), {tl.get('dropped_late', 0)} dropped as too late, "
+                         f"max delay {1e3 * tl.get('max_delay_s', 0.0):.0f} ms")
+    return "\n".join(lines)
+
+
 def format_table(summary: dict, rates: tuple[float, ...]) -> str:
     """Table II of a summary: mean ± std (mm) per case and rate; the paper's means in brackets."""
     keys = [rate_key(r) for r in rates]

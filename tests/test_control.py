@@ -112,6 +112,8 @@ def test_still_tissue_target_reached_within_half_a_millimetre(controller, tracki
     assert abs(s["final_depth_error_mm"]) < 0.5
     if controller == "predictive":
         assert s["qp_status_counts"].get("solved", 0) > 0.95 * (len(r.qp_status) - 1)
+    else:  # the reactive law stays within the tissue-stretch bound here: the guard never changes a command
+        assert s["stretch_limited_steps"] == 0 and s["max_model_stretch_mm"] < s["stretch_bound_mm"]
     json.dumps(s, allow_nan=False)
 
 
@@ -149,7 +151,8 @@ def test_target_cli_json(capsys):
     assert main(["target", "--controller", "reactive", "--motion", "still", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out) >= {"targeting_error_mm", "reached", "max_tissue_stretch_mm", "controller_ms",
-                        "qp_status_counts", "limits_respected"}
+                        "qp_status_counts", "limits_respected", "max_model_stretch_mm", "stretch_bound_mm",
+                        "stretch_limited_steps", "braked_ticks"}
     assert out["reached"] and out["limits_respected"]
 
 

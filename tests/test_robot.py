@@ -75,3 +75,27 @@ def test_robot_file_errors_name_the_field(tmp_path):
         load_robot(bad)
     with pytest.raises(ParameterError, match="servo_rate_hz"):
         RobotParams("x", 1.0, (1,) * 6, (1,) * 6, (1,) * 6)
+
+
+def test_preview_predicts_the_motion_without_moving(params):
+    from mpc_needle.geometry import log_so3
+    robot = Robot(params, np.zeros(3), np.eye(3))
+    robot.set_command([0.002, -0.001, 0.002, 0.05, -0.05, 0.5])
+    robot.advance(0.05)  # mid-ramp
+    cmd = np.array([-0.003, 0.002, 0.002, -0.1, 0.02, -0.3])
+    p0, R0, v0 = robot.position.copy(), robot.rotation.copy(), robot.velocity
+    after, rest = robot.preview(cmd, 0.04)  # a whole number of servo ticks, as advance runs
+    assert np.array_equal(robot.position, p0) and np.array_equal(robot.velocity, v0)  # nothing moved
+    robot.set_command(cmd)
+    robot.advance(0.04)
+    # translation: the same profiles, integrated per tick (midpoint rule, error j_max dt³/12 = 1e-10 m a
+    # tick) instead of exactly: 40 ticks, 1e-8 m
+    np.testing.assert_allclose(robot.position - p0, after[:3], rtol=0, atol=1e-8)
+    # rotation: the integral of ω against the composed rotation, equal to second order in the angle
+    # (0.01 rad here: 1e-5 rad)
+    np.testing.assert_allclose(log_so3(robot.rotation @ R0.T), after[3:], rtol=0, atol=1e-5)
+    robot.set_command(np.zeros(6))
+    robot.advance(1.0)
+    assert robot.at_rest
+    np.testing.assert_allclose(robot.position - p0, rest[:3], rtol=0, atol=1e-7)  # < 1000 ticks
+    np.testing.assert_allclose(log_so3(robot.rotation @ R0.T), rest[3:], rtol=0, atol=1e-4)
