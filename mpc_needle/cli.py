@@ -359,10 +359,12 @@ def cmd_soak(args: argparse.Namespace) -> int:
     from .soak import SoakSettings, run_soak
 
     faults = faults_from_names(args.faults)
-    settings = SoakSettings(duration_s=args.duration, seed=args.seed, motion_model=args.motion_model,
-                            faults=dataclasses.replace(faults, dropout_every_s=args.dropout_every,
-                                                       dropout_s=args.dropout))
-    total = int(math.ceil((settings.duration_s * settings.frame_rate_hz + 1)
+    # explicit options win, then --faults dropouts, then 5 s every 60 s
+    every = args.dropout_every if args.dropout_every is not None else (faults.dropout_every_s or 60.0)
+    length = args.dropout if args.dropout is not None else (faults.dropout_s or 5.0)
+    faults = dataclasses.replace(faults, dropout_every_s=every, dropout_s=length)
+    settings = SoakSettings(duration_s=args.duration, seed=args.seed, motion_model=args.motion_model, faults=faults)
+    total = int(math.ceil(round(settings.duration_s * settings.frame_rate_hz)
                           / round(settings.window_s * settings.frame_rate_hz)))
     with progress(total, args.quiet or args.json, "soak (simulated minutes)") as bar:
         result = run_soak(settings, on_window=lambda done, n: bar.update(1))
@@ -380,7 +382,7 @@ def cmd_soak(args: argparse.Namespace) -> int:
     else:
         off, tip = summary["offset_error_mm"], summary["tip_error_mm"]
         print(f"soak: {settings.duration_s:g} s simulated ({summary['frames']} frames, {settings.motion}, "
-              f"UKF {settings.motion_model}, {args.dropout:g} s dropout every {args.dropout_every:g} s, "
+              f"UKF {settings.motion_model}, {faults.dropout_s:g} s dropout every {faults.dropout_every_s:g} s, "
               f"faults {args.faults}), wall {summary['seconds']:.0f} s")
         print(f"  lateral estimate error: mean {off['mean']:.3f} mm, worst minute {off['worst_window_mean']:.3f} mm, "
               f"max {off['max']:.3f} mm; drift {summary['drift_mm']:+.3f} mm (bound {summary['drift_bound_mm']:g})")
@@ -495,9 +497,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated time, s [%(default)s]")
     p.add_argument("--seed", type=int, default=0, help="seed [%(default)s]")
     p.add_argument("--motion-model", choices=MOTION_MODELS, default="periodic", help="UKF process model [%(default)s]")
-    p.add_argument("--dropout-every", type=_finite_float("--dropout-every"), default=60.0,
-                   help="a tracking dropout starts every this many s [%(default)s]")
-    p.add_argument("--dropout", type=_finite_float("--dropout"), default=5.0, help="dropout length, s [%(default)s]")
+    p.add_argument("--dropout-every", type=_finite_float("--dropout-every"),
+                   help="a tracking dropout starts every this many s [60]")
+    p.add_argument("--dropout", type=_finite_float("--dropout"), help="dropout length, s [5]")
     p.add_argument("--faults", default="none", metavar="NAMES",
                    help="further faults, as for track --faults [%(default)s]")
     p.add_argument("--out", metavar="DIR", help="write soak.json and soak-windows.npz")

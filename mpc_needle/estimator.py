@@ -59,6 +59,8 @@ __all__ = ["MOTION_MODELS", "EstimatorLog", "EstimatorSettings", "TissueMotionEs
 MAX_INNOVATION_CONDITION = 1e10
 #: Messages kept in :attr:`EstimatorLog.messages` (counters are kept for all).
 LOG_MESSAGES = 200
+#: Arc lengths within this of [0, L] are clipped into it, not rejected (m): a tracker reports the
+#: tip at L computed in floating point; 1 nm is far below any localisation error.
 ARC_TOLERANCE_M = 1e-9
 #: The gate is bypassed (see :meth:`TissueMotionEstimator.step`) only for at least this many
 #: points beyond it, whose residuals agree to this ratio of |mean| to mean norm.
@@ -300,6 +302,11 @@ class TissueMotionEstimator:
         s = self.settings
         R_full = np.eye(3 * len(pts)) * s.measurement_std_m ** 2
         zp, S = unscented_transform(H, ukf.Wm, ukf.Wc, R_full)
+        if not (np.all(np.isfinite(zp)) and np.all(np.isfinite(S))):
+            # the model's prediction failed (not the data): skip the update, keep the prior
+            self.log.add("repair", "predicted measurements not finite; update skipped")
+            self.model.tissue_offset = self.offset
+            return UpdateReport(0, bad, 0, np.zeros(0), True, False, out)
         R_full, S, regularised = self._condition(R_full, S)
         r = (pts.ravel() - zp).reshape(-1, 3)
         k = len(pts)
@@ -340,8 +347,8 @@ class TissueMotionEstimator:
 
     def _condition(self, R: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """Inflate R (and S) when S is near-singular or not positive definite; log it."""
-        w = np.linalg.eigvalsh(0.5 * (S + S.T)) if np.all(np.isfinite(S)) else np.array([-1.0, 1.0])
-        top = float(np.max(np.abs(w))) if np.all(np.isfinite(w)) else 1.0
+        w = np.linalg.eigvalsh(0.5 * (S + S.T))  # S is finite here (checked by the caller)
+        top = float(np.max(np.abs(w)))
         if w.min() > 0 and top / w.min() <= MAX_INNOVATION_CONDITION:
             return R, S, False
         # diagonal loading: the smallest eigenvalue becomes top / MAX_INNOVATION_CONDITION

@@ -210,11 +210,12 @@ class FaultInjector:
         distances = rng.uniform(*f.outlier_distance_m, size=k)
         bad_cell = (int(rng.integers(max(k, 1))), int(rng.integers(3)), float(rng.choice([np.nan, np.inf, -np.inf])))
         beyond, above = rng.uniform(0.002, 0.010), rng.uniform(0.005, 0.020)
+        forced = int(rng.integers(max(k, 1)))  # the outlier of a burst frame whose draw chose none
         if f.in_dropout(capture_s):
             return FaultyFrame(capture_s, capture_s + latency, np.zeros((0, 3)), np.zeros(0))
         if f.in_outlier_burst(capture_s) and k:
             if not burst_mask.any():
-                burst_mask[int(rng.integers(k))] = True
+                burst_mask[forced] = True
             d = directions[burst_mask]
             pts[burst_mask] += d / np.linalg.norm(d, axis=1)[:, None] * distances[burst_mask, None]
         if k >= 2 and u_spurious < f.spurious_fraction:

@@ -171,11 +171,19 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ParameterError("file", src, "a UTF-8 text TOML file (this one holds binary data)", src) from None
     except tomllib.TOMLDecodeError as exc:
         raise ParameterError("file", src, f"a valid TOML file ({exc})", src) from None
+    except RecursionError:
+        raise ParameterError("file", src, "a TOML file of parameter tables (this one nests arrays or tables "
+                             "too deeply to parse)", src) from None
 
 
 def load_toml(path: str | Path, schema: Table) -> dict[str, Any]:
     """Read a TOML file and :func:`validate` it against ``schema``; the validated data."""
-    return validate(read_toml(path), schema, str(path))
+    data = read_toml(path)
+    try:
+        return validate(data, schema, str(path))
+    except RecursionError:
+        raise ParameterError("file", str(path), "parameter tables (this file nests arrays too deeply)",
+                             str(path)) from None
 
 
 # ---------------------------------------------------------------------------
@@ -276,7 +284,10 @@ def _scalar(value: Any, f: Field, kind: str, path: str, source: str | None) -> A
     elif kind == "int":
         ok = isinstance(value, int) and not isinstance(value, bool)
     else:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        try:  # float() of a huge TOML integer overflows: it is not a finite float either
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(float(value))
+        except OverflowError:
+            ok = False
         value = float(value) if ok else value
     if not ok or (f.choices and value not in f.choices):
         raise bad()

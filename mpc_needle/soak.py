@@ -70,9 +70,16 @@ class SoakSettings:
         Length of a statistics window, s.
     memory_bound_mb : float
         Allowed growth of the resident memory after the first window, MB.
+        20 MB: anything kept per frame (a model snapshot is about 10 kB, a frame
+        of points 0.5 kB) would grow by 50 MB to 1 GB over the 108 000 frames of
+        an hour; 20 MB leaves room for the allocator's and the libraries' own
+        caches.
     drift_bound_m : float
         Allowed increase of the mean lateral estimation error between the
-        first and the last ``drift_windows`` windows, m.
+        first and the last ``drift_windows`` windows, m.  0.2 mm: below the
+        0.25 mm measurement noise and about a third of the steady error of the
+        estimate (0.6-0.7 mm against the plant, whose K_T and discretisation
+        are not the model's), so a filter that wanders off fails it.
     drift_windows : int
         Windows averaged at each end for the drift check.
     model_stiffness_n_per_m2 : float
@@ -239,15 +246,15 @@ def run_soak(settings: SoakSettings | None = None,
     p0, R = plant.initial_pose()
     direction = R[:, 2]
     dt = 1.0 / s.frame_rate_hz
-    frames = int(round(s.duration_s * s.frame_rate_hz))
+    frames = int(round(s.duration_s * s.frame_rate_hz))  # frames at 0, dt, ..., duration - dt
     per_window = max(1, int(round(s.window_s * s.frame_rate_hz)))
-    n_windows = int(math.ceil((frames + 1) / per_window))
+    n_windows = int(math.ceil(frames / per_window))
     keys = ("end_s", "offset_error_mean_m", "offset_error_max_m", "tip_error_mean_m", "tip_error_max_m", "offset_std_m",
             "rss_mb", "dropout_frames")
     windows = {k: np.zeros(n_windows) for k in keys}
     in_flight: list = []  # heap of (arrival, capture, frame)
     acc_off, acc_tip, max_off, max_tip, drops, count, w = 0.0, 0.0, 0.0, 0.0, 0, 0, 0
-    for k in range(frames + 1):
+    for k in range(frames):
         t = k * dt
         p = p0 + min(t * s.insertion_speed_m_s, s.insertion_depth_m) * direction
         plant.move(t, p, R)
@@ -275,7 +282,7 @@ def run_soak(settings: SoakSettings | None = None,
         acc_tip += e_tip
         max_off, max_tip = max(max_off, e_off), max(max_tip, e_tip)
         count += 1
-        if count == per_window or k == frames:
+        if count == per_window or k == frames - 1:
             windows["end_s"][w] = t
             windows["offset_error_mean_m"][w], windows["offset_error_max_m"][w] = acc_off / count, max_off
             windows["tip_error_mean_m"][w], windows["tip_error_max_m"][w] = acc_tip / count, max_tip
@@ -298,5 +305,5 @@ def run_soak(settings: SoakSettings | None = None,
     log_dict = {"rejected_nonfinite": log.rejected_nonfinite, "rejected_range": log.rejected_range,
                 "rejected_gate": log.rejected_gate, "repairs": log.repair_count, "gate_bypasses": log.gate_bypasses,
                 "regularisations": log.regularisations, "messages_kept": len(log.repairs)}
-    return SoakResult(s, windows, growth, drift, frames + 1, log_dict, timeline.stats().to_dict(),
+    return SoakResult(s, windows, growth, drift, frames, log_dict, timeline.stats().to_dict(),
                       time.perf_counter() - t_wall)

@@ -49,6 +49,8 @@ from .tracking import TrackingSettings, estimator_tissue, load_experiment_functi
 CONTROLLERS = ("reactive", "predictive")
 #: The phantom's cut path is saved every this many control periods (for animations).
 CUT_PATH_EVERY = 10
+#: Longest safety stop recorded after an unreachable end, s (the robot stops in ~0.2 s at its limits).
+STOP_TIMEOUT_S = 5.0
 #: A run reaches the target when its transversal error at the target depth is below this, m.
 REACH_TOLERANCE_M = 1e-3
 
@@ -206,7 +208,7 @@ class TargetingResult:
     end_reason : str
         "target depth reached" (the model tip reached the target depth),
         "time limit" (``time_limit_factor`` times the nominal insertion time),
-        or "target unreachable within the tissue-stretch bound (6.0 mm) with the default bound" (see
+        or "target unreachable within the tissue-stretch bound (6.0 mm)" (the bound in mm; see
         ``TargetingSettings.unreachable_after_s``; the robot then decelerates
         to rest within its limits, the stop recorded as "stopped" steps).
     series : dict of ndarray
@@ -356,7 +358,7 @@ def run_targeting(settings: TargetingSettings | None = None,
     guard = StretchGuard(s.max_stretch_m, dt)
     held_needed = int(math.ceil(s.unreachable_after_s / dt - 1e-9))  # control steps held back, in a row
     held = 0
-    stopping = False
+    stopping, t_stop = False, math.inf
     every = int(round(s.control_rate_hz / s.rate_hz))
     L = needle.length_m
     keys = ("times_s", "base_positions_m", "base_velocity", "command", "true_tips_m", "model_tips_m",
@@ -416,7 +418,7 @@ def run_targeting(settings: TargetingSettings | None = None,
         rec["model_stretch_m"].append(model_stretch)
         rec["model_stretch_moved_m"].append(model_stretch if moved_stretch is None else moved_stretch)
         if not stopping and held >= held_needed:  # the bound has held the controller back for too long: stop
-            stopping, end_reason = True, unreachable_reason(s.max_stretch_m)
+            stopping, end_reason, t_stop = True, unreachable_reason(s.max_stretch_m), t
         if stopping or depth >= s.target_depth_m or t >= t_end:
             if not stopping and depth >= s.target_depth_m:
                 end_reason = "target depth reached"
@@ -431,6 +433,9 @@ def run_targeting(settings: TargetingSettings | None = None,
             # a safety stop: the robot decelerates to rest within its limits, and the motion is recorded
             # (the other ends leave the needle where it is)
             if not stopping or robot.at_rest:
+                break
+            if t - t_stop > STOP_TIMEOUT_S:  # never expected: a stop takes ~0.2 s at these limits
+                end_reason += f"; the robot was not at rest {STOP_TIMEOUT_S:g} s after the stop"
                 break
             robot.set_command(np.zeros(6))
             k += 1

@@ -59,7 +59,9 @@ PAPER_TABLE_II = {
     5: {30: ((0.4, 0.2), (1.9, 1.4)), 1: ((0.7, 0.5), (2.3, 1.7))},
 }
 #: Case 3 has no filter: a measured tip farther than this from the model tip (m) is
-#: taken for a false detection and does not move the cut-path end.
+#: taken for a false detection and does not move the cut-path end.  1 cm is above the
+#: largest clean case-3 tip error (8.1 mm, manual motion, seeds 0-9), so clean runs are
+#: unchanged; an outlier landing within 1 cm of the model tip is still accepted.
 TIP_GATE_M = 0.01
 #: Paper's process noise σ_w² (m²) per filter step at 30 Hz and at 1 Hz.
 PAPER_PROCESS_VARIANCE = {30.0: 1e-8, 1.0: 3e-6}

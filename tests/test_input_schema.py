@@ -391,3 +391,17 @@ def test_target_with_a_bad_scenario_exits_2_naming_the_file_and_field(tmp_path, 
     assert f"{bad}: invalid scenario.target_lateral_m = 0.5; allowed: a finite number >= 0 and <= 0.03 m" in err
     assert main(["target", "--scenario", "../../etc/passwd"]) == 2
     assert "a path to a .toml file" in capsys.readouterr().err
+
+
+def test_hostile_sizes_are_clear_errors_not_crashes(tmp_path):
+    """A 400-digit number overflows float(); 50 000 nested arrays exhaust the parser's recursion."""
+    good = (models_dir() / "needles" / "chiba-22g.toml").read_text()
+    assert "length_m = 0.126" in good
+    huge = tmp_path / "huge.toml"
+    huge.write_text(good.replace("length_m = 0.126", "length_m = 1" + "0" * 400))
+    with pytest.raises(ParameterError, match=r"huge\.toml.*length_m"):
+        load_needle(huge)
+    deep = tmp_path / "deep.toml"
+    deep.write_text("[needle]\nname = " + "[" * 50_000 + "]" * 50_000 + "\n")
+    with pytest.raises(ParameterError, match=r"deep\.toml"):
+        load_needle(deep)

@@ -390,9 +390,10 @@ def test_rigid_motion_of_the_world_moves_the_solution(chiba_functions, pair: tup
                                                       offset: np.ndarray) -> None:
     """Base poses, surface (and so the cut path) and tissue translation rotated by Q and moved by t.
 
-    Something is cut: before the first cut the shape and the Jacobian depend on the world origin (a
-    known bug: see the xfail test below), and with the tip exactly on the surface the Jacobian is
-    one-sided anyway (L_free is clamped to L), so round-off would pick the side.  The needle-tissue
+    Something is cut (at least 2 % of the needle inserted): with the tip exactly on the surface the
+    Jacobian is one-sided (L_free is clamped to L), so round-off would pick the side.  The state before
+    the first cut is covered by test_no_cut_yet_does_not_depend_on_the_world_origin (a translation;
+    it depended on the world origin until the empty cut path was sampled at the entry point).  The needle-tissue
     pair is well posed (K_T h⁴ / EI <= WELL_POSED_RATIO; beyond it the insertion runs away and
     amplifies round-off).
     """

@@ -2,6 +2,7 @@
 late and out-of-order frames, near-singular covariances (issue 6)."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -289,12 +290,20 @@ def test_fault_settings_are_validated():
 
 
 # ------------------------------------------------------------ whole experiment
+#: The presets' dropouts start at 8 s; the 3 cm insertion of these runs lasts 6 s, so they get
+#: 1.5 s dropouts every 2.5 s instead (at 2.5-4 s and 5-6 s).
+SHORT_DROPOUTS = {"dropout_every_s": 2.5, "dropout_s": 1.5}
+
+
 @pytest.fixture(scope="module")
 def fault_runs(tracking_functions):
     """Cases 3-5 on a 3 cm insertion, clean and with each fault preset (same seed)."""
     out = {}
     for name in ["none", *FAULT_PRESETS, "all"]:
-        s = TrackingSettings(seed=1, insertion_depth_m=0.03, faults=faults_from_names(name))
+        faults = faults_from_names(name)
+        if faults.dropout_every_s > 0:
+            faults = replace(faults, **SHORT_DROPOUTS)
+        s = TrackingSettings(seed=1, insertion_depth_m=0.03, faults=faults)
         out[name] = run_tracking(s, cases=(3, 4, 5), functions=tracking_functions)
     return out
 
@@ -321,10 +330,30 @@ def test_every_fault_is_survived_and_counted(fault_runs):
                 if name == "latency":
                     # 100-300 ms old frames: the estimate lags by up to 0.3 s of motion
                     assert c["position_error_mm"][0] < base + 0.5, (name, case, rate)
+    for name in ("dropouts", "all"):  # the dropouts happened, and outside them the UKF cases are as clean
+        r = fault_runs[name]
+        drop = np.array([r.settings.faults.in_dropout(t) for t in r.recording.times_s])
+        assert 60 < drop.sum() < 100 and all(len(r.recording.points_m[k]) == 0 for k in np.flatnonzero(drop))
+        for case in (4, 5):
+            run, ref = r.runs[(case, 30.0)], fault_runs["none"].runs[(case, 30.0)]
+            # outside the dropouts: within 0.5 mm of the clean run (the estimate re-converges within
+            # about a second after each dropout; the 0.25 mm noise sets the scale)
+            assert np.mean(run.position_error_m[~drop]) < np.mean(ref.position_error_m[~drop]) + 5e-4, (name, case)
+            # inside: the model predicts with the motion model alone, bounded by the tissue's own motion
+            # (within 1 cm of its start) plus the clean error
+            assert np.max(run.position_error_m[drop]) < 0.01 + np.max(ref.position_error_m), (name, case)
     tl = summarise([fault_runs["latency"]])["cases"]["4"]["30"]["timeline"]
     assert tl["rewinds"] > 0 and tl["dropped_late"] == 0
     assert summarise([fault_runs["spurious"]])["cases"]["4"]["30"]["rejected_points"] > 0
     assert summarise([fault_runs["outliers"]])["cases"]["4"]["30"]["rejected_points"] > 0
+
+
+def test_faulty_runs_are_deterministic(tracking_functions, fault_runs):
+    """Same seed, same faults: the same numbers (the fault stream is seeded like the others)."""
+    again = run_tracking(fault_runs["all"].settings, cases=(3, 4, 5), functions=tracking_functions)
+    for key, run in fault_runs["all"].runs.items():
+        assert np.array_equal(run.tips_m, again.runs[key].tips_m), key
+        assert run.timeline == again.runs[key].timeline and run.rejected_points == again.runs[key].rejected_points
 
 
 # ------------------------------------------------------------------------ soak
@@ -334,8 +363,8 @@ def test_short_soak_is_bounded(tracking_functions):
     r = run_soak(s, functions=tracking_functions)
     sm = r.summary()
     assert r.passed, sm
-    # dropouts [20, 25) and [40, 45) s: 150 frames each, and the last frame, t = 60 s, starts a third
-    assert sm["dropout_frames"] == 2 * 150 + 1
+    # frames 0 .. 59.97 s: dropouts [20, 25) and [40, 45) s, 150 frames each
+    assert sm["dropout_frames"] == 2 * 150
     assert sm["offset_error_mm"]["mean"] < 1.5 and sm["tip_error_mm"]["mean"] < 1.0
 
 
@@ -344,7 +373,7 @@ def test_one_hour_soak(tracking_functions):
     """One hour of breathing with a 5 s dropout every minute (about 6 min of wall time)."""
     r = run_soak(SoakSettings(), functions=tracking_functions)
     assert r.passed, r.summary()
-    assert r.frames == 108001
+    assert r.frames == 108000
 
 
 def test_soak_settings_are_validated():
