@@ -107,7 +107,8 @@ class TargetingSettings:
         The run ends as "target unreachable within the tissue-stretch bound"
         once, for this long without a break, the bound held the controller
         back (the guard changed the command, or the predictive controller's
-        stretch constraints were active in its plan) while the predicted miss
+        stretch constraints were active in its plan while planning at the
+        safety bound itself, not below it) while the predicted miss
         (the MPC's predicted error at the target depth; for the reactive law
         the distance from the target to the model tip's axis) stayed above
         ``REACH_TOLERANCE_M`` or the guard had to stop the robot, s.
@@ -356,6 +357,7 @@ def run_targeting(settings: TargetingSettings | None = None,
     rng = np.random.default_rng([int(s.seed), 0x7A5])
     dt = 1.0 / s.control_rate_hz
     guard = StretchGuard(s.max_stretch_m, dt)
+    plans_at_bound = s.controller == "predictive" and predictive.stretch_bound_m >= s.max_stretch_m
     held_needed = int(math.ceil(s.unreachable_after_s / dt - 1e-9))  # control steps held back, in a row
     held = 0
     stopping, t_stop = False, math.inf
@@ -451,7 +453,9 @@ def run_targeting(settings: TargetingSettings | None = None,
         rec["qp_solve_ms"].append(step.solve_ms)
         rec["stretch_lookahead_m"].append(safe.predicted_m)
         rec["stretch_limited"].append(safe.limited)
-        bound_active = safe.limited or step.stretch_limited
+        # the MPC's own stretch rows count only where they are the safety bound: below it they are
+        # its planning choice, and it may then plan to the target depth and miss
+        bound_active = safe.limited or (step.stretch_limited and plans_at_bound)
         rec["stretch_bound_active"].append(bound_active)
         statuses.append(step.status if not safe.reason else f"{step.status}; stretch guard {safe.reason}")
         miss = step.predicted_axis_error_m
