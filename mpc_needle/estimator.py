@@ -164,17 +164,23 @@ class TissueMotionEstimator:
         self.log = EstimatorLog()
         points = MerweScaledSigmaPoints(n, alpha=s.alpha, beta=s.beta, kappa=s.kappa, sqrt_method=self._sqrt)
         self.ukf = UnscentedKalmanFilter(dim_x=n, dim_z=3, dt=dt, hx=None, fx=self._fx, points=points)
-        self.ukf.x = np.zeros(n)
-        self.ukf.P = np.eye(n) * s.initial_std_m ** 2
-        if s.motion_model == "constant-velocity":
-            self.ukf.P[2:, 2:] = np.eye(2) * (s.initial_std_m / 1.0) ** 2  # (m/s)²: initial_std per second
-        elif s.motion_model == "periodic":
-            self.ukf.x[6] = 2 * math.pi * s.frequency_hz
-            self.ukf.P[2:6, 2:6] = np.eye(4) * s.oscillation_std_m ** 2
-            self.ukf.P[6, 6] = (2 * math.pi * s.frequency_std_hz) ** 2
+        self.ukf.x, self.ukf.P = self._initial_state()
         self._gate = float(chi2.ppf(s.gate_probability, 3))
 
     # ------------------------------------------------------------- internals
+    def _initial_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The prior (x, P) of a fresh filter: zero translation, the settings' standard deviations."""
+        s = self.settings
+        n = s.state_size
+        x, P = np.zeros(n), np.eye(n) * s.initial_std_m ** 2
+        if s.motion_model == "constant-velocity":
+            P[2:, 2:] = np.eye(2) * (s.initial_std_m / 1.0) ** 2  # (m/s)²: initial_std per second
+        elif s.motion_model == "periodic":
+            x[6] = 2 * math.pi * s.frequency_hz
+            P[2:6, 2:6] = np.eye(4) * s.oscillation_std_m ** 2
+            P[6, 6] = (2 * math.pi * s.frequency_std_hz) ** 2
+        return x, P
+
     def _process_noise(self, dt: float) -> np.ndarray:
         """Q for a step of ``dt`` seconds."""
         s = self.settings
@@ -373,10 +379,7 @@ class TissueMotionEstimator:
             self.log.add("repair", f"P not positive definite ({exc}); projected onto SPD matrices")
             repaired = True
         if not np.all(np.isfinite(self.ukf.x)):
-            self.ukf.x = np.zeros_like(self.ukf.x)
-            if self.settings.motion_model == "periodic":
-                self.ukf.x[6] = 2 * math.pi * self.settings.frequency_hz
-            self.ukf.P = np.eye(len(self.ukf.x)) * self.settings.initial_std_m ** 2
+            self.ukf.x, self.ukf.P = self._initial_state()
             self.log.add("repair", "non-finite state reset to the initial estimate")
             repaired = True
         return repaired
