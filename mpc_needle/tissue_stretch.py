@@ -203,13 +203,17 @@ class StretchGuard:
         """The model's largest lateral stretch at the guard's stations, m (what the guard bounds)."""
         return float(np.max(np.linalg.norm(self._vectors(model, self.stations_for(model)), axis=1)))
 
-    def _look(self, model: NeedleModel, robot, command: np.ndarray, l_m: np.ndarray) -> np.ndarray:
-        """Lateral stretch vectors (2, k, 2) after one period of ``command`` and at rest after it, m."""
+    def _look(self, model: NeedleModel, robot, command: np.ndarray, l_m: np.ndarray,
+              moves: tuple | None = None) -> np.ndarray:
+        """Lateral stretch vectors (2, k, 2) after one period of ``command`` and at rest after it, m
+        (``moves``: its :meth:`Robot.preview`, if already computed)."""
+        moves = robot.preview(command, self.period_s) if moves is None else moves
         return np.array([self._vectors(model, l_m, model.peek(model.position + d[:3], exp_so3(d[3:]) @ model.rotation))
-                         for d in robot.preview(command, self.period_s)])
+                         for d in moves])
 
-    def _reach(self, model: NeedleModel, robot, command: np.ndarray) -> float:
-        """Screening bound (m) on how much the stretch can change over the look-ahead of ``command``.
+    @staticmethod
+    def _reach(model: NeedleModel, moves: tuple) -> float:
+        """Screening bound (m) on how much the stretch can change over the previewed base ``moves`` of a command.
 
         A needle point at arc length s from the base moves by at most |Δp| + |Δθ| s
         if the needle moved rigidly with the base; in tissue it moves less (the
@@ -220,16 +224,16 @@ class StretchGuard:
         """
         L = model.needle.length_m
         return max(2.0 * (float(np.linalg.norm(d[:3])) + float(np.linalg.norm(d[3:])) * L)
-                   for d in robot.preview(command, self.period_s)) + SCREEN_MARGIN_M
+                   for d in moves) + SCREEN_MARGIN_M
 
-    def _sensitivity(self, robot, command: np.ndarray) -> np.ndarray:
+    def _sensitivity(self, robot, command: np.ndarray, moves: tuple) -> np.ndarray:
         """d(displacement)/d(command) of :meth:`Robot.preview`, (2, 6, 6), by forward differences.
 
         Steps of 1e-3 of the speed and rate scales (2 µm/s, 1e-4 rad/s): the
         profiles are piecewise smooth in the command, and this is far above
         their round-off (~1e-16 m).
         """
-        base = np.array(robot.preview(command, self.period_s))
+        base = np.array(moves)  # the preview of ``command`` itself
         D = np.empty((2, 6, 6))
         for i in range(6):
             e = np.zeros(6)
@@ -293,11 +297,12 @@ class StretchGuard:
         allowed = limit + STRETCH_SLACK_M
         stop = np.zeros(6)
         try:
-            reach = self._reach(model, robot, V)
+            moves = robot.preview(V, self.period_s)
+            reach = self._reach(model, moves)
             if float(now.max()) + reach <= self.bound_m:
                 # screening: no point of the needle can move far enough to reach the bound
                 return StretchLimit(V, False, float(now.max()), float(now.max()) + reach)
-            r = self._look(model, robot, V, l)
+            r = self._look(model, robot, V, l, moves)
             f = np.linalg.norm(r, axis=2)  # (2, k)
             if np.all(f <= allowed):
                 return StretchLimit(V, False, float(now.max()), float(f.max()))
@@ -305,7 +310,7 @@ class StretchGuard:
             keep = f > 1e-9
             n = r / np.maximum(f, 1e-300)[..., None]
             J = np.einsum("ij,kjl->kil", self._basis(model), stretch_jacobian(model, l))  # (k, 2, 6)
-            D = self._sensitivity(robot, V)
+            D = self._sensitivity(robot, V, moves)
             G = np.einsum("jki,kil,jlm->jkm", n, J, D)[keep]
             f_V = f[keep]
             goal = np.broadcast_to(limit, f.shape)[keep]
