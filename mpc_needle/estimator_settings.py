@@ -77,6 +77,11 @@ class EstimatorSettings:
             raise ParameterError("gate_probability", self.gate_probability, "0 < p < 1", src)
 
     @property
+    def predicts_motion(self) -> bool:
+        """True if the process model moves the translation between measurements (constant velocity, periodic)."""
+        return self.motion_model in ("constant-velocity", "periodic")
+
+    @property
     def state_size(self) -> int:
         """Length of the filter state."""
         return {"random-walk": 2, "constant-velocity": 4, "random-walk-3d": 3, "periodic": 7}[self.motion_model]

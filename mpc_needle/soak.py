@@ -33,15 +33,14 @@ import numpy as np
 from .cameras import StereoTracker
 from .codegen import ModelFunctions
 from .errors import ParameterError, check_seed
-from .estimator import EstimatorSettings, TissueMotionEstimator
 from .estimator_settings import MOTION_MODELS
 from .faults import FaultInjector, TrackingFaults
 from .measurement_timeline import MeasurementTimeline
-from .model import NeedleModel
 from .motion_profiles import PROFILES
 from .params import Discretisation
 from .phantom import Phantom, PhantomSettings
-from .tracking import TrackingSettings, estimator_tissue, load_experiment_functions, process_variance_for
+from .tracking import TrackingSettings, estimator_model, experiment_estimator, load_experiment_functions, \
+    process_variance_for
 
 __all__ = ["SoakSettings", "SoakResult", "run_soak", "resident_memory_mb"]
 
@@ -234,12 +233,9 @@ def run_soak(settings: SoakSettings | None = None,
     plant = Phantom(replace(s.phantom, motion=s.motion, duration_s=s.duration_s + 1.0), seed=s.seed,
                     functions=plant_funs)
     needle = plant.needle
-    model = NeedleModel(needle, estimator_tissue(s.phantom.tissue, s.model_stiffness_n_per_m2), s.discretisation,
-                        bevel_direction=s.phantom.bevel_direction, functions=est_funs)
-    est = TissueMotionEstimator(model, EstimatorSettings(motion_model=s.motion_model,
-                                                         process_variance_m2=process_variance_for(s.frame_rate_hz),
-                                                         measurement_std_m=s.tracker.noise_std_m),
-                                dt=1.0 / s.frame_rate_hz)
+    model = estimator_model(needle, s.phantom, s.model_stiffness_n_per_m2, s.discretisation, est_funs)
+    est = experiment_estimator(model, s.motion_model, process_variance_for(s.frame_rate_hz), s.tracker,
+                               s.frame_rate_hz)
     timeline = MeasurementTimeline(est, max_delay_s=max(0.5, 2 * s.faults.max_latency_s))
     injector = FaultInjector(s.faults, s.seed, needle.length_m, plant.model.surface_point, plant.model.surface_normal)
     rng = np.random.default_rng([int(s.seed), 0x50A])
@@ -262,7 +258,7 @@ def run_soak(settings: SoakSettings | None = None,
         frame = injector.apply(t, pts, arcs)
         drops += len(frame.points_m) == 0
         heapq.heappush(in_flight, (frame.arrival_s, frame.capture_s, k, frame))
-        if s.motion_model in ("constant-velocity", "periodic") and timeline.time_s is not None:
+        if est.settings.predicts_motion and timeline.time_s is not None:
             model.tissue_offset = timeline.offset_at(t)
         model.update(p, R)
         timeline.record_model(t)

@@ -34,17 +34,16 @@ import numpy as np
 from .cameras import StereoTracker
 from .codegen import ModelFunctions
 from .errors import ParameterError, check_seed
-from .estimator import EstimatorSettings, TissueMotionEstimator
 from .estimator_settings import MOTION_MODELS
 from .motion_profiles import PROFILES
-from .model import NeedleModel
 from .params import Discretisation, load_needle
 from .phantom import Phantom, PhantomDraw, PhantomSettings
 from .predictive_control import PredictiveController, PredictiveSettings
 from .reactive_control import ReactiveController, ReactiveSettings
 from .robot import Robot, load_robot
 from .tissue_stretch import StretchGuard, lateral_basis, max_lateral_stretch
-from .tracking import TrackingSettings, estimator_tissue, load_experiment_functions, process_variance_for
+from .tracking import TrackingSettings, estimator_model, experiment_estimator, load_experiment_functions, \
+    process_variance_for
 
 CONTROLLERS = ("reactive", "predictive")
 #: The phantom's cut path is saved every this many control periods (for animations).
@@ -333,9 +332,7 @@ def run_targeting(settings: TargetingSettings | None = None,
     plant = Phantom(replace(s.phantom, motion=s.motion, duration_s=t_end + 1.0, motion_until_s=until), seed=s.seed,
                     functions=plant_funs)
     needle = plant.needle
-    tissue = estimator_tissue(s.phantom.tissue, s.model_stiffness_n_per_m2)
-    model = NeedleModel(needle, tissue, s.discretisation, bevel_direction=s.phantom.bevel_direction,
-                        functions=est_funs)
+    model = estimator_model(needle, s.phantom, s.model_stiffness_n_per_m2, s.discretisation, est_funs)
     robot_params = load_robot(s.robot)
     p0, R0 = plant.initial_pose()
     robot = Robot(robot_params, p0, R0)
@@ -343,11 +340,8 @@ def run_targeting(settings: TargetingSettings | None = None,
     normal = plant.model.surface_normal
     est = None
     if s.ukf:
-        est = TissueMotionEstimator(model, EstimatorSettings(motion_model=s.motion_model,
-                                                             process_variance_m2=process_variance_for(s.rate_hz),
-                                                             measurement_std_m=s.tracker.noise_std_m),
-                                    dt=1.0 / s.rate_hz)
-    dynamic = est is not None and s.motion_model in ("constant-velocity", "periodic")
+        est = experiment_estimator(model, s.motion_model, process_variance_for(s.rate_hz), s.tracker, s.rate_hz)
+    dynamic = est is not None and est.settings.predicts_motion
     reactive = ReactiveController(s.reactive)
     predictive = s.predictive
     if predictive.stretch_bound_m > s.max_stretch_m:  # the MPC plans within the run's safety bound

@@ -40,7 +40,7 @@ from .faults import FaultInjector, TrackingFaults
 from .layout import ShapeLayout
 from .measurement_timeline import MeasurementTimeline
 from .model import NeedleModel
-from .params import Discretisation, TissueParams, load_needle, load_tissue
+from .params import Discretisation, NeedleParams, TissueParams, load_needle, load_tissue
 from .phantom import Phantom, PhantomDraw, PhantomSettings
 
 CASES = {
@@ -443,17 +443,12 @@ def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettin
         pred_err = np.linalg.norm(tips[pred_frames + look] - rec.measured_tips_m[pred_frames + look], axis=1)
         return _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, tuple(np.zeros((0, 3)) for _ in snaps),
                        rejected_frames, 0, t_start)
-    tissue = estimator_tissue(s.phantom.tissue, s.model_stiffness_n_per_m2)
-    model = NeedleModel(needle, tissue, s.discretisation, bevel_direction=s.phantom.bevel_direction,
-                        functions=functions)
+    model = estimator_model(needle, s.phantom, s.model_stiffness_n_per_m2, s.discretisation, functions)
     uses_ukf, corrects = case in (4, 5), case in (3, 5)
     est = None
     if uses_ukf:
-        est = TissueMotionEstimator(model, EstimatorSettings(motion_model=s.motion_model,
-                                                             process_variance_m2=s.variance_at(rate_hz),
-                                                             measurement_std_m=s.tracker.noise_std_m),
-                                    dt=1.0 / rate_hz)
-    dynamic = uses_ukf and s.motion_model in ("constant-velocity", "periodic")
+        est = experiment_estimator(model, s.motion_model, s.variance_at(rate_hz), s.tracker, rate_hz)
+    dynamic = uses_ukf and est.settings.predicts_motion
     timeline = MeasurementTimeline(est, s.max_delay_s, first_dt_s=1.0 / rate_hz) if uses_ukf else None
     h_t = s.discretisation.cut_segment_length_m
     sub = max(1, int(math.ceil(s.prediction_depth_m / h_t - 1e-9)))
@@ -521,6 +516,22 @@ def _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, cuts, reje
             raise FloatingPointError(f"case {case}: non-finite {name}")
     return CaseRun(case, float(rate_hz), tips, offsets, pos, pos_true, pred_frames, pred_err, cuts, rejected_frames,
                    int(rejected_frames.sum()), int(repairs), time.perf_counter() - t_start, timeline or {})
+
+
+def estimator_model(needle: NeedleParams, phantom: PhantomSettings, stiffness_n_per_m2: float,
+                    discretisation: Discretisation, functions: ModelFunctions | None = None) -> NeedleModel:
+    """The estimator's model of an experiment: the phantom's needle and bevel direction, the phantom's
+    tissue file with K_T = ``stiffness_n_per_m2`` (N/m², see :func:`estimator_tissue`), its own resolution."""
+    return NeedleModel(needle, estimator_tissue(phantom.tissue, stiffness_n_per_m2), discretisation,
+                       bevel_direction=phantom.bevel_direction, functions=functions)
+
+
+def experiment_estimator(model: NeedleModel, motion_model: str, process_variance_m2: float,
+                         tracker: StereoTracker, rate_hz: float) -> TissueMotionEstimator:
+    """The UKF of an experiment: σ_w² (m²) per step at the imaging rate ``rate_hz`` (Hz), σ_n from the tracker."""
+    settings = EstimatorSettings(motion_model=motion_model, process_variance_m2=process_variance_m2,
+                                 measurement_std_m=tracker.noise_std_m)
+    return TissueMotionEstimator(model, settings, dt=1.0 / rate_hz)
 
 
 def estimator_tissue(name: str, stiffness_n_per_m2: float) -> TissueParams:
