@@ -15,20 +15,32 @@ Typical use::
 """
 
 from .errors import ParameterError
-from .estimator_settings import EstimatorSettings
-from .fit import KtFit, fit_kt
-from .insertion import InsertionRecord, Step, parse_steps, run_steps
-from .model import NeedleModel, ShapeState
-from .params import Discretisation, NeedleParams, TissueLayer, TissueParams, available, load_needle, load_tissue
+from .estimation.settings import EstimatorSettings
+from .model.fit import KtFit, fit_kt
+from .model.insertion import InsertionRecord, Step, parse_steps, run_steps
+from .model.needle_model import NeedleModel, ShapeState
+from .model.params import Discretisation, NeedleParams, TissueLayer, TissueParams, available, load_needle, load_tissue
 
 __version__ = "0.1.0"
 
-#: Exported names whose modules import filterpy/scipy.stats, loaded on first use
-#: so that the model alone starts fast.
-_LAZY = {"TissueMotionEstimator": "estimator", "TrackingSettings": "tracking", "run_tracking": "tracking",
-         "TargetingSettings": "targeting", "run_targeting": "targeting", "Phantom": "phantom",
-         "PhantomSettings": "phantom", "StereoTracker": "cameras", "Robot": "robot", "load_robot": "robot",
-         "ReactiveController": "reactive_control", "PredictiveController": "predictive_control"}
+#: Exported names whose modules import filterpy, osqp, ruckig or scipy.stats, loaded on first use
+#: so that the model alone starts fast: name -> module (below ``mpc_needle``).
+_LAZY = {
+    "TissueMotionEstimator": "estimation.ukf", "ModelUpdater": "estimation.model_updater",
+    "MeasurementTimeline": "estimation.timeline",
+    "ReactiveController": "control.reactive", "PredictiveController": "control.predictive",
+    "Controller": "control.protocol", "StretchGuard": "control.safety_guard",
+    "Phantom": "sim.phantom", "PhantomSettings": "sim.phantom", "StereoTracker": "sim.tracker",
+    "CameraFeed": "sim.camera_feed", "TrackingFaults": "sim.faults", "Robot": "sim.robot",
+    "load_robot": "model.robot_params", "RobotParams": "model.robot_params",
+    "ClosedLoop": "experiments.closed_loop",
+    "TrackingSettings": "experiments.tracking_settings", "run_tracking": "experiments.tracking",
+    "TrackingResult": "experiments.tracking_result",
+    "TargetingSettings": "experiments.targeting_settings", "run_targeting": "experiments.targeting",
+    "TargetingResult": "experiments.targeting_result",
+    "ComparisonSettings": "experiments.comparison", "run_comparison": "experiments.comparison",
+    "ComparisonResult": "experiments.comparison", "SweepResult": "experiments.sweep_results",
+}
 
 
 def __getattr__(name: str):
@@ -40,8 +52,6 @@ def __getattr__(name: str):
 
 __all__ = [
     "Discretisation", "EstimatorSettings", "InsertionRecord", "KtFit", "NeedleModel", "NeedleParams",
-    "ParameterError", "Phantom", "PhantomSettings", "PredictiveController", "ReactiveController", "Robot",
-    "ShapeState", "Step", "StereoTracker", "TargetingSettings", "TissueLayer", "TissueMotionEstimator",
-    "TissueParams", "TrackingSettings", "available", "fit_kt", "load_needle", "load_robot", "load_tissue", "parse_steps",
-    "run_steps", "run_targeting", "run_tracking", "__version__",
+    "ParameterError", "ShapeState", "Step", "TissueLayer", "TissueParams", "available", "fit_kt", "load_needle",
+    "load_tissue", "parse_steps", "run_steps", *sorted(_LAZY), "__version__",
 ]

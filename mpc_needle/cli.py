@@ -1,4 +1,21 @@
-"""Command-line interface: ``mpc-needle {shape,codegen,bench,fit-kt,track,target,compare,sweep}``."""
+"""Command-line interface of the ``mpc-needle`` command.
+
+Commands (``mpc-needle COMMAND --help`` lists each one's options):
+
+* ``shape``   -- predict the needle shape for a scripted base motion (paper Fig. 2, scenarios 1-3);
+* ``fit-kt``  -- fit K_T to a measured (or synthetic) tip deflection curve;
+* ``track``   -- the tissue-motion tracking experiment (Section III-B, Table II, Figs. 3-4);
+* ``target``  -- one closed-loop targeting run (Section III-C, Fig. 5), reactive or predictive;
+* ``compare`` -- the controller comparison on the same seeds (the main job);
+* ``sweep``   -- a grid of seeded targeting trials from a TOML file (local pool or Dask);
+* ``soak``    -- an hour of tracking in breathing tissue through periodic dropouts;
+* ``report``  -- a Markdown report from saved results;
+* ``codegen`` -- generate and compile the model functions into the cache;
+* ``bench``   -- medians of the hot paths.
+
+Library errors name library fields (``rate_hz``); :func:`main` reports them
+under the option that set them (``--rate``) and exits with status 2.
+"""
 
 from __future__ import annotations
 
@@ -15,11 +32,11 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ParameterError
-from .estimator_settings import MOTION_MODELS
-from .insertion import SCENARIOS, parse_steps, run_steps
-from .model import NeedleModel
-from .motion_profiles import PROFILES
-from .params import Discretisation, TissueParams, available, load_needle, load_tissue
+from .estimation.settings import MOTION_MODELS
+from .model.insertion import SCENARIOS, parse_steps, run_steps
+from .model.needle_model import NeedleModel
+from .model.params import KT_MAX, Discretisation, TissueParams, available, load_needle, load_tissue
+from .sim.motion_profiles import PROFILES
 
 DEFAULT_NEEDLE = "chiba-22g"
 DEFAULT_TISSUE = "gelatin-phantom"
@@ -71,7 +88,6 @@ def _model_from_args(args: argparse.Namespace) -> NeedleModel:
         needle = needle.with_tip(args.tip)
     tissue = load_tissue(args.tissue)
     if args.kt is not None:
-        from .params import KT_MAX
         if not 0 < args.kt <= KT_MAX:
             raise ParameterError("--kt", args.kt, f"0 < K_T <= {KT_MAX:g} (N/m²)")
         tissue = tissue.with_stiffness(args.kt)
@@ -91,7 +107,8 @@ def cmd_shape(args: argparse.Namespace) -> int:
     model = _model_from_args(args)
     rec = run_steps(model, steps)
     if args.plot:
-        from .plotting import plot_shape
+        from .plotting.shape import plot_shape
+
         fig = plot_shape(rec, label=model.needle.name)
         fig.suptitle(f"{model.needle.name}, {model.needle.tip} tip, K_T = "
                      f"{', '.join(f'{k:.0f}' for k in model.tissue.stiffnesses)} N/m², steps {args.steps}")
@@ -101,7 +118,8 @@ def cmd_shape(args: argparse.Namespace) -> int:
     else:
         tip = rec.tip_m[-1] * 1e3
         print(f"needle {model.needle.name} ({model.needle.tip} tip, bevel {args.bevel_dir}), "
-              f"{model.layout.segments} segments of order {model.layout.order}, backend {model.functions.report.backend}")
+              f"{model.layout.segments} segments of order {model.layout.order}, "
+              f"backend {model.functions.report.backend}")
         print(f"steps: {args.steps}")
         print(f"final tip: x = {tip[0]:.3f} mm, y = {tip[1]:.3f} mm, z = {tip[2]:.3f} mm; "
               f"deflection {rec.tip_deflection_m[-1] * 1e3:.3f} mm")
@@ -112,8 +130,8 @@ def cmd_shape(args: argparse.Namespace) -> int:
 
 
 def cmd_codegen(args: argparse.Namespace) -> int:
-    from .codegen import load_functions
-    from .layout import ShapeLayout
+    from .experiments.functions import layout_for
+    from .model.codegen.build import load_functions
 
     needles = args.needle or available("needles")
     disc = _discretisation(args)
@@ -121,8 +139,7 @@ def cmd_codegen(args: argparse.Namespace) -> int:
     seen = set()
     for name in needles:
         nd = load_needle(name)
-        n = disc.segment_count(nd.length_m)
-        lay = ShapeLayout.for_needle(n, disc.order, nd.length_m, disc.cut_segment_length_m)
+        lay = layout_for(name, disc)
         if lay in seen:
             continue
         seen.add(lay)
@@ -140,7 +157,7 @@ def cmd_codegen(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import format_table, run_bench
+    from .experiments.bench import format_table, run_bench
 
     results = run_bench(quick=args.quick)
     if args.json:
@@ -167,7 +184,7 @@ def _read_csv(path: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cmd_fit_kt(args: argparse.Namespace) -> int:
-    from .fit import fit_kt, simulate_deflection
+    from .model.fit import fit_kt, simulate_deflection
 
     needle = load_needle(args.needle)
     if args.tip:
@@ -200,7 +217,7 @@ def cmd_fit_kt(args: argparse.Namespace) -> int:
         out["true_kt_n_per_m2"] = truth
         out["relative_error"] = fit.kt_n_per_m2 / truth - 1.0
     if args.plot:
-        from .plotting import plot_deflection_fit
+        from .plotting.shape import plot_deflection_fit
         md, mw = simulate_deflection(needle, TissueParams.uniform(fit.kt_n_per_m2), steps, disc,
                                      bevel_direction=args.bevel_dir, backend=args.backend)
         _save(plot_deflection_fit(depth, defl, mw, md, kt=fit.kt_n_per_m2), args.plot)
@@ -226,19 +243,19 @@ def _rates(text: str) -> tuple[float, ...]:
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from .phantom import PhantomSettings
-    from .tracking import TrackingSettings, load_experiment_functions, run_tracking, summarise
-    from .tracking_output import format_fault_counts, format_table, save_tracking
-
-    from .faults import faults_from_names
+    from .experiments.functions import load_experiment_functions
+    from .experiments.progress import progress
+    from .experiments.tracking import run_tracking
+    from .experiments.tracking_result import format_fault_counts, format_table, save_tracking, summarise
+    from .experiments.tracking_settings import TrackingSettings
+    from .sim.faults import faults_from_names
+    from .sim.phantom import PhantomSettings
 
     if not 1 <= args.seeds <= 1000:
         raise ParameterError("--seeds", args.seeds, "1 <= N <= 1000")
     base = TrackingSettings(seed=args.seed, rates_hz=args.rates, motion_model=args.motion_model,
                             insertion_depth_m=args.depth, phantom=PhantomSettings(motion=args.motion),
                             faults=faults_from_names(args.faults))
-    from .progress import progress
-
     funs = load_experiment_functions(base)
     results = []
     with progress(args.seeds, args.quiet or args.json or args.seeds == 1, "track") as bar:
@@ -269,47 +286,42 @@ def cmd_track(args: argparse.Namespace) -> int:
     return 0
 
 
-def _targeting_settings(args: argparse.Namespace, **over):
-    from .targeting import TargetingSettings
+def _compare_base(args: argparse.Namespace):
+    """The settings every trial of ``compare`` shares (the grid sets controller, UKF, rate, motion and seed)."""
+    from .experiments.targeting_settings import TargetingSettings
 
-    return TargetingSettings(controller=over.get("controller", getattr(args, "controller", "predictive")),
-                             ukf=over.get("ukf", getattr(args, "ukf", True)),
-                             rate_hz=over.get("rate", getattr(args, "rate", 30.0)),
-                             motion=over.get("motion", getattr(args, "motion", "manual")),
-                             seed=over.get("seed", getattr(args, "seed", 0)), motion_model=args.motion_model,
-                             robot=args.robot)
+    return TargetingSettings(motion_model=args.motion_model, robot=args.robot)
 
 
 def _target_settings(args: argparse.Namespace):
     """Settings of ``target``: the ``--scenario`` file (or the defaults), then the options given on the command line."""
-    from .scenario import load_scenario
-    from .targeting import TargetingSettings
+    from .experiments.scenario import load_scenario
+    from .experiments.targeting_settings import TargetingSettings
+    from .sim.faults import faults_from_names
 
     base = load_scenario(args.scenario) if args.scenario else TargetingSettings()
     given = {"controller": args.controller, "ukf": args.ukf, "rate_hz": args.rate, "motion": args.motion,
-             "seed": args.seed, "motion_model": args.motion_model, "robot": args.robot}
+             "seed": args.seed, "motion_model": args.motion_model, "robot": args.robot,
+             "faults": faults_from_names(args.faults) if args.faults is not None else None}
     return dataclasses.replace(base, **{k: v for k, v in given.items() if v is not None})
 
 
 def cmd_target(args: argparse.Namespace) -> int:
-    from .targeting import run_targeting
-    from .targeting_output import save_targeting
+    from .experiments.targeting import run_targeting
 
     settings = _target_settings(args)
     if args.animate and not args.animate.lower().endswith(".gif"):
         raise ParameterError("--animate", args.animate, "a .gif file name")
     if args.animate:
-        from pathlib import Path
-
         parent = Path(args.animate).resolve().parent
         if not parent.is_dir():
             raise ParameterError("--animate", args.animate, f"a file in an existing directory ({parent} is missing)")
     result = run_targeting(settings)
     summary = result.summary()
     if args.out:
-        written = save_targeting(result, args.out)
+        written = result.save(args.out)
     if args.animate:
-        from .targeting_plots import animate_targeting
+        from .plotting.targeting import animate_targeting
 
         animate_targeting(result, args.animate)
     if args.json:
@@ -322,10 +334,12 @@ def cmd_target(args: argparse.Namespace) -> int:
     print(f"target {s.target_depth_m * 1e3:.0f} mm deep, {s.target_lateral_m * 1e3:.1f} mm off the initial axis")
     print(f"{summary['end_reason']} after {summary['duration_s']:.1f} s: targeting error "
           f"{summary['targeting_error_mm']:.3f} mm ({'reached' if summary['reached'] else 'missed'}, < 1 mm)")
-    print(f"max tissue stretch {summary['max_tissue_stretch_mm']:.2f} mm; base path {summary['base_path_length_mm']:.1f} mm;"
+    print(f"max tissue stretch {summary['max_tissue_stretch_mm']:.2f} mm; "
+          f"base path {summary['base_path_length_mm']:.1f} mm;"
           f" robot limits {'respected' if summary['limits_respected'] else 'EXCEEDED'}")
     print(f"model vs measured tip {summary['model_tip_error_mm'][0]:.2f} ± {summary['model_tip_error_mm'][1]:.2f} mm; "
-          f"controller {summary['controller_ms']['median']:.2f} ms median, {summary['controller_ms']['p95']:.2f} ms p95;"
+          f"controller {summary['controller_ms']['median']:.2f} ms median, "
+          f"{summary['controller_ms']['p95']:.2f} ms p95;"
           f" steps {summary['qp_status_counts']}")
     if args.out:
         print(f"wrote {len(written)} files to {args.out}")
@@ -333,17 +347,16 @@ def cmd_target(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .comparison import ComparisonSettings, format_markdown, run_comparison, save_comparison
+    from .experiments.comparison import ComparisonSettings, format_markdown, run_comparison
 
     motions = tuple(m for m in args.motions.split(",") if m)
-    base = _targeting_settings(args)
-    settings = ComparisonSettings(seeds=args.seeds, motions=motions, workers=args.workers, base=base)
+    settings = ComparisonSettings(seeds=args.seeds, motions=motions, workers=args.workers, base=_compare_base(args))
     t0 = time.perf_counter()
     result = run_comparison(settings, quiet=args.quiet or args.json)
     if args.out:
-        written = save_comparison(result, args.out)
+        written = result.save(args.out)
     if args.json:
-        print(json.dumps(result["configurations"], allow_nan=False))
+        print(json.dumps(result.configurations, allow_nan=False))
         return 0
     print(f"controller comparison: {len(settings.trials())} trials ({args.seeds} seeds per configuration), "
           f"{time.perf_counter() - t0:.0f} s")
@@ -354,9 +367,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_soak(args: argparse.Namespace) -> int:
-    from .faults import faults_from_names
-    from .progress import progress
-    from .soak import SoakSettings, run_soak
+    from .experiments.progress import progress
+    from .experiments.soak import SoakSettings, run_soak
+    from .sim.faults import faults_from_names
 
     faults = faults_from_names(args.faults)
     # explicit options win, then --faults dropouts, then 5 s every 60 s
@@ -370,13 +383,12 @@ def cmd_soak(args: argparse.Namespace) -> int:
         result = run_soak(settings, on_window=lambda done, n: bar.update(1))
     summary = result.summary()
     if args.out:
-        from .provenance import provenance, to_jsonable
+        from .io.archive import save_arrays, write_json
+        from .io.provenance import provenance
 
         out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        np.savez(out / "soak-windows.npz", **result.windows)
-        (out / "soak.json").write_text(json.dumps(to_jsonable({"summary": summary, "settings": settings.to_dict(),
-                                                               "provenance": provenance()}), indent=1))
+        save_arrays(out / "soak-windows.npz", result.windows)
+        write_json(out / "soak.json", {"summary": summary, "settings": settings.to_dict(), "provenance": provenance()})
     if args.json:
         print(json.dumps(summary, allow_nan=False))
     else:
@@ -396,7 +408,7 @@ def cmd_soak(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from .report import make_report
+    from .plotting.report import make_report
 
     written = make_report(args.dir)
     print(f"wrote {written[0]}" + (f" and {len(written) - 1} figures" if len(written) > 1 else ""))
@@ -404,14 +416,15 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from .sweep import format_summary, read_results, run_sweep, summarise_rows
-    from .sweep_spec import load_sweep
+    from .experiments.sweep import run_sweep
+    from .experiments.sweep_results import format_summary, read_results, summarise_rows
+    from .experiments.sweep_spec import load_sweep
 
     spec = load_sweep(args.spec)
     if args.workers is not None and not 1 <= args.workers <= 256:
         raise ParameterError("--workers", args.workers, "1 <= N <= 256")
     if args.bench:
-        from .sweep import bench_engines
+        from .experiments.sweep import bench_engines
 
         res = bench_engines(spec)
         if args.json:
@@ -487,6 +500,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="seed of the phantom and the camera noise [0]")
     p.add_argument("--motion-model", choices=MOTION_MODELS, help="UKF process model [random-walk]")
     p.add_argument("--robot", help="robot parameter file [needle-holder-6dof]")
+    p.add_argument("--faults", metavar="NAMES",
+                   help="inject tracking faults into the closed loop, as for track --faults [none]")
     p.add_argument("--out", metavar="DIR", help="write Fig. 5, paths, velocity figures, .npz and JSON")
     p.add_argument("--animate", metavar="FILE.gif", help="save an animation of the insertion (two views)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -551,19 +566,63 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_fit_kt)
+    for command in sub.choices.values():  # option name -> its flag, for reporting library errors
+        command.set_defaults(command_options={flag.lstrip("-"): flag for flag in _option_flags(command)})
     return parser
+
+
+def _option_flags(parser: argparse.ArgumentParser) -> list[str]:
+    """The long option flags of a command, e.g. ``["--rate", "--seed", ...]``."""
+    return [flag for action in parser._actions for flag in action.option_strings
+            if flag.startswith("--") and flag != "--help"]
+
+
+#: Library fields whose option is not named after them, per command (the others are matched by name).
+_FIELD_OPTIONS = {
+    "target": {"rate_hz": "--rate"},
+    "track": {"rates_hz": "--rates", "insertion_depth_m": "--depth"},
+    "soak": {"duration_s": "--duration", "dropout_every_s": "--dropout-every", "dropout_s": "--dropout"},
+    "sweep": {"out_dir": "--out"},
+    "shape": {"bevel_dir": "--bevel-dir", "segment_length_m": "--segment-length", "order": "--order",
+              "cut_segment_length_m": "--cut-segment-length"},
+}
+
+
+def _as_option(exc: ParameterError, args: argparse.Namespace) -> ParameterError:
+    """A library error about a field set by a command-line option, reported under that option.
+
+    Errors about fields of input files (their field names are dotted paths, and their source the file)
+    are reported as they are.
+    """
+    options = {dest.replace("-", "_"): flag for flag, dest in args.command_options.items()}
+    option = _FIELD_OPTIONS.get(args.command, {}).get(exc.field) or options.get(exc.field)
+    if option is None or "." in exc.field:
+        return exc
+    return ParameterError(option, exc.value, exc.allowed)
+
+
+def _joined_values(argv: list[str]) -> list[str]:
+    """``--bevel-dir -y`` as ``--bevel-dir=-y``: argparse would take the value ``-y`` for an option."""
+    out, it = [], iter(argv)
+    for a in it:
+        if a == "--bevel-dir":
+            value = next(it, None)
+            out.append(a if value is None else f"{a}={value}")
+        else:
+            out.append(a)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mpc-needle`` console script."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_joined_values(sys.argv[1:] if argv is None else list(argv)))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("default")
             return int(args.func(args))
     except ParameterError as exc:
-        print(f"mpc-needle: error: {exc}", file=sys.stderr)
+        print(f"mpc-needle: error: {_as_option(exc, args)}", file=sys.stderr)
         return 2
     except FloatingPointError as exc:
         print(f"mpc-needle: numerical failure: {exc}", file=sys.stderr)

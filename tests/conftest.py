@@ -40,5 +40,6 @@ def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
 @pytest.fixture(scope="session")
 def tracking_functions():
     """(estimator, plant) compiled functions of the default tracking experiment."""
-    from mpc_needle.tracking import TrackingSettings, load_experiment_functions
+    from mpc_needle.experiments.functions import load_experiment_functions
+    from mpc_needle.experiments.tracking_settings import TrackingSettings
     return load_experiment_functions(TrackingSettings())

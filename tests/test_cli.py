@@ -45,7 +45,7 @@ def test_shape_plot(tmp_path):
     (["--tissue", "nope"], "tissue"),
     (["--kt", "-3"], "--kt"),
     (["--order", "2"], "order"),
-    (["--segment-length", "0"], "segment_length_m"),
+    (["--segment-length", "0"], "--segment-length"),
     (["--segment-length", "nan"], "--segment-length"),
     (["--steps", "shift-y:nan"], "steps"),
     (["--kt", "1e12"], "--kt"),
@@ -61,7 +61,7 @@ def test_bad_input_clear_error_no_traceback(args, needle_text):
 
 
 def test_bad_needle_and_tissue_files(tmp_path):
-    from mpc_needle.params import models_dir
+    from mpc_needle.model.params import models_dir
 
     needle = (models_dir() / "needles" / "chiba-22g.toml").read_text()
     bad = tmp_path / "n.toml"

@@ -27,8 +27,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mpc_needle import codegen
-from mpc_needle.layout import ShapeLayout
+from mpc_needle.model.codegen import build as codegen
+from mpc_needle.model.codegen.layout import ShapeLayout
 
 TINY = ShapeLayout(segments=2, order=3, regular_points=4, open_points=4, open_segments=2)
 
@@ -280,8 +280,8 @@ CHILD = textwrap.dedent("""
     if cfg.get("tempdir"):
         tempfile.tempdir = cfg["tempdir"]
     import numpy as np
-    from mpc_needle import codegen
-    from mpc_needle.layout import ShapeLayout
+    from mpc_needle.model.codegen import build as codegen
+    from mpc_needle.model.codegen.layout import ShapeLayout
     layout = ShapeLayout(**cfg["layout"])
     if cfg.get("ready"):
         open(cfg["ready"], "w").close()

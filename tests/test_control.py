@@ -11,10 +11,11 @@ import scipy.sparse as sps
 
 from mpc_needle import run_steps
 from mpc_needle.cli import main
-from mpc_needle.predictive_control import PredictiveController, PredictiveSettings
-from mpc_needle.reactive_control import ReactiveController
-from mpc_needle.robot import RobotParams, load_robot
-from mpc_needle.targeting import TargetingSettings, run_targeting
+from mpc_needle.control.predictive import PredictiveController, PredictiveSettings
+from mpc_needle.control.reactive import ReactiveController
+from mpc_needle.model.robot_params import RobotParams, load_robot
+from mpc_needle.experiments.targeting import run_targeting
+from mpc_needle.experiments.targeting_settings import TargetingSettings
 
 TARGET = np.array([0.004, 0.0, 0.08])
 
@@ -138,13 +139,13 @@ def test_infeasible_run_falls_back_every_step_and_ends_with_a_reason(tmp_path, t
 
 
 def test_comparison_does_not_depend_on_the_number_of_workers():
-    from mpc_needle.comparison import ComparisonSettings, run_comparison
+    from mpc_needle.experiments.comparison import ComparisonSettings, run_comparison
     base = ComparisonSettings(seeds=2, motions=("manual",), controllers=("reactive",), ukf=(True,),
                               rates_hz=(30.0,), workers=1, base=replace(SHORT, motion="manual", target_depth_m=0.02))
     one = run_comparison(base)
     two = run_comparison(replace(base, workers=2))
     keys = ("targeting_error_mm", "max_tissue_stretch_mm", "model_tip_error_mm", "final_depth_error_mm")
-    assert [[t[k] for k in keys] for t in one["trials"]] == [[t[k] for k in keys] for t in two["trials"]]
+    assert [[t[k] for k in keys] for t in one.trials] == [[t[k] for k in keys] for t in two.trials]
 
 
 def test_target_cli_json(capsys):
@@ -162,18 +163,18 @@ def test_target_cli_rejects_a_rate_that_does_not_divide_30(capsys):
 
 
 def test_compare_writes_markdown_and_json(tmp_path, tracking_functions):
-    from mpc_needle.comparison import ComparisonSettings, run_comparison, save_comparison
+    from mpc_needle.experiments.comparison import ComparisonSettings, run_comparison
     cs = ComparisonSettings(seeds=1, motions=("still",), controllers=("reactive",), ukf=(True, False),
                             rates_hz=(30.0,), workers=1, base=SHORT)
     res = run_comparison(cs)
-    assert len(res["configurations"]) == 2
-    paths = save_comparison(res, tmp_path)
+    assert len(res.configurations) == 2
+    paths = res.save(tmp_path)
     text = paths[0].read_text()
     assert "| still | reactive | on | 30 Hz |" in text and "| still | reactive | off | 30 Hz |" in text
     data = json.loads(paths[1].read_text())
     assert data["configurations"][0]["limits_respected"] is True
     assert paths[2].name == "fig5_still.png" and paths[2].stat().st_size > 10_000
-    from mpc_needle.comparison import plot_fig5
+    from mpc_needle.plotting.comparison import plot_fig5
     ax = plot_fig5(res, "still").axes[0]
     assert ax.get_xlabel() == "tip depth (mm)" and len(ax.lines) == 4  # model + measured, two configurations
 

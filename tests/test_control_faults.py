@@ -11,11 +11,13 @@ import pytest
 from ruckig import Result
 
 from mpc_needle import run_steps
-from mpc_needle.predictive_control import PredictiveController, PredictiveSettings
-from mpc_needle.reactive_control import ReactiveController
-from mpc_needle.robot import Robot, brake_tick, load_robot
-from mpc_needle.targeting import TargetingSettings, run_targeting, unreachable_reason
-from mpc_needle.tissue_stretch import STRETCH_SLACK_M, StretchGuard
+from mpc_needle.control.predictive import PredictiveController, PredictiveSettings
+from mpc_needle.control.reactive import ReactiveController
+from mpc_needle.model.robot_params import load_robot
+from mpc_needle.sim.robot import Robot, brake_tick
+from mpc_needle.experiments.targeting import run_targeting, unreachable_reason
+from mpc_needle.experiments.targeting_settings import TargetingSettings
+from mpc_needle.control.safety_guard import STRETCH_SLACK_M, StretchGuard
 
 TARGET = np.array([0.004, 0.0, 0.08])
 ROBOT = load_robot("needle-holder-6dof")
@@ -143,7 +145,7 @@ def _moving_robot() -> Robot:
     """Mid-ramp on every axis: velocity and acceleration both non-zero (the hardest state to stop from)."""
     robot = Robot(ROBOT, np.zeros(3), np.eye(3))
     robot.set_command(VMAX * np.array([1.0, -1.0, 0.5, 0.8, -0.8, 1.0]))
-    robot.advance(0.12)
+    robot.step(0.12)
     assert np.all(robot.velocity != 0) and np.all(robot.acceleration != 0)
     return robot
 
@@ -157,7 +159,7 @@ def _stop_within_limits(robot: Robot, seconds: float = 1.0) -> dict:
     p0 = robot.position.copy()
     peak_a, peak_j, t_rest = np.abs(a_prev), np.zeros(6), None
     for k in range(int(round(seconds / dt))):
-        robot.advance(dt)
+        robot.step(dt)
         v, a = robot.velocity, robot.acceleration
         # per sample: speed within that (so within its limit), velocity changing by at most a_max dt,
         # acceleration within its limit and changing by at most j_max dt (1e-9 / 1e-6 relative slack:
@@ -213,7 +215,7 @@ def test_ruckig_error_result_on_every_tick_brakes_within_limits():
     assert fig["peak_acc_ratio"] == pytest.approx(1.0) and fig["peak_jerk_ratio"] <= 1 + 1e-6
     robot._otg = working  # ruckig back: the next command is followed again
     robot.set_command([0.0, 0.0, 0.002, 0.0, 0.0, 0.0])
-    robot.advance(0.5)
+    robot.step(0.5)
     assert robot.velocity[2] == pytest.approx(0.002, abs=1e-12)
 
 
@@ -256,18 +258,18 @@ def test_ruckig_fault_in_a_run(tracking_functions, monkeypatch):
 def test_guard_passes_a_safe_command_and_corrects_a_pushing_one(inserted):
     robot = Robot(ROBOT, inserted.position, inserted.rotation)
     robot.set_command(V0)
-    robot.advance(0.5)  # inserting steadily (the guard uses its velocity; the pose is the model's)
+    robot.step(0.5)  # inserting steadily (the guard uses its velocity; the pose is the model's)
     guard = StretchGuard(3e-3, 1 / 30)
     now = guard.stretch(inserted)
     assert 0 < now < 3e-3
     # nominal insertion: within the bound, untouched
-    ok = guard.limit(inserted, V0, robot)
+    ok = guard.step(inserted, V0, robot)
     assert not ok.limited and np.array_equal(ok.command, V0)
     # a lateral push that, with the stop after it, would add 4.2 µm of stretch (measured), with 2 µm of room
     push = np.array([0.01, 0.0, 2e-3, 0.0, 0.0, 0.0])
-    assert guard.limit(inserted, push, robot).predicted_m > now + 4e-6
+    assert guard.step(inserted, push, robot).predicted_m > now + 4e-6
     tight = StretchGuard(now + 2e-6, 1 / 30)
-    out = tight.limit(inserted, push, robot)
+    out = tight.step(inserted, push, robot)
     assert out.limited and out.reason == "" and not np.array_equal(out.command, push)
     assert now < out.predicted_m <= now + 2e-6 + STRETCH_SLACK_M  # as far as allowed, no further
     assert out.command[2] == pytest.approx(push[2], rel=1e-3)  # still inserting: a small lateral correction

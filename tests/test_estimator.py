@@ -5,7 +5,8 @@ import pytest
 
 from mpc_needle import run_steps
 from mpc_needle.errors import ParameterError
-from mpc_needle.estimator import EstimatorSettings, TissueMotionEstimator
+from mpc_needle.estimation.settings import EstimatorSettings
+from mpc_needle.estimation.ukf import TissueMotionEstimator
 
 SIGMA = 2.5e-4
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from mpc_needle import TissueParams, fit_kt
-from mpc_needle.fit import simulate_deflection
-from mpc_needle.insertion import SCENARIOS
+from mpc_needle.model.fit import simulate_deflection
+from mpc_needle.model.insertion import SCENARIOS
 
 
 @pytest.mark.parametrize("kt, scenario, seed", [(3203.0, 1, 0), (1600.0, 2, 1), (4800.0, 3, 2)])

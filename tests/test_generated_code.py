@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mpc_needle import NeedleModel, run_steps
-from mpc_needle.reference_kkt import solve_kkt
+from mpc_needle.model.reference_kkt import solve_kkt
 
 from conftest import rotation_about
 

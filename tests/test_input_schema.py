@@ -13,12 +13,12 @@ import pytest
 
 from mpc_needle.cli import build_parser, main
 from mpc_needle.errors import ParameterError
-from mpc_needle.params import NEEDLE_SCHEMA, TISSUE_SCHEMA, load_needle, load_tissue, models_dir
-from mpc_needle.robot import ROBOT_SCHEMA, load_robot
-from mpc_needle.scenario import SCENARIO_SCHEMA, load_scenario
-from mpc_needle.schema import MAX_FILE_BYTES, Field, Table, to_markdown, validate
-from mpc_needle.sweep_spec import SWEEP_SCHEMA, load_sweep
-from mpc_needle.targeting import TargetingSettings
+from mpc_needle.model.params import NEEDLE_SCHEMA, TISSUE_SCHEMA, load_needle, load_tissue, models_dir
+from mpc_needle.model.robot_params import ROBOT_SCHEMA, load_robot
+from mpc_needle.experiments.scenario import SCENARIO_SCHEMA, load_scenario
+from mpc_needle.io.schema import MAX_FILE_BYTES, Field, Table, to_markdown, validate
+from mpc_needle.experiments.sweep_spec import SWEEP_SCHEMA, load_sweep
+from mpc_needle.experiments.targeting_settings import TargetingSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 SIMS = ROOT / "sims"
@@ -291,7 +291,8 @@ _FORBIDDEN_BUILTINS = {"eval", "exec", "compile", "__import__"}
 _FORBIDDEN_MODULES = {"pickle", "marshal", "shelve", "dill", "cloudpickle", "joblib", "yaml", "runpy", "importlib"}
 
 
-@pytest.mark.parametrize("module", ["schema", "params", "robot", "scenario", "sweep_spec"])
+@pytest.mark.parametrize("module", ["io/schema", "model/params", "model/robot_params", "experiments/scenario",
+                                    "experiments/sweep_spec"])
 def test_loaders_have_no_code_paths_that_execute_or_unpickle(module):
     tree = ast.parse((ROOT / "mpc_needle" / f"{module}.py").read_text())
     for node in ast.walk(tree):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mpc_needle import NeedleModel, TissueParams, load_needle, load_tissue, run_steps
-from mpc_needle.insertion import SCENARIOS
+from mpc_needle.model.insertion import SCENARIOS
 
 
 

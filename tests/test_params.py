@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from mpc_needle import Discretisation, ParameterError, TissueParams, available, load_needle, load_tissue
-from mpc_needle.params import NeedleParams, models_dir
+from mpc_needle.model.params import NeedleParams, models_dir
 
 
 def test_shipped_needles_match_table_1():

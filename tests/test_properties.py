@@ -43,15 +43,17 @@ from scipy.linalg import null_space
 from scipy.spatial.transform import Rotation
 
 from mpc_needle import NeedleModel, NeedleParams, TissueParams
-from mpc_needle.codegen import ModelFunctions, vm_functions
-from mpc_needle.geometry import exp_so3
-from mpc_needle.layout import ShapeLayout
+from mpc_needle.model.codegen.build import ModelFunctions, vm_functions
+from mpc_needle.model.geometry import exp_so3
+from mpc_needle.model.codegen.layout import ShapeLayout
 from mpc_needle.errors import ParameterError
-from mpc_needle.params import KT_MAX, MAX_ORDER, Discretisation, TissueLayer
-from mpc_needle.phantom import PhantomSettings
-from mpc_needle.reference_kkt import fixed_cut_energy
-from mpc_needle.targeting import TargetingSettings, run_targeting
-from mpc_needle.tracking import TrackingSettings, run_tracking
+from mpc_needle.model.params import KT_MAX, MAX_ORDER, Discretisation, TissueLayer
+from mpc_needle.sim.phantom import PhantomSettings
+from mpc_needle.model.reference_kkt import fixed_cut_energy
+from mpc_needle.experiments.targeting import run_targeting
+from mpc_needle.experiments.targeting_settings import TargetingSettings
+from mpc_needle.experiments.tracking import run_tracking
+from mpc_needle.experiments.tracking_settings import TrackingSettings
 from test_sweep import TIMING
 
 #: Unit round-off of float64.
@@ -370,7 +372,7 @@ def test_orders_the_basis_cannot_build_are_refused(order: int) -> None:
 
 def test_highest_accepted_order_builds() -> None:
     """r = MAX_ORDER builds its basis (in a subprocess, so that a crash cannot take the test run down)."""
-    code = f"from mpc_needle.spline_basis import spline_basis; spline_basis(2, {MAX_ORDER})"
+    code = f"from mpc_needle.model.codegen.spline_basis import spline_basis; spline_basis(2, {MAX_ORDER})"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120)
     assert proc.returncode == 0, f"exit status {proc.returncode}"
 
@@ -627,8 +629,8 @@ def _rows(out: Path) -> list[dict]:
 
 def _sweep(tmp_path: Path, name: str, **engine: int) -> list[dict]:
     """Run the two-trial SWEEP with an engine (``workers=`` or ``dask_local=``) and return its rows."""
-    from mpc_needle.sweep import run_sweep
-    from mpc_needle.sweep_spec import load_sweep
+    from mpc_needle.experiments.sweep import run_sweep
+    from mpc_needle.experiments.sweep_spec import load_sweep
     spec_path = tmp_path / "props.toml"
     spec_path.write_text(SWEEP)
     run = run_sweep(load_sweep(spec_path), tmp_path / name, quiet=True, **engine)

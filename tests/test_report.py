@@ -5,9 +5,10 @@ from dataclasses import replace
 import pytest
 
 from mpc_needle.cli import main
-from mpc_needle.report import make_report, plot_error_distribution
-from mpc_needle.targeting import TargetingSettings, run_targeting
-from mpc_needle.targeting_output import save_targeting
+from mpc_needle.plotting.distributions import plot_error_distribution
+from mpc_needle.plotting.report import make_report
+from mpc_needle.experiments.targeting import run_targeting
+from mpc_needle.experiments.targeting_settings import TargetingSettings
 
 SHORT = replace(TargetingSettings(controller="reactive", motion="manual", seed=1), target_depth_m=0.02,
                 target_lateral_m=0.002)
@@ -19,12 +20,12 @@ def short_run(tracking_functions):
 
 
 def test_report_from_target_and_compare_results(tmp_path, short_run):
-    save_targeting(short_run, tmp_path)
-    from mpc_needle.comparison import ComparisonSettings, run_comparison, save_comparison
+    short_run.save(tmp_path)
+    from mpc_needle.experiments.comparison import ComparisonSettings, run_comparison
     res = run_comparison(ComparisonSettings(seeds=2, motions=("still",), controllers=("reactive",), ukf=(True,),
                                             rates_hz=(30.0,), workers=1, base=replace(SHORT, motion="still")),
                          quiet=True)
-    save_comparison(res, tmp_path)
+    res.save(tmp_path)
     written = make_report(tmp_path)
     text = (tmp_path / "report.md").read_text()
     assert "## Targeting runs" in text and "## Controller comparison" in text
@@ -43,7 +44,7 @@ def test_error_distribution_plot_is_labelled():
 def test_animation_writes_a_gif(tmp_path, short_run):
     from PIL import Image
 
-    from mpc_needle.targeting_plots import animate_targeting
+    from mpc_needle.plotting.targeting import animate_targeting
     path = animate_targeting(short_run, str(tmp_path / "a.gif"), every=60)
     with Image.open(path) as im:
         assert im.n_frames == len(range(0, len(short_run.series["times_s"]), 60)) + 1

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from mpc_needle.errors import ParameterError
-from mpc_needle.robot import Robot, RobotParams, load_robot
+from mpc_needle.model.robot_params import RobotParams, load_robot
+from mpc_needle.sim.robot import Robot
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +22,7 @@ def test_random_commands_respect_every_limit_and_never_jump(params):
     for i in range(3000):  # 3 s at 1 kHz, a new random command every 50 ms
         if i % 50 == 0:
             robot.set_command(rng.uniform(-1.2, 1.2, 6) * vmax)  # some beyond the limits: clipped
-        robot.advance(dt)
+        robot.step(dt)
         v = robot.velocity
         # no jump: the velocity changes by at most a_max dt per tick (1e-9 relative slack for round-off)
         assert np.all(np.abs(v - prev) <= amax * dt * (1 + 1e-9))
@@ -38,14 +39,14 @@ def test_random_commands_respect_every_limit_and_never_jump(params):
 def test_command_change_mid_ramp_is_followed_smoothly(params):
     robot = Robot(params, np.zeros(3), np.eye(3))
     robot.set_command([0.0, 0.0, 0.008, 0.0, 0.0, 0.0])
-    robot.advance(0.05)  # still accelerating
+    robot.step(0.05)  # still accelerating
     v_mid = robot.velocity[2]
     assert 0 < v_mid < 0.008
     robot.set_command([0.0, 0.0, -0.004, 0.0, 0.0, 0.0])
     dt = 1.0 / params.servo_rate_hz
     prev = v_mid
     for _ in range(2000):
-        robot.advance(dt)
+        robot.step(dt)
         v = robot.velocity[2]
         assert abs(v - prev) <= params.max_acceleration[2] * dt * (1 + 1e-9)
         prev = v
@@ -55,7 +56,7 @@ def test_command_change_mid_ramp_is_followed_smoothly(params):
 def test_pose_integrates_the_ruckig_velocity(params):
     robot = Robot(params, np.zeros(3), np.eye(3))
     robot.set_command([0.002, 0.0, 0.0, 0.0, 0.0, 0.5])
-    robot.advance(3.0)
+    robot.step(3.0)
     # after the ramps (< 0.2 s), constant velocity: x ≈ 2 mm/s * (3 s - half the ramp)
     assert robot.position[0] == pytest.approx(0.006, abs=2e-4)
     angle = np.arctan2(robot.rotation[1, 0], robot.rotation[0, 0])
@@ -78,16 +79,16 @@ def test_robot_file_errors_name_the_field(tmp_path):
 
 
 def test_preview_predicts_the_motion_without_moving(params):
-    from mpc_needle.geometry import log_so3
+    from mpc_needle.model.geometry import log_so3
     robot = Robot(params, np.zeros(3), np.eye(3))
     robot.set_command([0.002, -0.001, 0.002, 0.05, -0.05, 0.5])
-    robot.advance(0.05)  # mid-ramp
+    robot.step(0.05)  # mid-ramp
     cmd = np.array([-0.003, 0.002, 0.002, -0.1, 0.02, -0.3])
     p0, R0, v0 = robot.position.copy(), robot.rotation.copy(), robot.velocity
     after, rest = robot.preview(cmd, 0.04)  # a whole number of servo ticks, as advance runs
     assert np.array_equal(robot.position, p0) and np.array_equal(robot.velocity, v0)  # nothing moved
     robot.set_command(cmd)
-    robot.advance(0.04)
+    robot.step(0.04)
     # translation: the same profiles, integrated per tick (midpoint rule, error j_max dt³/12 = 1e-10 m a
     # tick) instead of exactly: 40 ticks, 1e-8 m
     np.testing.assert_allclose(robot.position - p0, after[:3], rtol=0, atol=1e-8)
@@ -95,7 +96,7 @@ def test_preview_predicts_the_motion_without_moving(params):
     # (0.01 rad here: 1e-5 rad)
     np.testing.assert_allclose(log_so3(robot.rotation @ R0.T), after[3:], rtol=0, atol=1e-5)
     robot.set_command(np.zeros(6))
-    robot.advance(1.0)
+    robot.step(1.0)
     assert robot.at_rest
     np.testing.assert_allclose(robot.position - p0, rest[:3], rtol=0, atol=1e-7)  # < 1000 ticks
     np.testing.assert_allclose(log_so3(robot.rotation @ R0.T), rest[3:], rtol=0, atol=1e-4)

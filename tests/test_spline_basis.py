@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mpc_needle.spline_basis import spline_basis
+from mpc_needle.model.codegen.spline_basis import spline_basis
 
 
 @pytest.mark.parametrize("n, r", [(1, 3), (4, 3), (13, 3), (5, 4), (6, 5)])

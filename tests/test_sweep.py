@@ -7,8 +7,9 @@ from pathlib import Path
 import pytest
 
 from mpc_needle.errors import ParameterError
-from mpc_needle.sweep import read_results, run_sweep, summarise_rows
-from mpc_needle.sweep_spec import load_sweep
+from mpc_needle.experiments.sweep import run_sweep
+from mpc_needle.experiments.sweep_results import read_results, summarise_rows
+from mpc_needle.experiments.sweep_spec import load_sweep
 
 SIMS = Path(__file__).resolve().parents[1] / "sims"
 TIMING = ("seconds", "controller_ms_median")  # wall-clock fields, not results
@@ -65,7 +66,7 @@ def test_local_pool_and_dask_local_cluster_give_identical_results(tmp_path):
     sb = json.loads((tmp_path / "dask" / "summary.json").read_text())
     assert sa == sb and len(sa) == 4
     assert "| still | 30.0 | reactive | True |" in (tmp_path / "local" / "summary.md").read_text()
-    from mpc_needle.report import make_report
+    from mpc_needle.plotting.report import make_report
     make_report(tmp_path / "local")
     assert "## Sweep" in (tmp_path / "local" / "report.md").read_text()
     assert (tmp_path / "local" / "report_sweep_errors.png").stat().st_size > 10_000
@@ -89,7 +90,7 @@ def test_resume_runs_only_the_missing_trials(tmp_path):
 
 
 def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path, monkeypatch):
-    import mpc_needle.targeting as targeting
+    import mpc_needle.experiments.targeting as targeting
     real = targeting.run_targeting
 
     def flaky(settings, functions=None):

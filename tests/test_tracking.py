@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 
 from mpc_needle.cli import main
-from mpc_needle.tracking import TrackingSettings, run_tracking, summarise
-from mpc_needle.tracking_output import save_tracking
+from mpc_needle.experiments.tracking import run_tracking
+from mpc_needle.experiments.tracking_result import summarise
+from mpc_needle.experiments.tracking_settings import TrackingSettings
+from mpc_needle.experiments.tracking_result import save_tracking
 
 SHORT = TrackingSettings(seed=3, insertion_depth_m=0.04, rates_hz=(30.0, 1.0))
 
@@ -72,7 +74,7 @@ def test_save_writes_series_settings_and_labelled_figures(short_run, tmp_path):
     assert doc["settings"]["seed"] == 3 and "casadi" in doc["provenance"]["versions"]
     data = np.load(tmp_path / "track-seed3.npz")
     np.testing.assert_array_equal(data["case5_30hz_position_error_m"], short_run.runs[(5, 30.0)].position_error_m)
-    from mpc_needle.tracking_plots import plot_cut_paths, plot_tracking_errors
+    from mpc_needle.plotting.tracking import plot_cut_paths, plot_tracking_errors
     fig = plot_tracking_errors(short_run)
     assert len(fig.axes) == 5
     for ax in fig.axes:
@@ -80,7 +82,7 @@ def test_save_writes_series_settings_and_labelled_figures(short_run, tmp_path):
     assert fig.axes[-1].get_xlabel() == "time (s)"
     fig4 = plot_cut_paths(short_run)
     assert all(ax.get_xlabel().endswith("(mm)") and ax.get_ylabel() == "z (mm)" for ax in fig4.axes)
-    from mpc_needle.report import make_report
+    from mpc_needle.plotting.report import make_report
     make_report(tmp_path)
     text = (tmp_path / "report.md").read_text()
     assert "## Tracking experiment (Table II)" in text and "fig3_errors.png" in text
@@ -114,7 +116,7 @@ def test_case_ordering_over_ten_seeds(tracking_functions):
 
 
 def test_breathing_with_the_periodic_model_runs_the_predictive_path(tracking_functions):
-    from mpc_needle.phantom import PhantomSettings
+    from mpc_needle.sim.phantom import PhantomSettings
     s = replace(SHORT, rates_hz=(1.0,), motion_model="periodic", phantom=PhantomSettings(motion="breathing"))
     r = run_tracking(s, cases=(2, 4), functions=tracking_functions)
     run = r.runs[(4, 1.0)]

@@ -9,11 +9,14 @@ import pytest
 
 from mpc_needle import run_steps
 from mpc_needle.errors import ParameterError
-from mpc_needle.estimator import LOG_MESSAGES, EstimatorSettings, TissueMotionEstimator
-from mpc_needle.faults import FAULT_PRESETS, FaultInjector, TrackingFaults, faults_from_names
-from mpc_needle.measurement_timeline import MeasurementTimeline
-from mpc_needle.soak import SoakSettings, run_soak
-from mpc_needle.tracking import TrackingSettings, run_tracking, summarise
+from mpc_needle.estimation.settings import EstimatorSettings
+from mpc_needle.estimation.ukf import LOG_MESSAGES, TissueMotionEstimator
+from mpc_needle.sim.faults import FAULT_PRESETS, FaultInjector, TrackingFaults, faults_from_names
+from mpc_needle.estimation.timeline import MeasurementTimeline
+from mpc_needle.experiments.soak import SoakSettings, run_soak
+from mpc_needle.experiments.tracking import run_tracking
+from mpc_needle.experiments.tracking_result import summarise
+from mpc_needle.experiments.tracking_settings import TrackingSettings
 
 SIGMA = 2.5e-4
 FPS = 30.0

@@ -1,0 +1,124 @@
+"""Reactive targeting control (paper eq. 14, from its ref. [15]).
+
+V_b = J⁺ [v_t; ω_roll]: the tip moves toward the target at a fixed speed while
+the base rolls about its shaft to keep the bevel toward the target.  J stacks
+the three tip-velocity rows of the model's 6×6 tip Jacobian and the tip's roll
+rate about its own axis; the pseudo-inverse is weighted so that 1 rad/s of
+base rotation costs as much as ``rotation_scale_m`` m/s of translation.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import check_range
+from ..model.needle_model import NeedleModel
+from .protocol import StepRecord
+
+
+@dataclass(frozen=True)
+class ReactiveSettings:
+    """Settings of :class:`ReactiveController` (SI units).
+
+    Attributes
+    ----------
+    tip_speed_m_s : float
+        Norm of the commanded tip velocity v_t, m/s (paper: 2 mm/s).
+    roll_gain_per_s : float
+        Roll rate per radian of bevel misalignment, 1/s.
+    max_roll_rate_rad_s : float
+        Largest commanded roll rate, rad/s.
+    rotation_scale_m : float
+        Length that converts rad/s to m/s in the weighted pseudo-inverse, m.
+    roll_deadband_m : float
+        The roll gain fades to zero as the target comes within this distance of
+        the tip axis, m (the bevel direction toward an on-axis target is
+        undefined; without it the roll chatters).
+    """
+
+    tip_speed_m_s: float = 2e-3
+    roll_gain_per_s: float = 1.0
+    max_roll_rate_rad_s: float = 1.0
+    rotation_scale_m: float = 0.02
+    roll_deadband_m: float = 2e-3
+
+    def __post_init__(self) -> None:
+        for name, lo, hi, unit in (("tip_speed_m_s", 1e-5, 0.05, "m/s"), ("roll_gain_per_s", 0.0, 100.0, "1/s"),
+                                   ("max_roll_rate_rad_s", 0.0, 10.0, "rad/s"), ("rotation_scale_m", 1e-4, 1.0, "m"),
+                                   ("roll_deadband_m", 0.0, 0.05, "m")):
+            check_range(name, getattr(self, name), lo, hi, "reactive controller", unit=unit)
+
+
+def bevel_misalignment(model: NeedleModel, target_m: np.ndarray) -> tuple[float, float]:
+    """Signed angle (rad) about the tip axis from the bevel direction to the target direction,
+    and the target's distance from the tip axis (m).
+
+    Both directions are projected on the plane perpendicular to the tip axis;
+    the angle is zero when the target is on the axis.
+    """
+    st = model.state
+    d = st.tip_direction / np.linalg.norm(st.tip_direction)
+    bevel = st.cut_point - st.tip
+    to_target = np.asarray(target_m, float) - st.tip
+    b = bevel - (bevel @ d) * d
+    g = to_target - (to_target @ d) * d
+    dist = float(np.linalg.norm(g))
+    if np.linalg.norm(b) < 1e-12 or dist < 1e-9:
+        return 0.0, dist
+    return float(math.atan2(np.cross(b, g) @ d, b @ g)), dist
+
+
+class ReactiveController:
+    """Tip velocity toward the target through the pseudo-inverse of the tip Jacobian.
+
+    Parameters
+    ----------
+    settings : ReactiveSettings
+    """
+
+    def __init__(self, settings: ReactiveSettings | None = None) -> None:
+        self.settings = settings or ReactiveSettings()
+        s = self.settings.rotation_scale_m
+        self._scale = np.diag([1.0, 1.0, 1.0, 1.0 / s, 1.0 / s, 1.0 / s])
+
+    def roll_rate(self, model: NeedleModel, target_m: np.ndarray) -> float:
+        """Commanded roll rate about the shaft to bring the bevel toward the target, rad/s."""
+        s = self.settings
+        angle, dist = bevel_misalignment(model, target_m)
+        fade = min(1.0, dist / s.roll_deadband_m) if s.roll_deadband_m > 0 else 1.0
+        return float(np.clip(s.roll_gain_per_s * fade * angle, -s.max_roll_rate_rad_s, s.max_roll_rate_rad_s))
+
+    def command(self, model: NeedleModel, target_m: np.ndarray) -> np.ndarray:
+        """Base velocity screw (v, ω) for the current model state, m/s and rad/s (world, about the base)."""
+        st = model.state
+        J = model.tip_jacobian()
+        d = st.tip_direction / np.linalg.norm(st.tip_direction)
+        to_target = np.asarray(target_m, float) - st.tip
+        dist = float(np.linalg.norm(to_target))
+        v_t = self.settings.tip_speed_m_s * (to_target / dist if dist > 1e-9 else d)
+        task = np.vstack([J[:3], d @ J[3:]])  # tip velocity and tip roll rate
+        rhs = np.r_[v_t, self.roll_rate(model, target_m)]
+        V = self._scale @ np.linalg.lstsq(task @ self._scale, rhs, rcond=1e-10)[0]
+        if not np.all(np.isfinite(V)):
+            raise FloatingPointError("reactive command is not finite")
+        return V
+
+    def safe_command(self, model: NeedleModel, target_m: np.ndarray) -> tuple[np.ndarray, bool]:
+        """:meth:`command`, or a stop (zero screw) if it fails (e.g. a non-finite Jacobian); and whether it failed."""
+        try:
+            return self.command(model, target_m), False
+        except (FloatingPointError, ValueError, RuntimeError, np.linalg.LinAlgError):
+            return np.zeros(6), True
+
+    def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray | None = None,
+             offset_at=None) -> StepRecord:
+        """One control step (the :class:`~mpc_needle.control.protocol.Controller` call; the robot velocity and
+        the tissue forecast are unused): a failed command becomes a stop, status "reactive failed: stop"."""
+        t0 = time.perf_counter()
+        V, failed = self.safe_command(model, target_m)
+        return StepRecord(V, "reactive failed: stop" if failed else "reactive", 0, 0.0,
+                          1e3 * (time.perf_counter() - t0), math.nan)

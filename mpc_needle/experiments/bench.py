@@ -1,0 +1,259 @@
+"""``mpc-needle bench``: medians of the model's hot paths, measured in one run.
+
+Timings are wall-clock medians of individually timed calls from Python
+(``time.perf_counter``), on whatever machine runs them; ratios are computed
+from figures measured in the same run.  Nothing here asserts a target.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Callable
+
+import numpy as np
+
+from ..model.codegen.build import cache_dir, load_functions
+from ..model.codegen.layout import ShapeLayout
+from ..model.insertion import run_steps
+from ..model.needle_model import NeedleModel
+from ..model.params import Discretisation, load_needle, load_tissue
+from ..model.reference_kkt import solve_kkt
+
+NEEDLE = "chiba-22g"
+TISSUE = "gelatin-phantom"
+DEPTH_M = 0.10
+#: Base advance per timed update (5 mm/s at 1 kHz), m.
+STEP_M = 5e-6
+SEGMENT_COUNTS = (13, 26, 52, 104)
+
+TARGETS = {
+    "model_update_ms": "<= 0.1",
+    "tip_jacobian_ms": "<= 0.2",
+    "vm_speedup_update": ">= 5",
+    "vm_speedup_jacobian": ">= 5",
+    "vm_speedup_shape_call": ">= 5",
+    "vm_speedup_jacobian_call": ">= 5",
+    "segments_ratio_104_13": "<= 10",
+    "codegen_cold_s": "<= 60",
+    "warm_start_s": "<= 1",
+    "ukf_step_ms": "<= 1",
+    "track_experiment_s": "<= 10",
+    "predictive_step_ms": "<= 5",
+    "reactive_step_ms": "<= 0.5",
+    "target_run_s": "<= 10",
+}
+
+
+def _median_ms(fn: Callable[[], object], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def _inserted(disc: Discretisation | None = None, backend: str = "auto") -> NeedleModel:
+    model = NeedleModel(load_needle(NEEDLE), load_tissue(TISSUE), disc, backend=backend)
+    run_steps(model, f"insert:{DEPTH_M}")
+    return model
+
+
+def _update_ms(model: NeedleModel, repeats: int) -> float:
+    R = model.rotation
+    step = STEP_M * R[:, 2]
+    state = {"p": model.position}
+
+    def one() -> None:
+        state["p"] = state["p"] + step
+        model.update(state["p"], R)
+
+    one()
+    return _median_ms(one, repeats)
+
+
+def _ukf_step_ms(model: NeedleModel, repeats: int) -> float:
+    """One UKF predict + update with tracked points every 5 mm (tip included) at the current depth."""
+    from ..estimation.ukf import TissueMotionEstimator
+
+    st = model.state
+    arcs = np.arange(model.needle.length_m, st.free_length_m, -5e-3)[::-1]
+    pts = model.points_at(arcs, tissue_offset=np.array([1e-3, -5e-4, 0.0]))
+    est = TissueMotionEstimator(model)
+    rng = np.random.default_rng(0)
+    noisy = [pts + rng.normal(0.0, 2.5e-4, pts.shape) for _ in range(8)]
+    count = [0]
+
+    def one() -> None:
+        count[0] += 1
+        est.step(noisy[count[0] % 8], arcs)
+
+    one()
+    return _median_ms(one, repeats)
+
+
+def _track_experiment_s(repeats: int) -> dict:
+    """Wall time of one 20 s tracking experiment (600 frames, cases 1-5, 30 Hz images), functions loaded."""
+    from .functions import load_experiment_functions
+    from .tracking import run_tracking
+    from .tracking_settings import TrackingSettings
+
+    settings = TrackingSettings(rates_hz=(30.0,))
+    funs = load_experiment_functions(settings)
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        run_tracking(settings, functions=funs)
+        times.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    run_tracking(TrackingSettings(), functions=funs)
+    return {"track_experiment_s": statistics.median(times), "track_experiment_two_rates_s": time.perf_counter() - t0}
+
+
+def _control_bench() -> dict:
+    """Controller step times measured inside real targeting runs (10 cm, manual motion, UKF, 1 Hz images,
+    30 Hz control, 1 kHz ruckig), and the wall time of the predictive run."""
+    from .functions import load_experiment_functions
+    from .targeting import run_targeting
+    from .targeting_settings import TargetingSettings
+
+    funs = load_experiment_functions(TargetingSettings())
+    out = {}
+    for ctrl in ("reactive", "predictive"):
+        t0 = time.perf_counter()
+        r = run_targeting(TargetingSettings(controller=ctrl, rate_hz=1.0, motion="manual", target_depth_m=0.10),
+                          functions=funs)
+        wall = time.perf_counter() - t0
+        steps = r.series["controller_ms"][:-1]
+        out[f"{ctrl}_step_ms"] = float(np.median(steps))
+        out[f"{ctrl}_step_p95_ms"] = float(np.percentile(steps, 95))
+        out[f"{ctrl}_run_s"] = wall
+    out["target_run_s"] = out.pop("predictive_run_s")
+    return out
+
+
+def run_bench(quick: bool = False) -> dict:
+    """Run all benchmarks and return the ``--json`` object."""
+    reps = 200 if quick else 2000
+    out: dict = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
+
+    # cold code generation + compile, into an empty cache
+    needle = load_needle(NEEDLE)
+    disc = Discretisation()
+    layout = ShapeLayout.for_needle(disc.segment_count(needle.length_m), disc.order, needle.length_m,
+                                    disc.cut_segment_length_m)
+    saved = os.environ.get("MPC_NEEDLE_CACHE")
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["MPC_NEEDLE_CACHE"] = tmp
+        try:
+            rep = load_functions(layout, "compiled").report
+            out["codegen_cold_s"] = rep.seconds
+        finally:
+            if saved is None:
+                os.environ.pop("MPC_NEEDLE_CACHE", None)
+            else:
+                os.environ["MPC_NEEDLE_CACHE"] = saved
+    # warm start: load from the (now populated) user cache
+    load_functions(layout, "compiled")
+    t0 = time.perf_counter()
+    NeedleModel(needle, load_tissue(TISSUE), disc, backend="compiled")
+    out["warm_start_in_process_s"] = time.perf_counter() - t0
+    code = ("import time; t = time.perf_counter(); import mpc_needle as m; "
+            "m.NeedleModel(m.load_needle('chiba-22g'), m.load_tissue('gelatin-phantom'), backend='compiled'); "
+            "print(time.perf_counter() - t)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    # the honest warm start: a fresh process (imports included) loading the cached library
+    out["warm_start_s"] = float(proc.stdout.strip()) if proc.returncode == 0 else None
+
+    model = _inserted()
+    out["segments"] = model.layout.segments
+    out["model_update_ms"] = _update_ms(model, reps)
+    out["tip_jacobian_ms"] = _median_ms(model.tip_jacobian, reps)
+    z, res, jac = model.inputs, np.zeros(model.layout.output_size), np.zeros(36)  # must outlive the calls
+    calls = model.functions.bind(z, res, jac)
+    out["shape_call_only_ms"] = _median_ms(calls.shape, reps)
+    out["jacobian_call_only_ms"] = _median_ms(calls.tip_jacobian, reps)
+    del calls
+
+    vm = _inserted(backend="vm")
+    vm_reps = max(50, reps // 10)
+    out["vm_model_update_ms"] = _update_ms(vm, vm_reps)
+    out["vm_tip_jacobian_ms"] = _median_ms(vm.tip_jacobian, vm_reps)
+    zv, resv, jacv = vm.inputs, np.zeros(vm.layout.output_size), np.zeros(36)
+    vcalls = vm.functions.bind(zv, resv, jacv)
+    out["vm_shape_call_ms"] = _median_ms(vcalls.shape, vm_reps)
+    out["vm_jacobian_call_ms"] = _median_ms(vcalls.tip_jacobian, vm_reps)
+    del vcalls
+    out["vm_speedup_update"] = out["vm_model_update_ms"] / out["model_update_ms"]
+    out["vm_speedup_jacobian"] = out["vm_tip_jacobian_ms"] / out["tip_jacobian_ms"]
+    out["vm_speedup_shape_call"] = out["vm_shape_call_ms"] / out["shape_call_only_ms"]
+    out["vm_speedup_jacobian_call"] = out["vm_jacobian_call_ms"] / out["jacobian_call_only_ms"]
+
+    z = model.inputs
+    out["numpy_kkt_update_ms"] = _median_ms(lambda: solve_kkt(model.layout, z), max(20, reps // 50))
+
+    seg = {}
+    seg_jac = {}
+    for n in SEGMENT_COUNTS:
+        m = _inserted(Discretisation(segments=n))
+        seg[str(n)] = _update_ms(m, max(100, reps // 4))
+        seg_jac[str(n)] = _median_ms(m.tip_jacobian, max(100, reps // 4))
+    out["segments_update_ms"] = seg
+    out["segments_jacobian_ms"] = seg_jac
+    out["segments_ratio_104_13"] = seg["104"] / seg["13"]
+    out["ukf_step_ms"] = _ukf_step_ms(model, max(50, reps // 10))
+    out.update(_track_experiment_s(1 if quick else 3))
+    out.update(_control_bench())
+    out["cache_dir"] = str(cache_dir())
+    out["targets"] = TARGETS
+    return out
+
+
+def format_table(res: dict) -> str:
+    """Human-readable table of :func:`run_bench` results."""
+    rows = [
+        ("model update (geometry + cut path + solve)", "model_update_ms", "ms"),
+        ("  of which the compiled shape call", "shape_call_only_ms", "ms"),
+        ("tip Jacobian (6x6, AD through the solve)", "tip_jacobian_ms", "ms"),
+        ("  of which the compiled Jacobian call", "jacobian_call_only_ms", "ms"),
+        ("model update, CasADi VM", "vm_model_update_ms", "ms"),
+        ("tip Jacobian, CasADi VM", "vm_tip_jacobian_ms", "ms"),
+        ("shape call alone, CasADi VM", "vm_shape_call_ms", "ms"),
+        ("Jacobian call alone, CasADi VM", "vm_jacobian_call_ms", "ms"),
+        ("speed-up over VM, whole update", "vm_speedup_update", "x"),
+        ("speed-up over VM, whole Jacobian", "vm_speedup_jacobian", "x"),
+        ("speed-up over VM, shape call alone", "vm_speedup_shape_call", "x"),
+        ("speed-up over VM, Jacobian call alone", "vm_speedup_jacobian_call", "x"),
+        ("dense numpy KKT solve (eq. 8)", "numpy_kkt_update_ms", "ms"),
+        ("update 104 / 13 segments", "segments_ratio_104_13", "x"),
+        ("UKF predict + update, points every 5 mm", "ukf_step_ms", "ms"),
+        ("tracking experiment, 600 frames, cases 1-5", "track_experiment_s", "s"),
+        ("  the same with 30 Hz and 1 Hz images", "track_experiment_two_rates_s", "s"),
+        ("reactive controller step, in a 10 cm run", "reactive_step_ms", "ms"),
+        ("  p95", "reactive_step_p95_ms", "ms"),
+        ("predictive step (rollout + QP, N = 10), in a run", "predictive_step_ms", "ms"),
+        ("  p95", "predictive_step_p95_ms", "ms"),
+        ("targeting run, 10 cm, MPC + UKF at 1 Hz, 1 kHz ruckig", "target_run_s", "s"),
+        ("  the same with reactive control", "reactive_run_s", "s"),
+        ("cold code generation + compile", "codegen_cold_s", "s"),
+        ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
+        ("  of which loading the model in process", "warm_start_in_process_s", "s"),
+    ]
+    lines = [f"mpc-needle bench: {NEEDLE} at {DEPTH_M * 100:.0f} cm, {res['segments']} segments "
+             f"(medians; {res['machine']['cpus']} CPUs)", ""]
+    lines.append(f"{'quantity':<46}{'value':>12}  {'target':<8}")
+    for label, key, unit in rows:
+        val = res.get(key)
+        txt = "n/a" if val is None else f"{val:.4g} {unit}"
+        lines.append(f"{label:<46}{txt:>12}  {TARGETS.get(key, '')}")
+    lines.append("")
+    lines.append("segments  update (ms)  Jacobian (ms)")
+    for n in SEGMENT_COUNTS:
+        upd, jac = res["segments_update_ms"][str(n)], res["segments_jacobian_ms"][str(n)]
+        lines.append(f"{n:>8}  {upd:>11.4f}  {jac:>13.4f}")
+    return "\n".join(lines)

@@ -1,0 +1,229 @@
+"""The closed loop of every simulated experiment: one :meth:`ClosedLoop.step` per control period.
+
+One period, in order (the path of a camera frame through the loop):
+
+1. **robot** -- the base follows the last command for one period
+   (:meth:`Robot.step <mpc_needle.sim.robot.Robot.step>`: ruckig at the servo
+   rate) and reports its pose (odometry);
+2. **plant** -- the phantom moves with its motion profile and takes the base
+   pose (:meth:`Phantom.step <mpc_needle.sim.phantom.Phantom.step>`);
+3. **cameras** -- they film the phantom's needle; at image periods the
+   frame, with any injected faults, is sent, and the frames whose latency has
+   passed arrive (:meth:`CameraFeed.step <mpc_needle.sim.camera_feed.CameraFeed.step>`);
+4. **timeline and estimator** -- the estimator's model takes the odometry
+   pose and the arrived frames, each applied in capture order with the model
+   of its capture time, and the UKF's estimate
+   (:meth:`ModelUpdater.step <mpc_needle.estimation.model_updater.ModelUpdater.step>`);
+   the offset-free tip bias takes the measured tips
+   (:meth:`TipBias.step <mpc_needle.control.tip_bias.TipBias.step>`);
+5. **supervisor** -- the run's end conditions (target depth, time limit,
+   unreachable within the stretch bound); a stopping run commands zero;
+6. **controller** -- the next base screw
+   (:meth:`Controller.step <mpc_needle.control.protocol.Controller.step>`);
+7. **safety guard** -- the command is limited so that the model's tissue
+   stretch stays within its bound
+   (:meth:`StretchGuard.step <mpc_needle.control.safety_guard.StretchGuard.step>`)
+   and sent to the robot.
+
+A recorder (see :class:`Recorder`) is shown each period's state and command
+and owns the series.  A loop without a controller (the soak test) moves a
+scripted base and stops after step 4.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..control.protocol import Controller, StepRecord
+from ..control.safety_guard import StretchGuard, StretchLimit
+from ..control.tip_bias import TipBias
+from ..estimation.model_updater import TIP_GATE_M, ModelUpdate, ModelUpdater
+from ..model.needle_model import NeedleModel
+from ..sim.camera_feed import CameraFeed, FeedStep
+from ..sim.phantom import Phantom
+
+__all__ = ["ClosedLoop", "ControlStep", "Recorder", "Supervisor"]
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    """The control part of one period.
+
+    Attributes
+    ----------
+    record : StepRecord
+        What the controller returned.
+    limit : StretchLimit or None
+        What the safety guard did to its command (None without a guard).
+    command : ndarray, shape (6,)
+        The screw sent to the robot, m/s and rad/s.
+    controller_ms : float
+        Wall time of the controller's step, ms.
+    aim_m : ndarray, shape (3,)
+        Where the model tip was aimed (the target minus the tip bias), m.
+    bound_active : bool
+        The tissue-stretch safety bound held the controller back: the guard changed its command, or
+        the controller's own stretch constraints were active while it plans at the safety bound.
+    """
+
+    record: StepRecord
+    limit: StretchLimit | None
+    command: np.ndarray
+    controller_ms: float
+    aim_m: np.ndarray
+    bound_active: bool = False
+
+
+class Recorder:
+    """Receives each period of a :class:`ClosedLoop`; the default records nothing (subclass it)."""
+
+    def before_frames(self, model: NeedleModel) -> None:
+        """The estimator's model after the odometry update, before this period's frames are applied."""
+
+    def record_state(self, loop: ClosedLoop, feed: FeedStep, update: ModelUpdate) -> None:
+        """This period's state, after sensing and estimation."""
+
+    def record_stop(self, loop: ClosedLoop) -> None:
+        """The supervisor stopped the run in this period (the command is zero)."""
+
+    def record_control(self, loop: ClosedLoop, control: ControlStep) -> None:
+        """This period's command."""
+
+
+class Supervisor:
+    """End conditions of a run; the default never ends it (subclass it)."""
+
+    def stops(self, loop: ClosedLoop) -> bool:
+        """True if the run stops (commands zero) in this period."""
+        return False
+
+    def finished(self, loop: ClosedLoop) -> bool:
+        """After a stop: True if the loop is done (no more periods)."""
+        return True
+
+    def note(self, loop: ClosedLoop, control: ControlStep) -> None:
+        """This period's command (e.g. to count how long a bound holds the controller back)."""
+
+
+class ClosedLoop:
+    """Robot → plant → cameras → timeline → estimator → controller → safety guard, once per period.
+
+    Parameters
+    ----------
+    base : Robot or ScriptedInsertion
+        What moves the needle base: ``step(duration_s)``, ``position``, ``rotation``, ``velocity``,
+        and ``set_command(screw)`` if there is a controller.
+    plant : Phantom
+        The simulated tissue and needle (the truth).
+    feed : CameraFeed
+        The cameras and what they send.
+    updater : ModelUpdater
+        The estimator's model and its visual updates.
+    period_s : float
+        Control period, s.
+    image_every : int
+        Periods per image frame (the imaging rate is 1 / (``image_every`` × ``period_s``)).
+    controller : Controller, optional
+        None: no control (a scripted base).
+    guard : StretchGuard, optional
+        Safety filter on every command.
+    target_m : ndarray, optional
+        The target, m (world); required with a controller.
+    tip_bias : TipBias, optional
+        Offset-free correction of the aim.
+    recorder : Recorder, optional
+    supervisor : Supervisor, optional
+    plans_at_bound : bool
+        The controller plans within the guard's own bound, so that its active stretch constraints count
+        as the bound holding it back (see :attr:`ControlStep.bound_active`).
+    """
+
+    def __init__(self, base, plant: Phantom, feed: CameraFeed, updater: ModelUpdater, *, period_s: float,
+                 image_every: int = 1, controller: Controller | None = None, guard: StretchGuard | None = None,
+                 target_m: np.ndarray | None = None, tip_bias: TipBias | None = None,
+                 recorder: Recorder | None = None, supervisor: Supervisor | None = None,
+                 plans_at_bound: bool = False) -> None:
+        if controller is not None and target_m is None:
+            raise ValueError("a controlled loop needs a target")
+        self.base, self.plant, self.feed, self.updater = base, plant, feed, updater
+        self.period_s = float(period_s)
+        self.image_every = int(image_every)
+        self.controller, self.guard, self.tip_bias = controller, guard, tip_bias
+        self.target_m = None if target_m is None else np.asarray(target_m, float)
+        self.recorder = recorder or Recorder()
+        self.supervisor = supervisor or Supervisor()
+        self.plans_at_bound = bool(plans_at_bound)
+        self.periods = 0
+        self.done = False
+        self.last_update: ModelUpdate | None = None
+        self.last_feed: FeedStep | None = None
+
+    @property
+    def model(self) -> NeedleModel:
+        """The estimator's model."""
+        return self.updater.model
+
+    @property
+    def time_s(self) -> float:
+        """Time of the current (or next) period, s."""
+        return self.periods * self.period_s
+
+    def step(self) -> None:
+        """Run one control period (see the module notes); sets :attr:`done` when the supervisor ends the run."""
+        if self.done:
+            raise RuntimeError("the loop has finished")
+        t = self.time_s
+        if self.periods:
+            self.base.step(self.period_s)
+        p, R = self.base.position, self.base.rotation
+        self.plant.step(t, p, R)
+        image = self.periods % self.image_every == 0
+        feed = self.feed.step(t, self.plant, image=image and self.updater.active)
+        update = self.updater.step(t, p, R, feed.arrived, capture=image, before_frames=self.recorder.before_frames)
+        if self.tip_bias is not None:
+            self._update_bias(update)
+        self.last_feed, self.last_update = feed, update
+        self.recorder.record_state(self, feed, update)
+        if self.controller is None:
+            self.periods += 1
+            return
+        if self.supervisor.stops(self):
+            self.recorder.record_stop(self)
+            if self.supervisor.finished(self):
+                self.done = True
+                return
+            self.base.set_command(np.zeros(6))
+            self.periods += 1
+            return
+        control = self._control(t)
+        self.recorder.record_control(self, control)
+        self.supervisor.note(self, control)
+        self.base.set_command(control.command)
+        self.periods += 1
+
+    def _update_bias(self, update: ModelUpdate) -> None:
+        """Measured minus model tip at each applied frame's capture (a late frame against the model of then)."""
+        model = self.model
+        length = model.needle.length_m
+        for frame in update.frames:
+            tip, then = frame.tip(length), self.updater.tip_at(frame.capture_s)
+            # a tip farther than TIP_GATE_M from the model's is a false detection, as for the cut-end correction
+            if tip is not None and then is not None and np.linalg.norm(tip - then) < TIP_GATE_M:
+                self.tip_bias.step(tip, then, model.state.inserted_length_m)
+
+    def _control(self, t: float) -> ControlStep:
+        model = self.model
+        aim = self.target_m - (self.tip_bias.bias_m if self.tip_bias is not None else 0.0)
+        offset_at = self.updater.offset_forecast(t)
+        t0 = time.perf_counter()
+        record = self.controller.step(model, aim, self.base.velocity, offset_at)
+        ms = 1e3 * (time.perf_counter() - t0)
+        limit = self.guard.step(model, record.command, self.base) if self.guard is not None else None
+        command = limit.command if limit is not None else record.command
+        # the controller's own stretch rows count only where they are the safety bound: below it they are
+        # its planning choice, and it may then plan to the target depth and miss
+        bound_active = (limit is not None and limit.limited) or (record.stretch_limited and self.plans_at_bound)
+        return ControlStep(record, limit, command, ms, aim, bound_active)

@@ -1,0 +1,192 @@
+"""Closed-loop targeting on the simulated phantom (paper Section III-C, and our predictive controller).
+
+:func:`run_targeting` builds a :class:`~mpc_needle.experiments.closed_loop.ClosedLoop`
+from :class:`~mpc_needle.experiments.targeting_settings.TargetingSettings`:
+a ruckig robot holding the needle, the phantom, the two cameras (with any
+injected faults and latency), the estimator's model with its UKF, the
+reactive or predictive controller behind the tissue-stretch guard, and
+steps it once per control period until :class:`TargetingSupervisor` ends the run.
+
+The run ends (``end_reason``) when the model tip reaches the target depth, at
+the time limit, or, once the stretch bound has held the controller back for
+``unreachable_after_s`` while the predicted miss stayed above the 1 mm reach
+tolerance, as "target unreachable within the tissue-stretch bound (…)"; the
+robot then stops, decelerating within its limits.  The targeting error is the
+transversal distance between the *true* tip and the target, in the plane
+perpendicular to the surface normal.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from ..control.predictive import PredictiveController
+from ..control.reactive import ReactiveController
+from ..control.safety_guard import StretchGuard
+from ..control.tip_bias import TipBias
+from ..estimation.factory import estimator_model, make_updater
+from ..model.codegen.build import ModelFunctions
+from ..model.robot_params import load_robot
+from ..sim.camera_feed import CameraFeed
+from ..sim.phantom import Phantom
+from ..sim.robot import Robot
+from .closed_loop import ClosedLoop, ControlStep, Supervisor
+from .functions import load_experiment_functions
+from .targeting_recorder import TargetingRecorder, axis_distance
+from .targeting_result import REACH_TOLERANCE_M, TargetingResult
+from .targeting_settings import TargetingSettings
+
+__all__ = ["run_targeting", "build_targeting_loop", "TargetingSupervisor", "unreachable_reason", "STOP_TIMEOUT_S"]
+
+#: Longest safety stop recorded after an unreachable end, s (the robot stops in ~0.2 s at its limits).
+STOP_TIMEOUT_S = 5.0
+
+
+def unreachable_reason(bound_m: float) -> str:
+    """The ``end_reason`` of a run stopped by the tissue-stretch bound ``bound_m`` (m)."""
+    return f"target unreachable within the tissue-stretch bound ({bound_m * 1e3:.1f} mm)"
+
+
+class TargetingSupervisor(Supervisor):
+    """End conditions of a targeting run.
+
+    The run ends when the model tip reaches the target depth or at the time
+    limit (the needle is left where it is), or, once the stretch bound has held
+    the controller back for ``unreachable_after_s`` in a row while the target
+    was not being reached, as unreachable: the robot then stops within its limits
+    (at most :data:`STOP_TIMEOUT_S`) and the stop is recorded.
+
+    Parameters
+    ----------
+    settings : TargetingSettings
+    recorder : TargetingRecorder
+        Gives the model tip's depth.
+    """
+
+    def __init__(self, settings: TargetingSettings, recorder: TargetingRecorder) -> None:
+        self.settings = settings
+        self.recorder = recorder
+        dt = 1.0 / settings.control_rate_hz
+        self.t_end = settings.time_limit_factor * settings.nominal_duration_s
+        self.held_needed = int(math.ceil(settings.unreachable_after_s / dt - 1e-9))  # periods held back, in a row
+        self.held = 0
+        self.stopping = False
+        self.t_stop = math.inf
+        self.end_reason = "time limit"
+
+    def stops(self, loop: ClosedLoop) -> bool:
+        s, t = self.settings, loop.time_s
+        depth = self.recorder.depth(loop.model)
+        if not self.stopping and self.held >= self.held_needed:  # held back for too long: stop
+            self.stopping, self.end_reason, self.t_stop = True, unreachable_reason(s.max_stretch_m), t
+        if self.stopping or depth >= s.target_depth_m or t >= self.t_end:
+            if not self.stopping and depth >= s.target_depth_m:
+                self.end_reason = "target depth reached"
+            return True
+        return False
+
+    def finished(self, loop: ClosedLoop) -> bool:
+        # a safety stop: the robot decelerates to rest within its limits and the motion is recorded
+        # (the other ends leave the needle where it is)
+        if not self.stopping or loop.base.at_rest:
+            return True
+        if loop.time_s - self.t_stop > STOP_TIMEOUT_S:  # never expected: a stop takes ~0.2 s at these limits
+            self.end_reason += f"; the robot was not at rest {STOP_TIMEOUT_S:g} s after the stop"
+            return True
+        return False
+
+    def note(self, loop: ClosedLoop, control: ControlStep) -> None:
+        # held back: the bound keeps the controller from its command while the target is not being
+        # reached, or the guard has to stop the robot (no way on within the bound)
+        miss = control.record.predicted_axis_error_m
+        if not math.isfinite(miss):
+            mst = loop.model.state
+            miss = axis_distance(mst.tip, mst.tip_direction, control.aim_m)
+        stopped_by_guard = control.limit.limited and not control.limit.command.any()
+        held_back = control.bound_active and (miss > REACH_TOLERANCE_M or stopped_by_guard)
+        self.held = self.held + 1 if held_back else 0
+
+
+def build_targeting_loop(settings: TargetingSettings,
+                         functions: tuple[ModelFunctions, ModelFunctions] | None = None
+                         ) -> tuple[ClosedLoop, TargetingSupervisor, TargetingRecorder]:
+    """The closed loop of one targeting run, ready to step (see :func:`run_targeting`)."""
+    s = settings
+    est_funs, plant_funs = functions or load_experiment_functions(s)
+    t_end = s.time_limit_factor * s.nominal_duration_s
+    until = 0.5 * s.nominal_duration_s if s.motion == "manual" else None
+    plant = Phantom(replace(s.phantom, motion=s.motion, duration_s=t_end + 1.0, motion_until_s=until), seed=s.seed,
+                    functions=plant_funs)
+    model = estimator_model(plant.needle, s.phantom.tissue, s.phantom.bevel_direction, s.model_stiffness_n_per_m2,
+                            s.discretisation, est_funs)
+    updater = make_updater(model, ukf=s.ukf, motion_model=s.motion_model, rate_hz=s.rate_hz,
+                           measurement_std_m=s.tracker.noise_std_m, max_delay_s=s.max_delay_s)
+    robot_params = load_robot(s.robot)
+    robot = Robot(robot_params, *plant.initial_pose())
+    surface_point, normal = plant.model.surface_point, plant.model.surface_normal
+    target = s.target_position(surface_point, normal)
+    feed = CameraFeed(s.tracker, "targeting-camera", s.seed, s.faults, needle_length_m=plant.needle.length_m,
+                      surface_point_m=surface_point, surface_normal=normal)
+    reactive = ReactiveController(s.reactive)
+    predictive = s.predictive
+    if predictive.stretch_bound_m > s.max_stretch_m:  # the MPC plans within the run's safety bound
+        predictive = replace(predictive, stretch_bound_m=s.max_stretch_m)
+    controller = PredictiveController(robot_params, predictive, fallback=reactive) \
+        if s.controller == "predictive" else reactive
+    guard = StretchGuard(s.max_stretch_m, 1.0 / s.control_rate_hz)
+    recorder = TargetingRecorder(guard, target, surface_point, normal)
+    supervisor = TargetingSupervisor(s, recorder)
+    tip_bias = TipBias(s.tip_bias_time_s, 1.0 / s.rate_hz) if s.ukf else None
+    loop = ClosedLoop(robot, plant, feed, updater, period_s=1.0 / s.control_rate_hz, image_every=s.image_every,
+                      controller=controller, guard=guard, target_m=target, tip_bias=tip_bias, recorder=recorder,
+                      supervisor=supervisor,
+                      plans_at_bound=s.controller == "predictive" and predictive.stretch_bound_m >= s.max_stretch_m)
+    return loop, supervisor, recorder
+
+
+def run_targeting(settings: TargetingSettings | None = None,
+                  functions: tuple[ModelFunctions, ModelFunctions] | None = None) -> TargetingResult:
+    """One seeded closed-loop targeting run.
+
+    Parameters
+    ----------
+    settings : TargetingSettings, optional
+    functions : (ModelFunctions, ModelFunctions), optional
+        Estimator and plant functions (see :func:`~mpc_needle.experiments.functions.load_experiment_functions`).
+
+    Returns
+    -------
+    TargetingResult
+    """
+    s = settings or TargetingSettings()
+    t_wall = time.perf_counter()
+    loop, supervisor, recorder = build_targeting_loop(s, functions)
+    while not loop.done:
+        loop.step()
+    series = recorder.arrays()
+    normal = loop.plant.model.surface_normal
+    target = loop.target_m
+    true_tip = series["true_tips_m"][-1]
+    r = true_tip - target
+    err = float(np.linalg.norm(r - (r @ normal) * normal))
+    robot = loop.base
+    ms, p = robot.stats(), robot.params
+    motion = {"peak_velocity": ms.peak_velocity.tolist(), "peak_acceleration": ms.peak_acceleration.tolist(),
+              "peak_jerk": ms.peak_jerk.tolist(), "path_length_m": ms.path_length_m,
+              "rotation_rad": ms.rotation_rad, "limits_respected": ms.limits_respected,
+              "clipped_commands": ms.clipped_commands, "nonfinite_commands": ms.nonfinite_commands,
+              "ruckig_errors": ms.ruckig_errors, "braked_ticks": ms.braked_ticks,
+              "max_velocity": list(p.max_velocity), "max_acceleration": list(p.max_acceleration),
+              "max_jerk": list(p.max_jerk)}
+    depth_err = float(normal @ (true_tip - target))
+    reached = supervisor.end_reason == "target depth reached" and err < REACH_TOLERANCE_M
+    updater = loop.updater
+    estimation = {"timeline": updater.timeline.stats().to_dict() if updater.timeline is not None else {},
+                  "estimator_log": updater.estimator.log.counters() if updater.estimator is not None else {}}
+    return TargetingResult(s, loop.plant.draw, err, depth_err, reached, supervisor.end_reason, series,
+                           tuple(recorder.statuses), motion, target, tuple(recorder.cut_paths),
+                           time.perf_counter() - t_wall, estimation)

@@ -1,0 +1,131 @@
+"""The series of a targeting run, one entry per control period (the recorder of its :class:`ClosedLoop`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..control.safety_guard import StretchGuard
+from ..model.needle_model import NeedleModel
+from ..model.tissue_stretch import max_lateral_stretch
+from .closed_loop import ClosedLoop, ControlStep, Recorder
+
+__all__ = ["SERIES", "TargetingRecorder", "axis_distance", "measured_direction", "CUT_PATH_EVERY",
+           "NEEDLE_POINTS"]
+
+#: The phantom's cut path is saved every this many control periods (for animations).
+CUT_PATH_EVERY = 10
+#: Arc lengths at which the phantom's needle is saved each period (for animations).
+NEEDLE_POINTS = 40
+
+#: Every series of :attr:`TargetingResult.series <mpc_needle.experiments.targeting_result.TargetingResult.series>`.
+SERIES = ("times_s", "base_positions_m", "base_velocity", "command", "true_tips_m", "model_tips_m",
+          "measured_tips_m", "true_offsets_m", "estimated_offsets_m", "axis_distance_measured_m",
+          "axis_distance_model_m", "depth_m", "stretch_m", "model_stretch_m", "model_stretch_moved_m",
+          "stretch_lookahead_m", "stretch_limited", "stretch_bound_active", "controller_ms", "qp_iterations",
+          "qp_solve_ms", "needle_points_m")
+
+
+def axis_distance(tip: np.ndarray, direction: np.ndarray, target: np.ndarray) -> float:
+    """Distance (m) from ``target`` to the line through ``tip`` along ``direction`` (paper Fig. 5)."""
+    d = direction / np.linalg.norm(direction)
+    r = target - tip
+    return float(np.linalg.norm(r - (r @ d) * d))
+
+
+def measured_direction(points: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Tip direction from the tracked points within 1 cm of the tip (least-squares line), as a tracker would."""
+    near = points[:3]
+    if len(near) < 2:
+        return fallback
+    c = near.mean(axis=0)
+    _, _, vt = np.linalg.svd(near - c)
+    d = vt[0]
+    return d if d @ (near[0] - near[-1]) > 0 else -d
+
+
+class TargetingRecorder(Recorder):
+    """Owns the series of a targeting run (see :data:`SERIES`) and the statuses of its steps.
+
+    Parameters
+    ----------
+    guard : StretchGuard
+        Measures the model's stretch (what the guard bounds).
+    target_m : ndarray, shape (3,)
+        The target, m.
+    surface_point, surface_normal : ndarray, shape (3,)
+        The tissue surface at rest; depths are measured from it along the normal, m.
+    """
+
+    def __init__(self, guard: StretchGuard, target_m: np.ndarray, surface_point: np.ndarray,
+                 surface_normal: np.ndarray) -> None:
+        self.guard = guard
+        self.target_m = np.asarray(target_m, float)
+        self.surface_point = np.asarray(surface_point, float)
+        self.normal = np.asarray(surface_normal, float)
+        self.series: dict[str, list] = {k: [] for k in SERIES}
+        self.statuses: list[str] = []
+        self.cut_paths: list = []
+        self._moved: float | None = None
+        self._shape_s: np.ndarray | None = None
+
+    def depth(self, model: NeedleModel) -> float:
+        """Depth of the model tip below the surface at rest, m."""
+        return float(self.normal @ (model.state.tip - self.surface_point))
+
+    def before_frames(self, model: NeedleModel) -> None:
+        """The model's stretch after the robot's motion, before the estimator moves its tissue."""
+        self._moved = self.guard.stretch(model)
+
+    def record_state(self, loop: ClosedLoop, feed, update) -> None:
+        rec, plant, model = self.series, loop.plant, loop.model
+        t = loop.time_s
+        pst, mst = plant.model.state, model.state
+        pts = feed.clean.points_m
+        if self._shape_s is None:
+            self._shape_s = np.linspace(0.0, plant.needle.length_m, NEEDLE_POINTS)
+        rec["times_s"].append(t)
+        rec["base_positions_m"].append(loop.base.position.copy())
+        rec["base_velocity"].append(loop.base.velocity)
+        rec["true_tips_m"].append(pst.tip.copy())
+        rec["model_tips_m"].append(mst.tip.copy())
+        rec["measured_tips_m"].append(pts[0].copy())
+        rec["true_offsets_m"].append(plant.offset)
+        rec["estimated_offsets_m"].append(model.tissue_offset)
+        rec["axis_distance_measured_m"].append(axis_distance(pts[0], measured_direction(pts, loop.base.rotation[:, 2]),
+                                                             self.target_m))
+        rec["axis_distance_model_m"].append(axis_distance(mst.tip, mst.tip_direction, self.target_m))
+        rec["depth_m"].append(self.depth(model))
+        rec["stretch_m"].append(max_lateral_stretch(plant.model))
+        rec["needle_points_m"].append(plant.model.points(self._shape_s))
+        if loop.periods % CUT_PATH_EVERY == 0:
+            self.cut_paths.append((t, plant.model.cut_path_points()[1]))
+        stretch = self.guard.stretch(model)
+        rec["model_stretch_m"].append(stretch)
+        rec["model_stretch_moved_m"].append(stretch if self._moved is None else self._moved)
+        self._moved = None
+
+    def record_stop(self, loop: ClosedLoop) -> None:
+        rec = self.series
+        rec["command"].append(np.zeros(6))
+        rec["controller_ms"].append(0.0)
+        rec["qp_iterations"].append(0)
+        rec["qp_solve_ms"].append(0.0)
+        rec["stretch_lookahead_m"].append(rec["model_stretch_m"][-1])
+        rec["stretch_limited"].append(False)
+        rec["stretch_bound_active"].append(False)
+        self.statuses.append("stopped")
+
+    def record_control(self, loop: ClosedLoop, control: ControlStep) -> None:
+        rec, step, safe = self.series, control.record, control.limit
+        rec["controller_ms"].append(control.controller_ms)
+        rec["command"].append(control.command)
+        rec["qp_iterations"].append(step.iterations)
+        rec["qp_solve_ms"].append(step.solve_ms)
+        rec["stretch_lookahead_m"].append(safe.predicted_m)
+        rec["stretch_limited"].append(safe.limited)
+        rec["stretch_bound_active"].append(control.bound_active)
+        self.statuses.append(step.status if not safe.reason else f"{step.status}; stretch guard {safe.reason}")
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The series as arrays, one row per control period."""
+        return {key: np.array(v) for key, v in self.series.items()}

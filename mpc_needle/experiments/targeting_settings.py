@@ -1,0 +1,191 @@
+"""Settings of a closed-loop targeting run, and the declaration of their ranges.
+
+:data:`TARGETING_FIELDS` declares the range, unit and meaning of every
+user-facing scalar setting once.  :class:`TargetingSettings` checks itself
+against it, and the scenario files (:mod:`mpc_needle.experiments.scenario`)
+and the ``[fixed]`` table of sweep files (:mod:`mpc_needle.experiments.sweep_spec`)
+are validated with the same fields.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..control.predictive import PredictiveSettings
+from ..control.reactive import ReactiveSettings
+from ..errors import ParameterError, check_seed
+from ..estimation.settings import MOTION_MODELS
+from ..io.schema import Field, check_fields
+from ..model.params import KT_MAX, Discretisation, load_needle
+from ..model.tissue_stretch import lateral_basis
+from ..sim.faults import TrackingFaults
+from ..sim.motion_profiles import PROFILES
+from ..sim.phantom import PhantomSettings
+from ..sim.tracker import StereoTracker
+
+__all__ = ["CONTROLLERS", "TARGETING_FIELDS", "TargetingSettings"]
+
+CONTROLLERS = ("reactive", "predictive")
+
+#: The user-facing scalar settings of :class:`TargetingSettings`: ranges declared once, used by the class's
+#: own checks, by scenario files and by the ``[fixed]`` table of sweeps.
+TARGETING_FIELDS: tuple[Field, ...] = (
+    Field("controller", "str", choices=CONTROLLERS, doc="base velocity controller"),
+    Field("ukf", "bool", doc="update the model's tissue translation with the UKF"),
+    Field("rate_hz", "float", minimum=0.0, exclusive_minimum=True, maximum=1000.0, unit="Hz",
+          doc="imaging rate; must divide control_rate_hz"),
+    Field("motion", "str", choices=PROFILES, doc="phantom motion profile"),
+    Field("seed", "int", minimum=0, maximum=2 ** 63, exclusive_maximum=True,
+          doc="seed of the phantom and the camera noise"),
+    Field("control_rate_hz", "float", minimum=1.0, maximum=1000.0, unit="Hz", doc="controller and camera frame rate"),
+    Field("target_depth_m", "float", minimum=0.01, maximum=0.45, unit="m",
+          doc="target depth below the surface; also at most 0.9 x the needle length"),
+    Field("target_lateral_m", "float", minimum=0.0, maximum=0.03, unit="m",
+          doc="target distance from the initial needle axis"),
+    Field("target_azimuth_deg", "float", minimum=-360.0, maximum=360.0, unit="deg",
+          doc="direction of the target from the axis, from world +x"),
+    Field("robot", "str", doc="robot parameter file (shipped name or .toml path)"),
+    Field("motion_model", "str", choices=MOTION_MODELS, doc="UKF process model"),
+    Field("model_stiffness_n_per_m2", "float", minimum=0.0, exclusive_minimum=True, maximum=KT_MAX, unit="N/m²",
+          doc="K_T of the estimator's model (paper: 3202)"),
+    Field("tip_bias_time_s", "float", minimum=0.0, maximum=100.0, unit="s",
+          doc="time constant of the offset-free tip correction; 0 disables it"),
+    Field("time_limit_factor", "float", minimum=1.0, maximum=10.0,
+          doc="the run stops after this many times the nominal insertion time"),
+    Field("max_stretch_m", "float", minimum=1e-4, maximum=0.1, unit="m",
+          doc="tissue-safety bound on the model's lateral stretch (the stretch guard)"),
+    Field("unreachable_after_s", "float", minimum=0.1, maximum=1000.0, unit="s",
+          doc="the run ends as unreachable once the bound has held the controller back this long"),
+    Field("max_delay_s", "float", minimum=0.0, maximum=10.0, unit="s",
+          doc="frames arriving later than this after their capture are dropped"),
+)
+
+
+@dataclass(frozen=True)
+class TargetingSettings:
+    """Settings of one targeting run (SI units).
+
+    Attributes
+    ----------
+    controller : {"reactive", "predictive"}
+    ukf : bool
+        Update the model's tissue translation with the UKF (else the model is never updated).
+    rate_hz : float
+        Imaging rate, Hz; divides ``control_rate_hz``.
+    motion : str
+        Phantom motion profile; ``manual`` moves only during the first half of the insertion.
+    seed : int
+    control_rate_hz : float
+        Controller and camera frame rate, Hz.
+    target_depth_m, target_lateral_m : float
+        Target depth below the surface and distance from the initial needle axis, m.
+    target_azimuth_deg : float
+        Direction of the target from the axis, degrees from world +x (the bevel starts toward +y).
+    robot : str
+        Robot parameter file.
+    reactive : ReactiveSettings
+    predictive : PredictiveSettings
+    motion_model : str
+        UKF process model.
+    model_stiffness_n_per_m2 : float
+        K_T of the estimator's model, N/m² (paper: 3202).
+    tip_bias_time_s : float
+        With the UKF: time constant (s) of the low-pass estimate of the
+        measured-minus-model tip offset, which the controllers remove from the
+        target (offset-free control, :class:`~mpc_needle.control.tip_bias.TipBias`); 0 disables it.
+    time_limit_factor : float
+        The run stops after this many times the nominal insertion time.
+    max_stretch_m : float
+        Tissue-safety bound on the lateral stretch of the estimator's model, m
+        (default 6 mm: a hard limit at twice the predictive controller's 3 mm
+        planning bound, since the model's stretch also moves with the UKF's
+        estimate -- it peaks at 4.8-4.9 mm in the paper's still and manual
+        scenarios under predictive control).  The stretch guard limits every
+        command of either controller to it, one control period ahead; the
+        predictive controller plans within the smaller of this and its own
+        ``stretch_bound_m``.
+    unreachable_after_s : float
+        The run ends as "target unreachable within the tissue-stretch bound"
+        once, for this long without a break, the bound held the controller
+        back (the guard changed the command, or the predictive controller's
+        stretch constraints were active in its plan while planning at the
+        safety bound itself, not below it) while the predicted miss
+        (the MPC's predicted error at the target depth; for the reactive law
+        the distance from the target to the model tip's axis) stayed above
+        the 1 mm reach tolerance or the guard had to stop the robot, s.
+    discretisation : Discretisation
+        Estimator model resolution.
+    phantom : PhantomSettings
+        The plant (motion is taken from ``motion``).
+    tracker : StereoTracker
+    faults : TrackingFaults
+        Faults injected into the frames the estimator receives (dropouts,
+        outliers, NaN/inf, false detections, latency); none by default.  The
+        recorded measured tip is the clean one.
+    max_delay_s : float
+        Frames arriving later than this after their capture are dropped, s.
+    """
+
+    controller: str = "predictive"
+    ukf: bool = True
+    rate_hz: float = 30.0
+    motion: str = "manual"
+    seed: int = 0
+    control_rate_hz: float = 30.0
+    target_depth_m: float = 0.08
+    target_lateral_m: float = 0.004
+    target_azimuth_deg: float = 0.0
+    robot: str = "needle-holder-6dof"
+    reactive: ReactiveSettings = field(default_factory=ReactiveSettings)
+    predictive: PredictiveSettings = field(default_factory=PredictiveSettings)
+    motion_model: str = "random-walk"
+    model_stiffness_n_per_m2: float = 3202.0
+    tip_bias_time_s: float = 1.0
+    time_limit_factor: float = 2.0
+    max_stretch_m: float = 6e-3
+    unreachable_after_s: float = 1.0
+    discretisation: Discretisation = field(default_factory=Discretisation)
+    phantom: PhantomSettings = field(default_factory=PhantomSettings)
+    tracker: StereoTracker = field(default_factory=StereoTracker)
+    faults: TrackingFaults = field(default_factory=TrackingFaults)
+    max_delay_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        src = "target"
+        check_seed(self.seed, src)
+        check_fields(self, TARGETING_FIELDS, src)
+        ratio = self.control_rate_hz / self.rate_hz
+        if not (ratio >= 1 and abs(ratio - round(ratio)) < 1e-9):
+            raise ParameterError("rate_hz", self.rate_hz, f"an imaging rate dividing {self.control_rate_hz:g} Hz",
+                                 src)
+        length = load_needle(self.phantom.needle).length_m
+        if not self.target_depth_m <= 0.9 * length:
+            raise ParameterError("target_depth_m", self.target_depth_m, f"0.01 <= depth <= {0.9 * length:.3g} m "
+                                 "(90 % of the needle)", src)
+
+    @property
+    def nominal_duration_s(self) -> float:
+        """Insertion time to the target depth at the nominal speed, s."""
+        return self.target_depth_m / self.reactive.tip_speed_m_s
+
+    @property
+    def image_every(self) -> int:
+        """Control periods per image frame."""
+        return int(round(self.control_rate_hz / self.rate_hz))
+
+    def target_position(self, surface_point: np.ndarray, surface_normal: np.ndarray) -> np.ndarray:
+        """Target position (m, world): ``target_depth_m`` along the normal below the surface point and
+        ``target_lateral_m`` toward ``target_azimuth_deg`` in the surface plane (0° = world +x for a
+        z-normal surface)."""
+        a = math.radians(self.target_azimuth_deg)
+        n = np.asarray(surface_normal, float) / np.linalg.norm(surface_normal)
+        e1, e2 = lateral_basis(n)
+        return (np.asarray(surface_point, float) + self.target_depth_m * n
+                + self.target_lateral_m * (math.cos(a) * e1 + math.sin(a) * e2))
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary."""
+        return asdict(self)

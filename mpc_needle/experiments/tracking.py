@@ -1,0 +1,224 @@
+"""The tracking experiment of the paper's Section III-B, on the simulated phantom.
+
+A ``chiba-22g`` needle is inserted along its shaft at 5 mm/s over 10 cm into
+a moving :class:`~mpc_needle.sim.phantom.Phantom`.  Two orthogonal cameras
+track points along the needle at 30 frames/s (:func:`record`).  Five
+model-update cases then run on the same recorded frames (:func:`run_case`):
+
+1. straight rigid needle at the odometry pose;
+2. flexible model, cut path extended from the model tip, no visual update;
+3. as 2, with the cut-path end moved to the measured tip;
+4. as 2, with the UKF tissue-motion update;
+5. as 3, with the UKF.
+
+Cases 2-5 update their model with the same
+:class:`~mpc_needle.estimation.model_updater.ModelUpdater` as the closed-loop
+experiments, fed by the same :class:`~mpc_needle.sim.frames.FrameQueue`
+(frames arrive after their latency, in arrival order).  At an imaging rate
+below the frame rate (1 Hz: one frame in 30) the visual updates use only
+those frames; the model still runs every frame, predicting.
+
+Errors (both against the *measured* tip, as in the paper; the error against
+the true tip is recorded too):
+
+* position error, every frame: model tip vs measured tip;
+* 1 cm prediction error: from each frame, the model (with its estimator's
+  motion prediction, no further images) is driven along the future odometry
+  until the needle is 1 cm deeper; its tip is compared with the tip measured
+  when the needle gets there.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from ..errors import ParameterError
+from ..estimation.factory import estimator_model, make_updater
+from ..estimation.timeline import time_key
+from ..model.codegen.build import ModelFunctions
+from ..model.params import load_needle
+from ..sim.camera_feed import CameraFeed
+from ..sim.frames import Frame, FrameQueue
+from ..sim.phantom import Phantom, PhantomDraw
+from .functions import load_experiment_functions
+from .tracking_result import CASES, CaseRun, Recording, TrackingResult
+from .tracking_settings import TrackingSettings
+
+__all__ = ["record", "run_case", "run_tracking"]
+
+
+def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = None) -> tuple[Recording, PhantomDraw]:
+    """Run the phantom along the insertion and film it.
+
+    Parameters
+    ----------
+    settings : TrackingSettings
+    plant_functions : ModelFunctions, optional
+        Generated functions of the plant discretisation (loaded if omitted).
+
+    Returns
+    -------
+    Recording
+        Every frame's odometry, truth and measurement.
+    PhantomDraw
+        The phantom's drawn parameters.
+    """
+    s = settings
+    K = s.frames
+    fps = s.frame_rate_hz
+    duration = K / fps
+    plant = Phantom(replace(s.phantom, duration_s=duration), seed=s.seed, functions=plant_functions)
+    p0, R = plant.initial_pose()
+    d = R[:, 2]
+    times = np.arange(K + 1) / fps
+    positions = p0 + np.outer(times * s.insertion_speed_m_s, d)
+    snaps = _snapshot_frames(s, K)
+    true_off, true_tip, meas_tip = (np.zeros((K + 1, 3)) for _ in range(3))
+    pts_all, arcs_all, cuts, needles = [], [], [], []
+    arrivals = times.copy()
+    L = plant.needle.length_m
+    feed = CameraFeed(s.tracker, "tracking-camera", s.seed, s.faults, needle_length_m=L,
+                      surface_point_m=plant.model.surface_point, surface_normal=plant.model.surface_normal)
+    for k in range(K + 1):
+        plant.step(times[k], positions[k], R)
+        shot = feed.step(times[k], plant)
+        true_off[k], true_tip[k], meas_tip[k] = plant.offset, plant.model.state.tip, shot.clean.points_m[0]
+        pts_all.append(shot.sent.points_m)
+        arcs_all.append(shot.sent.arc_lengths_m)
+        arrivals[k] = shot.sent.arrival_s
+        if k in snaps:
+            cuts.append(plant.model.cut_path_points()[1])
+            needles.append(plant.model.points(np.linspace(0.0, L, 60)))
+    rec = Recording(times, positions, R, true_off, true_tip, meas_tip, tuple(pts_all), tuple(arcs_all),
+                    np.array(sorted(snaps)), tuple(cuts), tuple(needles), arrivals)
+    return rec, plant.draw
+
+
+def _snapshot_frames(s: TrackingSettings, K: int) -> set[int]:
+    """Frames of the snapshot instants, given for a 20 s insertion and scaled to the actual one."""
+    scale = K / s.frame_rate_hz / 20.0
+    return {min(K, int(round(t * scale * s.frame_rate_hz))) for t in s.snapshot_times_s}
+
+
+def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettings,
+             functions: ModelFunctions | None = None) -> CaseRun:
+    """Run one update case at one imaging rate over a recording.
+
+    Parameters
+    ----------
+    case : int
+        1 to 5, see :data:`~mpc_needle.experiments.tracking_result.CASES`.
+    rate_hz : float
+        Imaging rate of the visual updates, Hz (one frame in frame_rate / rate).
+    rec : Recording
+    settings : TrackingSettings
+    functions : ModelFunctions, optional
+        Generated functions of the estimator discretisation.
+
+    Returns
+    -------
+    CaseRun
+    """
+    if case not in CASES:
+        raise ParameterError("case", case, "1..5")
+    s = settings
+    t_start = time.perf_counter()
+    K = len(rec.times_s) - 1
+    fps = s.frame_rate_hz
+    every = int(round(fps / rate_hz))
+    look = int(round(s.prediction_depth_m / s.insertion_speed_m_s * fps))
+    needle = load_needle(s.phantom.needle)
+    R = rec.base_rotation
+    tips = np.zeros((K + 1, 3))
+    offsets = np.zeros((K + 1, 3))
+    pred_frames = np.arange(0, K - look + 1)
+    pred_err = np.zeros(len(pred_frames))
+    rejected_frames = np.zeros(K + 1, dtype=int)
+    snaps = set(rec.snapshot_frames.tolist())
+    if case == 1:
+        tips = rec.base_positions_m + needle.length_m * R[:, 2]
+        pred_err = np.linalg.norm(tips[pred_frames + look] - rec.measured_tips_m[pred_frames + look], axis=1)
+        return _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err,
+                       tuple(np.zeros((0, 3)) for _ in snaps), rejected_frames, 0, t_start)
+    model = estimator_model(needle, s.phantom.tissue, s.phantom.bevel_direction, s.model_stiffness_n_per_m2,
+                            s.discretisation, functions)
+    updater = make_updater(model, ukf=case in (4, 5), correct_cut_end=case in (3, 5), motion_model=s.motion_model,
+                           rate_hz=rate_hz, measurement_std_m=s.tracker.noise_std_m,
+                           process_variance_m2=s.variance_at(rate_hz), max_delay_s=s.max_delay_s)
+    queue = FrameQueue()
+    index = {}  # capture key -> frame index
+    h_t = s.discretisation.cut_segment_length_m
+    sub = max(1, int(math.ceil(s.prediction_depth_m / h_t - 1e-9)))
+    cuts = []
+    for k in range(K + 1):
+        t = rec.times_s[k]
+        image = k % every == 0
+        if image and updater.active:
+            queue.push(Frame(t, rec.arrivals_s[k], rec.points_m[k], rec.arc_lengths_m[k]))
+            index[time_key(t)] = k
+        update = updater.step(t, rec.base_positions_m[k], R, queue.step(t), capture=image)
+        for frame, report in zip(update.frames, update.reports):
+            if report is not None:
+                rejected_frames[index[time_key(frame.capture_s)]] = report.rejected
+        tips[k] = model.state.tip
+        offsets[k] = model.tissue_offset
+        if k in snaps:
+            cuts.append(model.cut_path_points()[1])
+        if k <= K - look:
+            p0, p1 = rec.base_positions_m[k], rec.base_positions_m[k + look]
+            ahead = [(t + j / sub * look / fps, p0 + j / sub * (p1 - p0), R) for j in range(1, sub + 1)]
+            pred_err[k] = np.linalg.norm(updater.forecast(ahead).tip - rec.measured_tips_m[k + look])
+    est = updater.estimator
+    repairs = est.log.events if est is not None else 0
+    stats = updater.timeline.stats().to_dict() if updater.timeline is not None else {}
+    return _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, tuple(cuts), rejected_frames, repairs,
+                   t_start, stats)
+
+
+def _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, cuts, rejected_frames, repairs,
+            t_start, timeline: dict | None = None) -> CaseRun:
+    pos = np.linalg.norm(tips - rec.measured_tips_m, axis=1)
+    pos_true = np.linalg.norm(tips - rec.true_tips_m, axis=1)
+    for name, v in (("position error", pos), ("prediction error", pred_err)):
+        if not np.all(np.isfinite(v)):
+            raise FloatingPointError(f"case {case}: non-finite {name}")
+    return CaseRun(case, float(rate_hz), tips, offsets, pos, pos_true, pred_frames, pred_err, cuts, rejected_frames,
+                   int(rejected_frames.sum()), int(repairs), time.perf_counter() - t_start, timeline or {})
+
+
+def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5),
+                 functions: tuple[ModelFunctions, ModelFunctions] | None = None) -> TrackingResult:
+    """Record one seeded insertion into the moving phantom and run the update cases at each rate.
+
+    Cases 1 and 2 do not use images, so they run once and are reported for every rate.
+
+    Parameters
+    ----------
+    settings : TrackingSettings, optional
+    cases : iterable of int
+        Which of the cases 1-5 to run.
+    functions : (ModelFunctions, ModelFunctions), optional
+        From :func:`~mpc_needle.experiments.functions.load_experiment_functions` (loaded if omitted).
+
+    Returns
+    -------
+    TrackingResult
+    """
+    s = settings or TrackingSettings()
+    t0 = time.perf_counter()
+    est_funs, plant_funs = functions or load_experiment_functions(s)
+    rec, draw = record(s, plant_funs)
+    runs = {}
+    for case in cases:
+        if case in (1, 2):
+            base = run_case(case, s.rates_hz[0], rec, s, est_funs)
+            for r in s.rates_hz:
+                runs[(case, r)] = replace(base, rate_hz=float(r))
+        else:
+            for r in s.rates_hz:
+                runs[(case, r)] = run_case(case, r, rec, s, est_funs)
+    return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0)
