@@ -31,7 +31,7 @@ _LAZY = {
     "ReactiveController": "control.reactive", "PredictiveController": "control.predictive",
     "Controller": "control.protocol", "StretchGuard": "control.safety_guard",
     "Phantom": "sim.phantom", "PhantomSettings": "sim.phantom", "StereoTracker": "sim.tracker",
-    "CameraFeed": "sim.camera_feed", "TrackingFaults": "sim.faults", "Robot": "sim.robot",
+    "CameraFeed": "sim.camera_feed", "Frame": "sim.frames", "TrackingFaults": "sim.faults", "Robot": "sim.robot",
     "load_robot": "model.robot_params", "RobotParams": "model.robot_params",
     "ClosedLoop": "experiments.closed_loop",
     "TrackingSettings": "experiments.tracking_settings", "run_tracking": "experiments.tracking",

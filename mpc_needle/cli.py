@@ -293,7 +293,7 @@ def _compare_base(args: argparse.Namespace):
     return TargetingSettings(motion_model=args.motion_model, robot=args.robot)
 
 
-def _target_settings(args: argparse.Namespace):
+def target_settings(args: argparse.Namespace):
     """Settings of ``target``: the ``--scenario`` file (or the defaults), then the options given on the command line."""
     from .experiments.scenario import load_scenario
     from .experiments.targeting_settings import TargetingSettings
@@ -309,7 +309,7 @@ def _target_settings(args: argparse.Namespace):
 def cmd_target(args: argparse.Namespace) -> int:
     from .experiments.targeting import run_targeting
 
-    settings = _target_settings(args)
+    settings = target_settings(args)
     if args.animate and not args.animate.lower().endswith(".gif"):
         raise ParameterError("--animate", args.animate, "a .gif file name")
     if args.animate:
@@ -568,6 +568,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_fit_kt)
     for command in sub.choices.values():  # option name -> its flag, for reporting library errors
         command.set_defaults(command_options={flag.lstrip("-"): flag for flag in _option_flags(command)})
+    parser.subcommands = dict(sub.choices)  # name -> its parser
     return parser
 
 
@@ -601,7 +602,7 @@ def _as_option(exc: ParameterError, args: argparse.Namespace) -> ParameterError:
     return ParameterError(option, exc.value, exc.allowed)
 
 
-def _joined_values(argv: list[str]) -> list[str]:
+def normalise_argv(argv: list[str]) -> list[str]:
     """``--bevel-dir -y`` as ``--bevel-dir=-y``: argparse would take the value ``-y`` for an option."""
     out, it = [], iter(argv)
     for a in it:
@@ -616,7 +617,7 @@ def _joined_values(argv: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mpc-needle`` console script."""
     parser = build_parser()
-    args = parser.parse_args(_joined_values(sys.argv[1:] if argv is None else list(argv)))
+    args = parser.parse_args(normalise_argv(sys.argv[1:] if argv is None else list(argv)))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("default")

@@ -4,7 +4,7 @@ Usage::
 
     python sims/fault_table.py [--seeds 5] [--motion manual] [--json]
 
-For each fault preset of :data:`mpc_needle.faults.FAULT_PRESETS` (and all of
+For each fault preset of :data:`mpc_needle.sim.faults.FAULT_PRESETS` (and all of
 them together) the tracking experiment runs on the same seeds as the clean
 run; the table gives the tip position error and the 1 cm prediction error
 (mean ± std over all frames, mm, against the clean measured tip), the points
@@ -20,9 +20,11 @@ import json
 
 import numpy as np
 
-from mpc_needle.faults import FAULT_PRESETS, faults_from_names
-from mpc_needle.phantom import PhantomSettings
-from mpc_needle.tracking import TrackingSettings, load_experiment_functions, run_tracking
+from mpc_needle.experiments.functions import load_experiment_functions
+from mpc_needle.experiments.tracking import run_tracking
+from mpc_needle.experiments.tracking_settings import TrackingSettings
+from mpc_needle.sim.faults import FAULT_PRESETS, faults_from_names
+from mpc_needle.sim.phantom import PhantomSettings
 
 
 def main() -> None:
@@ -65,7 +67,8 @@ def main() -> None:
     for r in rows:
         d = (f"{r['position_in_dropout_mm']:.2f} / {r['position_outside_dropout_mm']:.2f}"
              if "position_in_dropout_mm" in r else "")
-        print(f"| {r['faults']} | {r['case']} | {r['rate_hz']:g} Hz | {r['position_mm'][0]:.2f} ± {r['position_mm'][1]:.2f} "
+        print(f"| {r['faults']} | {r['case']} | {r['rate_hz']:g} Hz | "
+              f"{r['position_mm'][0]:.2f} ± {r['position_mm'][1]:.2f} "
               f"| {r['prediction_mm'][0]:.2f} ± {r['prediction_mm'][1]:.2f} | {r['rejected_points']} | "
               f"{r['repairs_and_bypasses']} | {r['rewinds']} | {d} |")
 

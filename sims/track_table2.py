@@ -15,9 +15,11 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from mpc_needle.phantom import PhantomSettings
-from mpc_needle.tracking import (CASES, PAPER_TABLE_II, TrackingSettings, load_experiment_functions, run_tracking,
-                                 summarise)
+from mpc_needle.experiments.functions import load_experiment_functions
+from mpc_needle.experiments.tracking import run_tracking
+from mpc_needle.experiments.tracking_result import CASES, PAPER_TABLE_II, summarise
+from mpc_needle.experiments.tracking_settings import TrackingSettings
+from mpc_needle.sim.phantom import PhantomSettings
 
 
 def table(summary: dict) -> str:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from mpc_needle import NeedleModel, load_needle, load_tissue
@@ -30,11 +29,6 @@ def make_chiba(chiba, gelatin, chiba_functions):
         needle = kw.pop("needle", chiba)
         return NeedleModel(needle, kw.pop("tissue", gelatin), functions=chiba_functions, **kw)
     return make
-
-
-def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-    return Rotation.from_rotvec(np.asarray(axis, float) * angle).as_matrix()
 
 
 @pytest.fixture(scope="session")

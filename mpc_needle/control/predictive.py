@@ -163,8 +163,11 @@ class PredictiveController:
         self.fallback = fallback or ReactiveController()
         N = s.horizon_steps
         self._n = 6 * N
-        self._plan: np.ndarray | None = None
-        self._solver: osqp.OSQP | None = None
+        #: The last solved plan u = (V_0 … V_{N-1}), m/s and rad/s (None: the next step starts from nominal
+        #: insertion).
+        self.plan: np.ndarray | None = None
+        #: The OSQP solver, set up on the first step and updated in place (None: set up afresh next step).
+        self.solver: osqp.OSQP | None = None
         self._vmax = np.array(robot.max_velocity)
         self._amax = np.array(robot.max_acceleration)
         scale = np.r_[[s.speed_scale_m_s] * 3, [s.rate_scale_rad_s] * 3]
@@ -265,7 +268,7 @@ class PredictiveController:
         normal = model.surface_normal
         d_b = model.rotation[:, 2]
         nominal = np.tile(np.r_[s.insertion_speed_m_s * d_b, 0.0, 0.0, 0.0], N)
-        plan = nominal.copy() if self._plan is None else self._plan
+        plan = nominal.copy() if self.plan is None else self.plan
         tips, dirs, T, D = self.linearise(model, plan, offset_at)
 
         # transversal distance e_k = (I - d dᵀ)(g - t): e ≈ ē + E_t δt + E_d δd, stacked over k
@@ -382,7 +385,7 @@ class PredictiveController:
         try:
             qp, predicted = self.build_qp(model, target_m, robot_velocity, offset_at)
         except (FloatingPointError, ValueError, ZeroDivisionError, RuntimeError, np.linalg.LinAlgError) as exc:
-            self._plan = None
+            self.plan = None
             return self._fallback(model, target_m, f"fallback: linearisation failed ({exc})", 0, 0.0, t0, math.nan)
         self.last_qp = qp
         # solve in scaled variables z = u / S (S: the speed and rate scales), so that z is O(1)
@@ -395,7 +398,7 @@ class PredictiveController:
         lo = np.where(np.isfinite(qp.lower), qp.lower, -osqp.constant("OSQP_INFTY"))
         hi = np.where(np.isfinite(qp.upper), qp.upper, osqp.constant("OSQP_INFTY"))
         try:
-            if self._solver is None:
+            if self.solver is None:
                 solver = osqp.OSQP()
                 P0 = self._P_pattern.copy()
                 P0.data = Px
@@ -403,24 +406,24 @@ class PredictiveController:
                 A0.data = Ax
                 solver.setup(P=P0, q=qz, A=A0, l=lo, u=hi, verbose=False, eps_abs=s.eps_abs, eps_rel=s.eps_rel,
                              max_iter=s.max_iter, warm_starting=True, polishing=False)
-                self._solver = solver
+                self.solver = solver
             else:
-                self._solver.update(Px=Px, Ax=Ax, q=qz, l=lo, u=hi)
-                if self._plan is not None:
-                    self._solver.warm_start(x=self._plan / S)
-            res = self._solver.solve(raise_error=False)  # the status is checked below
+                self.solver.update(Px=Px, Ax=Ax, q=qz, l=lo, u=hi)
+                if self.plan is not None:
+                    self.solver.warm_start(x=self.plan / S)
+            res = self.solver.solve(raise_error=False)  # the status is checked below
         except (ValueError, RuntimeError) as exc:
-            self._solver, self._plan = None, None  # set up afresh next time
+            self.solver, self.plan = None, None  # set up afresh next time
             return self._fallback(model, target_m, f"fallback: OSQP error ({exc})", 0, 0.0, t0, predicted)
         status = str(res.info.status)
         iters = int(res.info.iter)
         solve_ms = 1e3 * float(res.info.solve_time)
         if status != "solved" or res.x is None or not np.all(np.isfinite(res.x)):
-            self._plan = None
+            self.plan = None
             return self._fallback(model, target_m, f"fallback: {status}", iters, solve_ms, t0, predicted)
-        self._plan = np.array(res.x) * S
-        return StepRecord(self._plan[:6].copy(), status, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted,
-                          self._stretch_active(qp, self._plan))
+        self.plan = np.array(res.x) * S
+        return StepRecord(self.plan[:6].copy(), status, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted,
+                          self._stretch_active(qp, self.plan))
 
     def _stretch_active(self, qp: QPData, plan: np.ndarray) -> bool:
         """Whether a tissue-stretch row of the QP is at its bound in ``plan``.
@@ -445,5 +448,5 @@ class PredictiveController:
 
     def reset(self) -> None:
         """Forget the plan (the next step starts from nominal insertion) and the cached stretch Jacobian."""
-        self._plan = None
+        self.plan = None
         self._Js = None

@@ -49,6 +49,37 @@ TARGETS = {
 }
 
 
+#: The rows of :func:`format_table`: label, key of the ``--json`` object, unit.
+ROWS = [
+    ("model update (geometry + cut path + solve)", "model_update_ms", "ms"),
+    ("  of which the compiled shape call", "shape_call_only_ms", "ms"),
+    ("tip Jacobian (6x6, AD through the solve)", "tip_jacobian_ms", "ms"),
+    ("  of which the compiled Jacobian call", "jacobian_call_only_ms", "ms"),
+    ("model update, CasADi VM", "vm_model_update_ms", "ms"),
+    ("tip Jacobian, CasADi VM", "vm_tip_jacobian_ms", "ms"),
+    ("shape call alone, CasADi VM", "vm_shape_call_ms", "ms"),
+    ("Jacobian call alone, CasADi VM", "vm_jacobian_call_ms", "ms"),
+    ("speed-up over VM, whole update", "vm_speedup_update", "x"),
+    ("speed-up over VM, whole Jacobian", "vm_speedup_jacobian", "x"),
+    ("speed-up over VM, shape call alone", "vm_speedup_shape_call", "x"),
+    ("speed-up over VM, Jacobian call alone", "vm_speedup_jacobian_call", "x"),
+    ("dense numpy KKT solve (eq. 8)", "numpy_kkt_update_ms", "ms"),
+    ("update 104 / 13 segments", "segments_ratio_104_13", "x"),
+    ("UKF predict + update, points every 5 mm", "ukf_step_ms", "ms"),
+    ("tracking experiment, 600 frames, cases 1-5", "track_experiment_s", "s"),
+    ("  the same with 30 Hz and 1 Hz images", "track_experiment_two_rates_s", "s"),
+    ("reactive controller step, in a 10 cm run", "reactive_step_ms", "ms"),
+    ("  p95", "reactive_step_p95_ms", "ms"),
+    ("predictive step (rollout + QP, N = 10), in a run", "predictive_step_ms", "ms"),
+    ("  p95", "predictive_step_p95_ms", "ms"),
+    ("targeting run, 10 cm, MPC + UKF at 1 Hz, 1 kHz ruckig", "target_run_s", "s"),
+    ("  the same with reactive control", "reactive_run_s", "s"),
+    ("cold code generation + compile", "codegen_cold_s", "s"),
+    ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
+    ("  of which loading the model in process", "warm_start_in_process_s", "s"),
+]
+
+
 def _median_ms(fn: Callable[[], object], repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -216,38 +247,10 @@ def run_bench(quick: bool = False) -> dict:
 
 def format_table(res: dict) -> str:
     """Human-readable table of :func:`run_bench` results."""
-    rows = [
-        ("model update (geometry + cut path + solve)", "model_update_ms", "ms"),
-        ("  of which the compiled shape call", "shape_call_only_ms", "ms"),
-        ("tip Jacobian (6x6, AD through the solve)", "tip_jacobian_ms", "ms"),
-        ("  of which the compiled Jacobian call", "jacobian_call_only_ms", "ms"),
-        ("model update, CasADi VM", "vm_model_update_ms", "ms"),
-        ("tip Jacobian, CasADi VM", "vm_tip_jacobian_ms", "ms"),
-        ("shape call alone, CasADi VM", "vm_shape_call_ms", "ms"),
-        ("Jacobian call alone, CasADi VM", "vm_jacobian_call_ms", "ms"),
-        ("speed-up over VM, whole update", "vm_speedup_update", "x"),
-        ("speed-up over VM, whole Jacobian", "vm_speedup_jacobian", "x"),
-        ("speed-up over VM, shape call alone", "vm_speedup_shape_call", "x"),
-        ("speed-up over VM, Jacobian call alone", "vm_speedup_jacobian_call", "x"),
-        ("dense numpy KKT solve (eq. 8)", "numpy_kkt_update_ms", "ms"),
-        ("update 104 / 13 segments", "segments_ratio_104_13", "x"),
-        ("UKF predict + update, points every 5 mm", "ukf_step_ms", "ms"),
-        ("tracking experiment, 600 frames, cases 1-5", "track_experiment_s", "s"),
-        ("  the same with 30 Hz and 1 Hz images", "track_experiment_two_rates_s", "s"),
-        ("reactive controller step, in a 10 cm run", "reactive_step_ms", "ms"),
-        ("  p95", "reactive_step_p95_ms", "ms"),
-        ("predictive step (rollout + QP, N = 10), in a run", "predictive_step_ms", "ms"),
-        ("  p95", "predictive_step_p95_ms", "ms"),
-        ("targeting run, 10 cm, MPC + UKF at 1 Hz, 1 kHz ruckig", "target_run_s", "s"),
-        ("  the same with reactive control", "reactive_run_s", "s"),
-        ("cold code generation + compile", "codegen_cold_s", "s"),
-        ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
-        ("  of which loading the model in process", "warm_start_in_process_s", "s"),
-    ]
     lines = [f"mpc-needle bench: {NEEDLE} at {DEPTH_M * 100:.0f} cm, {res['segments']} segments "
              f"(medians; {res['machine']['cpus']} CPUs)", ""]
     lines.append(f"{'quantity':<46}{'value':>12}  {'target':<8}")
-    for label, key, unit in rows:
+    for label, key, unit in ROWS:
         val = res.get(key)
         txt = "n/a" if val is None else f"{val:.4g} {unit}"
         lines.append(f"{label:<46}{txt:>12}  {TARGETS.get(key, '')}")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ParameterError, check_finite, check_positive
+from ..errors import ParameterError, check_finite, check_positive, check_range
 from ..io.schema import Field, Table, describe, load_toml, read_toml, toml_file
 
 TIP_TYPES = ("bevel", "symmetric")
@@ -27,7 +27,7 @@ TIP_TYPES = ("bevel", "symmetric")
 KT_MAX = 1.0e6
 #: Highest polynomial order r of a needle segment.  The basis is built with
 #: scipy's ``PPoly.from_spline``, whose FITPACK evaluation supports low degrees
-#: only: orders 8 and 9 crash the interpreter (found by tests/test_properties.py).
+#: only: orders 8 and 9 crash the interpreter (found by tests/model/test_properties.py).
 MAX_ORDER = 7
 
 
@@ -222,13 +222,9 @@ class Discretisation:
         src = "discretisation"
         check_positive("segment_length_m", self.segment_length_m, src)
         check_positive("cut_segment_length_m", self.cut_segment_length_m, src)
-        if not isinstance(self.order, (int, np.integer)) or self.order < 3:
-            raise ParameterError("order", self.order, "integer r >= 3", src)
-        if self.order > MAX_ORDER:
-            raise ParameterError("order", self.order, f"integer 3 <= r <= {MAX_ORDER}", src)
-        if self.segments is not None and (not isinstance(self.segments, (int, np.integer))
-                                          or not 1 <= self.segments <= 400):
-            raise ParameterError("segments", self.segments, "integer 1 <= n <= 400", src)
+        check_range("order", self.order, 3, MAX_ORDER, src, integer=True)
+        if self.segments is not None:
+            check_range("segments", self.segments, 1, 400, src, integer=True)
 
     def segment_count(self, length_m: float) -> int:
         """Number of needle segments n for a needle of length ``length_m`` (m)."""

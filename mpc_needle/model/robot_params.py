@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import ParameterError
+from ..errors import ParameterError, check_range
 from ..io.schema import Field, Table, load_toml
 from .params import TEXT_FIELDS, located, resolve_file
 
@@ -38,8 +38,7 @@ class RobotParams:
 
     def __post_init__(self) -> None:
         src = f"robot {self.name!r}"
-        if not (math.isfinite(self.servo_rate_hz) and 10.0 <= self.servo_rate_hz <= 100_000.0):
-            raise ParameterError("servo_rate_hz", self.servo_rate_hz, "10 <= rate <= 100000 Hz", src)
+        check_range("servo_rate_hz", self.servo_rate_hz, 10.0, 100_000.0, src, unit="Hz")
         for field in ("max_velocity", "max_acceleration", "max_jerk"):
             v = getattr(self, field)
             if len(v) != 6 or not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in v):

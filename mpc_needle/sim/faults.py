@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ParameterError
+from ..errors import ParameterError, check_range
 from .frames import Frame
 from .random_streams import stream
 
@@ -75,16 +75,13 @@ class TrackingFaults:
         for every, length, name in ((self.dropout_every_s, self.dropout_s, "dropout"),
                                     (self.outlier_every_s, self.outlier_burst_s, "outlier_burst")):
             for field_name, v in ((f"{name.split('_')[0]}_every_s", every), (f"{name}_s", length)):
-                if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                    raise ParameterError(field_name, v, "a finite duration >= 0 (s)", src)
-            if every > 0 and not length < every:
-                raise ParameterError(f"{name}_s", length, f"0 <= duration < the period ({every:g} s)", src)
-        if not (math.isfinite(self.outlier_fraction) and 0 < self.outlier_fraction <= 1):
-            raise ParameterError("outlier_fraction", self.outlier_fraction, "0 < fraction <= 1", src)
+                check_range(field_name, v, 0.0, None, src, unit="s")
+            if every > 0:
+                check_range(f"{name}_s", length, 0.0, every, src, unit=f"s (less than the period, {every:g} s)",
+                            high_open=True)
+        check_range("outlier_fraction", self.outlier_fraction, 0.0, 1.0, src, low_open=True)
         for name in ("nonfinite_fraction", "spurious_fraction"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and 0 <= v <= 1):
-                raise ParameterError(name, v, "0 <= fraction <= 1", src)
+            check_range(name, getattr(self, name), 0.0, 1.0, src)
         lo, hi = self._pair("outlier_distance_m")
         if not 0 < lo <= hi <= 0.5:
             raise ParameterError("outlier_distance_m", self.outlier_distance_m, "0 < low <= high <= 0.5 m", src)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ParameterError
+from ..errors import ParameterError, check_range
 
 PROFILES = ("manual", "breathing", "still")
 #: Sampling rate of the stored profiles, Hz (linear interpolation in between).
@@ -82,8 +82,7 @@ def manual_profile(rng: np.random.Generator, duration_s: float, max_offset_m: fl
     MotionProfile
     """
     _check_duration(duration_s)
-    if not (isinstance(max_offset_m, (int, float)) and math.isfinite(max_offset_m) and 2e-3 <= max_offset_m <= 0.05):
-        raise ParameterError("max_offset_m", max_offset_m, "2e-3 <= max offset <= 0.05 m (moves are 2-6 mm)")
+    check_range("max_offset_m", max_offset_m, 2e-3, 0.05, "manual motion", unit="m (moves are 2-6 mm)")
     t = np.arange(0.0, duration_s + 0.5 / SAMPLE_RATE_HZ, 1.0 / SAMPLE_RATE_HZ)
     off = np.zeros((len(t), 3))
     end_active = duration_s if active_until_s is None else min(duration_s, active_until_s)
@@ -188,5 +187,4 @@ def make_profile(name: str, rng: np.random.Generator, duration_s: float, **kwarg
 
 
 def _check_duration(duration_s: float) -> None:
-    if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and 0 < duration_s <= 3600 * 24):
-        raise ParameterError("duration_s", duration_s, "0 < duration <= 86400 s")
+    check_range("duration_s", duration_s, 0.0, 86400.0, "motion profile", unit="s", low_open=True)

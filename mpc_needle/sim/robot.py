@@ -128,10 +128,12 @@ class Robot:
     def __init__(self, params: RobotParams, position: np.ndarray, rotation: np.ndarray) -> None:
         self.params = params
         self.dt = 1.0 / params.servo_rate_hz
-        self._otg = Ruckig(6, self.dt)
-        self._inp = InputParameter(6)
+        #: ruckig's online trajectory generator of the servo loop (``update(input, output)`` per tick).
+        self.generator = Ruckig(6, self.dt)
+        #: Its input (current and target state, limits); the servo loop passes each output back into it.
+        self.servo_input = InputParameter(6)
         self._out = OutputParameter(6)
-        inp = self._inp
+        inp = self.servo_input
         inp.control_interface = ControlInterface.Velocity
         inp.current_position = [0.0] * 6
         inp.current_velocity = [0.0] * 6
@@ -196,7 +198,7 @@ class Robot:
         if np.any(clipped != v):
             self._clipped += 1
         self.command = clipped
-        self._inp.target_velocity = clipped.tolist()
+        self.servo_input.target_velocity = clipped.tolist()
 
     def preview(self, command: np.ndarray, duration_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Where the base would go, without moving it: ``command`` for ``duration_s``, then a stop.
@@ -255,7 +257,7 @@ class Robot:
         # whole ticks up to the requested time, so that rounding does not accumulate
         self._goal_s += duration_s
         ticks = int(round((self._goal_s - self.time_s) / self.dt))
-        inp, out, dt = self._inp, self._out, self.dt
+        inp, out, dt = self.servo_input, self._out, self.dt
         px, py, pz = self.position.tolist()
         qw, qx, qy, qz = _quaternion(self.rotation)
         vel = self._vel.tolist()
@@ -313,7 +315,7 @@ class Robot:
     def _ruckig_tick(self) -> bool:
         """One ruckig update into the output parameter; False if it failed (error result or ``RuckigError``)."""
         try:
-            res = self._otg.update(self._inp, self._out)
+            res = self.generator.update(self.servo_input, self._out)
         except RuckigError:  # the Python binding raises on invalid input (e.g. a non-finite target)
             return False
         return res in (Result.Working, Result.Finished)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ParameterError
+from ..errors import check_range
 
 
 @dataclass(frozen=True)
@@ -37,10 +37,8 @@ class StereoTracker:
     spacing_m: float = 5e-3
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.noise_std_m) and 0 <= self.noise_std_m <= 0.01):
-            raise ParameterError("noise_std_m", self.noise_std_m, "0 <= noise <= 0.01 m", "tracker")
-        if not (math.isfinite(self.spacing_m) and 1e-4 <= self.spacing_m <= 0.05):
-            raise ParameterError("spacing_m", self.spacing_m, "1e-4 <= spacing <= 0.05 m", "tracker")
+        check_range("noise_std_m", self.noise_std_m, 0.0, 0.01, "tracker", unit="m")
+        check_range("spacing_m", self.spacing_m, 1e-4, 0.05, "tracker", unit="m")
 
     def arc_lengths(self, length_m: float, free_length_m: float) -> np.ndarray:
         """Arc lengths from the base (m) of the tracked points: every ``spacing_m`` from the tip, inserted part only.

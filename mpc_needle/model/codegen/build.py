@@ -79,17 +79,17 @@ CFLAGS = ("-O1", "-fPIC", "-shared", "-fno-fast-math")
 _LIBS = ("-lm",)
 
 #: Options of :class:`casadi.CodeGenerator`; part of the cache key.
-_CODEGEN_OPTIONS = {"with_header": False}
+CODEGEN_OPTIONS = {"with_header": False}
 
 #: Version of the entry layout (file names, manifest fields, symbol names looked
 #: up on load); part of the cache key.  Bump it when any of these changes.
-_FORMAT = 2
+ENTRY_FORMAT = 2
 
 #: Modules whose source is hashed into the cache key: they write the expressions,
 #: hence the generated C.  This module is deliberately not among them: what it
 #: contributes to a library is the code-generator options, the compiler command
 #: (compiler identity, CFLAGS, _LIBS) and the entry layout, and each of those is
-#: hashed explicitly (_CODEGEN_OPTIONS, _compiler_id, CFLAGS, _LIBS, _FORMAT).  The
+#: hashed explicitly (CODEGEN_OPTIONS, _compiler_id, CFLAGS, _LIBS, ENTRY_FORMAT).  The
 #: rest of this file (locking, fault detection, fallbacks, warnings) does not
 #: change a library, and hashing it would make every edit of that plumbing
 #: recompile every cached layout (~40 s each).
@@ -100,6 +100,16 @@ _COMPILE_TIMEOUT_S = 1800
 
 _warned: set[str] = set()  # messages already warned about in this process
 _failed: dict[str, str] = {}  # cache entry -> why its build failed in this process (not retried)
+
+
+def forget_process_state() -> None:
+    """Forget the warnings already given and the builds that failed in this process.
+
+    Each fault is otherwise warned about once per process, and a failed build is not retried; a
+    process that changes its compiler or cache (a test, a long-lived service) calls this to start afresh.
+    """
+    _warned.clear()
+    _failed.clear()
 
 
 class CodegenWarning(UserWarning):
@@ -220,7 +230,7 @@ def cache_key(layout: ShapeLayout, compiler: str | None) -> str:
         20 hexadecimal digits; the name of the entry directory.
     """
     h = hashlib.sha256()
-    h.update(f"entry format {_FORMAT}\n".encode())
+    h.update(f"entry format {ENTRY_FORMAT}\n".encode())
     h.update(repr(layout).encode())
     import scipy
 
@@ -229,7 +239,7 @@ def cache_key(layout: ShapeLayout, compiler: str | None) -> str:
     here = Path(__file__).resolve().parent
     for name in _SOURCES:
         h.update((here / name).read_bytes())
-    h.update(repr(sorted(_CODEGEN_OPTIONS.items())).encode())
+    h.update(repr(sorted(CODEGEN_OPTIONS.items())).encode())
     if compiler:
         h.update(_compiler_id(compiler).encode())
     h.update(" ".join(CFLAGS + _LIBS).encode())
@@ -402,7 +412,7 @@ def _build(entry: Path, layout: ShapeLayout, compiler: str) -> None:
         funs = build_functions(layout)
         src, out = tmp / "model.c", tmp / "model.so"
         try:
-            gen = ca.CodeGenerator("model.c", dict(_CODEGEN_OPTIONS))
+            gen = ca.CodeGenerator("model.c", dict(CODEGEN_OPTIONS))
             gen.add(funs["shape"])
             gen.add(funs["tip_jacobian"])
             gen.generate(str(tmp) + os.sep)
@@ -422,7 +432,7 @@ def _build(entry: Path, layout: ShapeLayout, compiler: str) -> None:
         # path, so a rebuilt library must not reuse the name of one already loaded
         name = f"model-{tmp.name[len('build-'):]}.so"
         meta = {"sha256": _sha(out), "library": name, "layout": repr(layout), "compiler": _compiler_id(compiler),
-                "cflags": list(CFLAGS), "casadi": ca.__version__, "format": _FORMAT,
+                "cflags": list(CFLAGS), "casadi": ca.__version__, "format": ENTRY_FORMAT,
                 "built": time.strftime("%Y-%m-%dT%H:%M:%S")}
         try:
             os.replace(src, entry / "model.c")

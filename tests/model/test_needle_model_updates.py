@@ -7,14 +7,14 @@ import pytest
 from mpc_needle import run_steps
 
 
-def _inserted(make_chiba, depth=0.05):
+def inserted_model(make_chiba, depth=0.05):
     model = make_chiba()
     run_steps(model, f"insert:{depth}")
     return model
 
 
 def test_points_for_offsets_matches_points_at(make_chiba):
-    model = _inserted(make_chiba)
+    model = inserted_model(make_chiba)
     arcs = np.linspace(model.state.free_length_m, model.needle.length_m, 7)
     offs = np.array([[0.0, 0.0, 0.0], [1e-3, -2e-3, 0.0], [-3e-3, 5e-4, 0.0]])
     batch = model.points_for_offsets(arcs, offs)
@@ -29,7 +29,7 @@ def test_points_for_offsets_matches_points_at(make_chiba):
 
 
 def test_refresh_equals_peek_and_keeps_the_cut_path(make_chiba):
-    model = _inserted(make_chiba)
+    model = inserted_model(make_chiba)
     p, R = model.position, model.rotation
     model.update(p + 3e-4 * R[:, 2], R)  # advancing: the open piece is in use
     nodes = model.cut_path.count
@@ -42,7 +42,7 @@ def test_refresh_equals_peek_and_keeps_the_cut_path(make_chiba):
 
 
 def test_snapshot_restore_reproduces_the_future_bitwise(make_chiba):
-    model = _inserted(make_chiba)
+    model = inserted_model(make_chiba)
     p, R = model.position, model.rotation
     snap = model.snapshot()
     first = model.update(p + 0.01 * R[:, 2], R).control.copy()
@@ -79,7 +79,7 @@ def test_correct_cut_end_moves_the_end_to_the_measured_tip(make_chiba):
 
 
 def test_correct_cut_end_is_a_no_op_after_withdrawal(make_chiba):
-    model = _inserted(make_chiba, 0.03)
+    model = inserted_model(make_chiba, 0.03)
     R = model.rotation
     model.update(model.position - 5e-3 * R[:, 2], R)
     l, P = model.cut_path_points()

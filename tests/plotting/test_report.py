@@ -5,10 +5,10 @@ from dataclasses import replace
 import pytest
 
 from mpc_needle.cli import main
-from mpc_needle.plotting.distributions import plot_error_distribution
-from mpc_needle.plotting.report import make_report
 from mpc_needle.experiments.targeting import run_targeting
 from mpc_needle.experiments.targeting_settings import TargetingSettings
+from mpc_needle.plotting.distributions import plot_error_distribution
+from mpc_needle.plotting.report import make_report
 
 SHORT = replace(TargetingSettings(controller="reactive", motion="manual", seed=1), target_depth_m=0.02,
                 target_lateral_m=0.002)

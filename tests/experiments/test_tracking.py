@@ -8,9 +8,8 @@ import pytest
 
 from mpc_needle.cli import main
 from mpc_needle.experiments.tracking import run_tracking
-from mpc_needle.experiments.tracking_result import summarise
+from mpc_needle.experiments.tracking_result import save_tracking, summarise
 from mpc_needle.experiments.tracking_settings import TrackingSettings
-from mpc_needle.experiments.tracking_result import save_tracking
 
 SHORT = TrackingSettings(seed=3, insertion_depth_m=0.04, rates_hz=(30.0, 1.0))
 

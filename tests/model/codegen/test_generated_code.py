@@ -6,7 +6,7 @@ import pytest
 from mpc_needle import NeedleModel, run_steps
 from mpc_needle.model.reference_kkt import solve_kkt
 
-from conftest import rotation_about
+from ...helpers import rotation_about
 
 
 @pytest.fixture(scope="module")

@@ -33,7 +33,7 @@ from mpc_needle.model.codegen.layout import ShapeLayout
 TINY = ShapeLayout(segments=2, order=3, regular_points=4, open_points=4, open_segments=2)
 
 #: The directory holding the package under test, for child processes.
-PACKAGE_ROOT = Path(codegen.__file__).resolve().parents[1]
+PACKAGE_ROOT = Path(codegen.__file__).resolve().parents[3]
 #: The system temporary directory (the tests redirect tempfile.tempdir).
 SYSTEM_TMP = tempfile.gettempdir()
 NOBODY = 65534
@@ -109,8 +109,7 @@ class Pristine:
 @pytest.fixture(autouse=True)
 def _isolated(monkeypatch, tmp_path):
     """Fresh warning/failure memory, the system compiler, and a private temp dir per test."""
-    monkeypatch.setattr(codegen, "_warned", set())
-    monkeypatch.setattr(codegen, "_failed", {})
+    codegen.forget_process_state()
     monkeypatch.delenv("CC", raising=False)
     monkeypatch.delenv("MPC_NEEDLE_NO_COMPILE", raising=False)
     (tmp_path / "tmp").mkdir()
@@ -161,10 +160,10 @@ def test_key_depends_on_what_determines_the_library(monkeypatch):
     assert key == codegen.cache_key(TINY, None)
     assert key != codegen.cache_key(other, None)
     # codegen.py is not hashed (see _SOURCES); what it contributes to a library is
-    monkeypatch.setattr(codegen, "_FORMAT", codegen._FORMAT + 1)
+    monkeypatch.setattr(codegen, "ENTRY_FORMAT", codegen.ENTRY_FORMAT + 1)
     assert codegen.cache_key(TINY, None) != key
     monkeypatch.undo()
-    monkeypatch.setattr(codegen, "_CODEGEN_OPTIONS", {"with_header": True})
+    monkeypatch.setattr(codegen, "CODEGEN_OPTIONS", {"with_header": True})
     assert codegen.cache_key(TINY, None) != key
     monkeypatch.undo()
     monkeypatch.setattr(codegen, "CFLAGS", codegen.CFLAGS + ("-g",))

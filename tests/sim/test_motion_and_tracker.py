@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from mpc_needle.sim.tracker import StereoTracker
 from mpc_needle.errors import ParameterError
 from mpc_needle.sim.motion_profiles import breathing_profile, make_profile, manual_profile
 from mpc_needle.sim.phantom import STIFFNESS_FLOOR, Phantom, PhantomSettings
+from mpc_needle.sim.tracker import StereoTracker
 
 
 def test_manual_profile_is_seeded_smooth_and_bounded():

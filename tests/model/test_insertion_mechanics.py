@@ -7,7 +7,6 @@ from mpc_needle import NeedleModel, TissueParams, load_needle, load_tissue, run_
 from mpc_needle.model.insertion import SCENARIOS
 
 
-
 def _points(m):
     return m.points(np.linspace(0.0, m.needle.length_m, 200))
 

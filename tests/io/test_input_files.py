@@ -13,14 +13,14 @@ import pytest
 
 from mpc_needle.cli import build_parser, main
 from mpc_needle.errors import ParameterError
-from mpc_needle.model.params import NEEDLE_SCHEMA, TISSUE_SCHEMA, load_needle, load_tissue, models_dir
-from mpc_needle.model.robot_params import ROBOT_SCHEMA, load_robot
 from mpc_needle.experiments.scenario import SCENARIO_SCHEMA, load_scenario
-from mpc_needle.io.schema import MAX_FILE_BYTES, Field, Table, to_markdown, validate
 from mpc_needle.experiments.sweep_spec import SWEEP_SCHEMA, load_sweep
 from mpc_needle.experiments.targeting_settings import TargetingSettings
+from mpc_needle.io.schema import MAX_FILE_BYTES, Field, Table, to_markdown, validate
+from mpc_needle.model.params import NEEDLE_SCHEMA, TISSUE_SCHEMA, load_needle, load_tissue, models_dir
+from mpc_needle.model.robot_params import ROBOT_SCHEMA, load_robot
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SIMS = ROOT / "sims"
 MODELS = models_dir()
 LOADERS = {"needle": load_needle, "tissue": load_tissue, "robot": load_robot, "scenario": load_scenario,
@@ -367,21 +367,21 @@ def test_markdown_rendering(schema):
 # mpc-needle target --scenario
 
 
-def _target_settings(argv):
-    from mpc_needle.cli import _target_settings
+def target_settings(argv):
+    from mpc_needle.cli import target_settings
 
-    return _target_settings(build_parser().parse_args(["target", *argv]))
+    return target_settings(build_parser().parse_args(["target", *argv]))
 
 
 def test_target_scenario_and_command_line_overrides():
     breathing = str(SIMS / "scenarios" / "breathing-1hz.toml")
-    assert _target_settings([]) == TargetingSettings()
-    s = _target_settings(["--scenario", breathing])
+    assert target_settings([]) == TargetingSettings()
+    s = target_settings(["--scenario", breathing])
     assert s == load_scenario(breathing)
-    s = _target_settings(["--scenario", breathing, "--seed", "4", "--no-ukf", "--controller", "reactive"])
+    s = target_settings(["--scenario", breathing, "--seed", "4", "--no-ukf", "--controller", "reactive"])
     assert (s.seed, s.ukf, s.controller, s.rate_hz, s.motion, s.motion_model) == (4, False, "reactive", 1.0,
                                                                                   "breathing", "periodic")
-    assert _target_settings(["--scenario", breathing, "--rate", "30", "--motion", "still"]).rate_hz == 30.0
+    assert target_settings(["--scenario", breathing, "--rate", "30", "--motion", "still"]).rate_hz == 30.0
 
 
 def test_target_with_a_bad_scenario_exits_2_naming_the_file_and_field(tmp_path, capsys):

@@ -4,7 +4,7 @@ import numpy as np
 
 from mpc_needle import Discretisation, NeedleModel, TissueParams, run_steps
 
-from analytic import winkler_partly_embedded
+from .analytic import winkler_partly_embedded
 
 KT = 3203.0
 SHIFT = 1e-3

@@ -11,8 +11,9 @@ from mpc_needle.experiments.sweep import run_sweep
 from mpc_needle.experiments.sweep_results import read_results, summarise_rows
 from mpc_needle.experiments.sweep_spec import load_sweep
 
-SIMS = Path(__file__).resolve().parents[1] / "sims"
-TIMING = ("seconds", "controller_ms_median")  # wall-clock fields, not results
+from .helpers import TIMING
+
+SIMS = Path(__file__).resolve().parents[2] / "sims"
 
 
 def _spec(tmp_path, text, name="s.toml"):

@@ -1,0 +1,1 @@
+"""Tests of mpc_needle, laid out like the package (one directory per subpackage)."""

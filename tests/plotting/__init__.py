@@ -1,0 +1,1 @@
+"""Tests of ``mpc_needle.plotting``."""
