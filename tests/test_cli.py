@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+from mpc_needle import run_steps
 from mpc_needle.cli import main
 
 
@@ -31,10 +32,53 @@ def test_shape_json_contract(capsys):
     assert out["inserted_length_m"] + out["free_length_m"] == pytest.approx(0.126)
 
 
-def test_shape_plot(tmp_path):
+def test_shape_plot_draws_the_run(tmp_path, monkeypatch, make_chiba):
+    """``shape --plot``: the figure the command draws holds its run's numbers, and the file is that figure."""
+    import matplotlib.image as mpimg
+
+    import mpc_needle.plotting.shape as shape_plots
+
+    drawn, plot_shape = [], shape_plots.plot_shape
+
+    def keep(record, **kw):
+        fig = plot_shape(record, **kw)
+        drawn.append(fig)
+        return fig
+
+    monkeypatch.setattr(shape_plots, "plot_shape", keep)
     f = tmp_path / "s.png"
     assert main(["shape", "--steps", "insert:0.03", "--plot", str(f)]) == 0
-    assert f.stat().st_size > 10_000
+    (fig,) = drawn
+    # the same run made here (the defaults: chiba-22g, bevel toward +y, gelatin, 1 cm / order 3): the same
+    # compiled functions on the same inputs, so the figure's numbers are these to the last bit
+    ref = run_steps(make_chiba(), "insert:0.03")
+    pts, cut = ref.final_points_m * 1e3, ref.cut_path_m * 1e3  # mm
+    assert fig.get_suptitle() == "chiba-22g, bevel tip, K_T = 3203 N/m², steps insert:0.03"
+    ax_xz, ax_yz, ax_d = fig.axes
+    for ax, c, name in ((ax_xz, 0, "x"), (ax_yz, 1, "y")):
+        assert (ax.get_xlabel(), ax.get_ylabel()) == ("z (mm)", f"{name} (mm)")
+        needle, path, surface = ax.lines
+        np.testing.assert_array_equal(needle.get_xdata(), pts[:, 2])
+        np.testing.assert_array_equal(needle.get_ydata(), pts[:, c])
+        np.testing.assert_array_equal(path.get_xdata(), cut[:, 2])
+        np.testing.assert_array_equal(path.get_ydata(), cut[:, c])
+        assert list(surface.get_xdata()) == [0.0, 0.0]  # the surface z = 0, a vertical line
+        assert [t.get_text() for t in ax.get_legend().get_texts()] == ["needle chiba-22g", "rest cut path"]
+        lo, hi = ax.get_xlim()
+        assert lo <= -96.0 and hi >= 30.0  # base at z = 30 - 126 mm, tip at 30 mm: the whole needle is shown
+    # the bevel bends the tip toward +y, not x, and the view's limits show it
+    assert pts[-1, 0] == 0.0 and 0.1 < pts[-1, 1] <= ax_yz.get_ylim()[1]
+    assert (ax_d.get_xlabel(), ax_d.get_ylabel()) == ("tip depth (mm)", "tip deflection from initial axis (mm)")
+    (curve,) = ax_d.lines
+    np.testing.assert_array_equal(curve.get_xdata(), ref.depth_m * 1e3)
+    # deflection = distance from the initial axis, the z axis: |(x, y)| of the recorded tips (to round-off)
+    np.testing.assert_allclose(curve.get_ydata(), np.hypot(ref.tip_m[:, 0], ref.tip_m[:, 1]) * 1e3, rtol=0,
+                               atol=1e-12)
+    assert len(curve.get_xdata()) == 31 and curve.get_xdata()[-1] <= ax_d.get_xlim()[1]  # start + every mm
+    # the file is a PNG of that figure: 12 x 4 in at the command's 120 dpi, and not blank (a white image has
+    # pixel std 0; this one 0.15)
+    img = mpimg.imread(f)
+    assert img.shape == (480, 1440, 4) and img[..., :3].std() > 0.05
 
 
 @pytest.mark.parametrize("args, needle_text", [

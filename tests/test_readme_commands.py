@@ -88,3 +88,10 @@ def test_every_example_runs_as_printed(line, tmp_path):
     proc = _run(line, tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr
+
+
+def test_the_cli_docstring_lists_every_command():
+    import mpc_needle.cli as cli
+
+    listed = set(re.findall(r"^\* ``([a-z-]+)``", cli.__doc__, flags=re.M))
+    assert listed == set(build_parser().subcommands)

@@ -3,6 +3,11 @@
 import json
 from dataclasses import replace
 
+import matplotlib.image as mpimg
+import numpy as np
+
+from mpc_needle.experiments.targeting import run_targeting
+
 from .helpers import SHORT
 
 
@@ -27,7 +32,37 @@ def test_compare_writes_markdown_and_json(tmp_path, tracking_functions):
     assert "| still | reactive | on | 30 Hz |" in text and "| still | reactive | off | 30 Hz |" in text
     data = json.loads(paths[1].read_text())
     assert data["configurations"][0]["limits_respected"] is True
-    assert paths[2].name == "fig5_still.png" and paths[2].stat().st_size > 10_000
+    # the saved figure is a PNG of the Fig. 5 figure: 8 x 4.5 in at 110 dpi
+    assert paths[2].name == "fig5_still.png" and mpimg.imread(paths[2]).shape == (495, 880, 4)
+    _check_fig5(res, tracking_functions)
+
+
+def _check_fig5(res, tracking_functions):
+    """The Fig. 5 figure of a comparison of the reactive law, UKF on and off, 30 Hz, still tissue (SHORT)."""
     from mpc_needle.plotting.comparison import plot_fig5
-    ax = plot_fig5(res, "still").axes[0]
-    assert ax.get_xlabel() == "tip depth (mm)" and len(ax.lines) == 4  # model + measured, two configurations
+
+    fig = plot_fig5(res, "still")
+    assert res.plot(motion="still").axes[0].get_title() == fig.axes[0].get_title()  # the result's own .plot()
+    (ax,) = fig.axes
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("tip depth (mm)", "distance tip axis – target (mm)")
+    assert ax.get_ylim() == (0.0, 10.0) and "still motion" in ax.get_title()
+    # per configuration, in key order (UKF off, then on): the model's curve (labelled) and the measured one (thin,
+    # same colour, not in the legend)
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["reactive, UKF off, 30 Hz (model)",
+                                                                   "reactive, UKF on, 30 Hz (model)"]
+    assert len(ax.lines) == 4
+    for (model, measured), ukf in zip(zip(ax.lines[::2], ax.lines[1::2]), (False, True)):
+        ser = res.series[("still", "reactive", ukf, 30.0)]
+        assert measured.get_color() == model.get_color() and measured.get_linewidth() < model.get_linewidth()
+        for line, key in ((model, "axis_distance_model_m"), (measured, "axis_distance_measured_m")):
+            np.testing.assert_array_equal(line.get_xdata(), ser["depth_m"] * 1e3)  # mm
+            np.testing.assert_array_equal(line.get_ydata(), ser[key] * 1e3)
+        # the curve ends where the run stops: the model tip at the 30 mm target depth (within one 1/30 s period
+        # at 2 mm/s, 0.067 mm)
+        assert 30.0 <= model.get_xdata()[-1] < 30.0 + 2.0 / 30
+    # and the series are those of the trial itself: the same run made here directly gives the same numbers
+    # (deterministic: same seed, same settings, same code; bitwise)
+    direct = run_targeting(replace(SHORT, controller="reactive", ukf=False), functions=tracking_functions).series
+    for line, key in zip(ax.lines[:2], ("axis_distance_model_m", "axis_distance_measured_m")):
+        np.testing.assert_array_equal(line.get_xdata(), direct["depth_m"] * 1e3)
+        np.testing.assert_array_equal(line.get_ydata(), direct[key] * 1e3)

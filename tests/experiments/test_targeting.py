@@ -1,12 +1,16 @@
 """Closed-loop targeting in still tissue (the paper's scenario, both controllers) and the ``target`` command line."""
 
 import json
+from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from mpc_needle.cli import main
 from mpc_needle.experiments.targeting import run_targeting
 from mpc_needle.experiments.targeting_settings import TargetingSettings
+
+from .helpers import SHORT
 
 
 @pytest.mark.parametrize("controller", ["reactive", "predictive"])
@@ -24,6 +28,35 @@ def test_still_tissue_target_reached_within_half_a_millimetre(controller, tracki
     else:  # the reactive law stays within the tissue-stretch bound here: the guard never changes a command
         assert s["stretch_limited_steps"] == 0 and s["max_model_stretch_mm"] < s["stretch_bound_mm"]
     json.dumps(s, allow_nan=False)
+
+
+def test_reactive_closed_loop_converges_on_a_still_straight_case(tracking_functions):
+    """Reactive law, still tissue, no UKF, target 3 cm deep and 2 mm off the initial axis (SHORT, seed 0)."""
+    r = run_targeting(replace(SHORT, controller="reactive", ukf=False), functions=tracking_functions)
+    assert r.end_reason == "target depth reached"
+    s = r.series
+    after = s["depth_m"] >= 0.01  # after the first centimetre
+    e = s["axis_distance_model_m"][after]
+    assert e[0] > 1e-3  # the bevel has pulled the tip axis away meanwhile (1.2 mm): something to correct
+    # Without the UKF the model is driven by odometry only: no camera noise reaches what the controller steers,
+    # so the distance from the target to the model tip's axis is a deterministic function of the robot's path,
+    # and the law (tip velocity aimed at the target) shrinks it at every control period: strictly, no
+    # tolerance (the smallest decrease measured is 0.8 µm per period)
+    assert np.all(np.diff(e) < 0)
+    # and it converges: at the target depth the axis passes within 10 µm of the target (1 % of the 1 mm reach
+    # tolerance; measured 0.2 µm)
+    assert e[-1] < 1e-5
+    # at the nominal speed: the model tip closes in on the target at 2 mm/s.  Taken over windows of 3 control
+    # periods, which are exactly 100 ticks of the 1 kHz servo (a 1/30 s period gets 33, 33 or 34 ticks: per
+    # period the rate alternates 1.98 / 2.04 mm/s), while the tip is more than 0.5 mm from the target (closer,
+    # the distance falls slower than the speed as the tip passes beside it).  Measured 1.9978-2.0003 mm/s; 1 %
+    # allowed for ruckig's lag behind a command that turns a little every period
+    dist = np.linalg.norm(r.target_m - s["model_tips_m"][after], axis=1)
+    dist = dist[: np.argmax(dist < 0.5e-3)]
+    rate = -np.diff(dist[::3]) / (3 / SHORT.control_rate_hz)
+    assert len(rate) > 50 and np.all(np.abs(rate - 2e-3) < 0.01 * 2e-3)
+    # the true tip (the phantom: its own K_T and finer model) ends within the 1 mm reach tolerance
+    assert r.reached
 
 
 def test_target_cli_json(capsys):

@@ -8,7 +8,7 @@ import pytest
 
 from mpc_needle.cli import main
 from mpc_needle.experiments.tracking import run_tracking
-from mpc_needle.experiments.tracking_result import save_tracking, summarise
+from mpc_needle.experiments.tracking_result import PAPER_TABLE_II, rate_key, save_tracking, summarise
 from mpc_needle.experiments.tracking_settings import TrackingSettings
 
 SHORT = TrackingSettings(seed=3, insertion_depth_m=0.04, rates_hz=(30.0, 1.0))
@@ -112,6 +112,54 @@ def test_case_ordering_over_ten_seeds(tracking_functions):
         r = run_tracking(replace(SHORT, seed=seed, rates_hz=(30.0,)), cases=(2, 3, 5), functions=tracking_functions)
         e = {c: r.runs[(c, 30.0)].position_error_m.mean() for c in (2, 3, 5)}
         assert e[5] < e[3] < e[2], (seed, e)
+
+
+#: Seeds pooled for Table II, like the paper's three insertions (one 10 cm insertion each, about 4.5 s).
+TABLE_SEEDS = (0, 1, 2, 3)
+
+
+def _check_table_ii(summary):
+    """The simulated Table II against the paper's (mean, std in mm per case and imaging rate).
+
+    Tolerance: the paper's own std.  The simulation is not the paper's lab (its motion is a drawn manual profile,
+    its K_T drawn per seed, its cameras and tracker idealised), so its means cannot be expected to agree to within
+    the paper's sampling error; the paper's std is the frame-to-frame spread that the motion alone gives the
+    error in its three insertions, the scale by which another motion may move the mean.  Measured over seeds
+    0-3: every mean within 0.70 std of the paper's (largest: case 4, 30 Hz, 0.39 vs 0.6 ± 0.3 mm; case 3, 1 Hz
+    prediction, 3.5 vs 2.4 ± 1.7 mm); on seed 2 alone within 0.80 std.  The UKF left out (case 4 becomes case
+    2: 5.7 mm against 0.6 ± 0.3) or the cut-end correction left out (case 3 becomes case 2: 5.7 mm against 2.1 ±
+    1.6) is far outside.
+    """
+    cases = summary["cases"]
+    for case, rates in PAPER_TABLE_II.items():
+        for rate, paper in rates.items():
+            row = cases[str(case)][rate_key(rate)]
+            for name, (mean, std) in zip(("position_error_mm", "prediction_error_mm"), paper):
+                sim = row[name][0]
+                assert abs(sim - mean) <= std, (case, rate, name, sim, mean, std)
+    pos = {(c, r): cases[str(c)][rate_key(r)]["position_error_mm"][0] for c in range(1, 6) for r in (30, 1)}
+    # the paper's ordering: the more the model is updated from images, the smaller the error; at 30 Hz
+    # 5 < 4 < 3 < 2 (paper 0.4 < 0.6 < 2.1 < 6.1; simulated 0.36 < 0.39 < 2.1 < 5.7).  At 1 Hz the cut-end
+    # correction adds little to the UKF in the simulation (0.77 vs 0.78 mm pooled, either way per seed), so
+    # there only 4 < 3 < 2 and 5 < 3
+    assert pos[5, 30] < pos[4, 30] < pos[3, 30] < pos[2, 30]
+    assert pos[4, 1] < pos[3, 1] < pos[2, 1] and pos[5, 1] < pos[3, 1]
+    # one image a second: the estimate is up to 1 s old and the tissue moves by mm in that time, so the UKF
+    # cases' error is clearly larger than at 30 Hz (paper 1.5 and 1.75 x, simulated 2.0 and 2.1 x pooled and
+    # 1.8 and 1.9 x on seed 2); 1.3 x asks for that growth (images at 30 Hz in the "1 Hz" run would give 1.0 x)
+    for case in (4, 5):
+        assert pos[case, 1] > 1.3 * pos[case, 30], (case, pos[case, 1], pos[case, 30])
+
+
+@pytest.mark.slow
+def test_table_ii_magnitudes_pooled_over_four_seeds(tracking_functions):
+    results = [run_tracking(TrackingSettings(seed=s), functions=tracking_functions) for s in TABLE_SEEDS]
+    _check_table_ii(summarise(results))
+
+
+def test_table_ii_magnitudes_on_one_seed(tracking_functions):
+    """The cheap variant of test_table_ii_magnitudes_pooled_over_four_seeds: one full insertion, seed 2."""
+    _check_table_ii(summarise([run_tracking(TrackingSettings(seed=2), functions=tracking_functions)]))
 
 
 def test_breathing_with_the_periodic_model_runs_the_predictive_path(tracking_functions):

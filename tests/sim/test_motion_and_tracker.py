@@ -1,5 +1,7 @@
 """The plant's inputs: motion profiles, the stereo tracker and the drawn phantom."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -62,10 +64,89 @@ def test_tracker_points_and_noise():
         StereoTracker(noise_std_m=-1.0)
 
 
-def test_phantom_is_not_the_estimator_model(tracking_functions):
-    ph = Phantom(PhantomSettings(motion="still", duration_s=5.0), seed=4, functions=tracking_functions[1])
-    again = Phantom(PhantomSettings(motion="still", duration_s=5.0), seed=4, functions=ph.model.functions)
-    assert ph.draw.stiffness_n_per_m2 == again.draw.stiffness_n_per_m2 >= STIFFNESS_FLOOR
-    assert ph.draw.stiffness_n_per_m2 != 3202.0
-    assert ph.model.layout.segments == 26 and ph.model.layout.order == 5
-    assert ph.model.discretisation.cut_segment_length_m == 5e-4
+def _estimator_and_plant_settings():
+    from mpc_needle.experiments.tracking_settings import TrackingSettings
+    return TrackingSettings()  # the tracking experiment: its estimator model and its plant
+
+
+def test_phantom_is_finer_than_the_estimator_model(tracking_functions):
+    from mpc_needle.estimation.factory import estimator_model
+    from mpc_needle.model.params import load_needle
+
+    ts = _estimator_and_plant_settings()
+    needle = load_needle(ts.phantom.needle)
+    est = estimator_model(needle, ts.phantom.tissue, ts.phantom.bevel_direction, ts.model_stiffness_n_per_m2,
+                          ts.discretisation, tracking_functions[0])
+    ph = Phantom(ts.phantom, seed=4, functions=tracking_functions[1])
+    assert ph.needle == est.needle and ph.needle.tip == "bevel"  # the same physical needle
+    # README: the plant has 5 mm segments of order 5 and a 0.5 mm cut path, the estimator 1 cm, order 3, 1 mm
+    assert ts.phantom.discretisation == PhantomSettings().discretisation
+    pd, ed = ph.model.discretisation, est.discretisation
+    assert (pd.segment_length_m, pd.order, pd.cut_segment_length_m) == (0.005, 5, 0.5e-3)
+    assert (ed.segment_length_m, ed.order, ed.cut_segment_length_m) == (0.01, 3, 1e-3)
+    # so the plant's spline has twice the segments (ceil(126 mm / 5 mm) against ceil(126 / 10)), each of a
+    # higher order, and its layout is another compiled function
+    assert (ph.model.layout.segments, est.layout.segments) == (26, 13)
+    assert (ph.model.layout.order, est.layout.order) == (5, 3)
+    assert ph.model.functions is not est.functions and ph.model.layout != est.layout
+    assert ph.draw.discretisation == {"segment_length_m": 0.005, "order": 5, "cut_segment_length_m": 0.5e-3,
+                                      "segments": 26}
+
+
+def test_phantom_stiffness_follows_the_truncated_spread_of_the_tissue_file(tracking_functions):
+    from scipy.stats import kstest, truncnorm
+
+    from mpc_needle.model.params import load_tissue
+
+    layer = load_tissue("gelatin-phantom").layers[0]
+    mu, sigma = layer.stiffness_n_per_m2, layer.stiffness_std_n_per_m2
+    assert (mu, sigma, STIFFNESS_FLOOR) == (3203.0, 1614.0, 500.0)  # the paper's 3203 ± 1614 N/m², cut at 500
+    settings = PhantomSettings(motion="still", duration_s=1.0)
+    n = 2000
+    kt = np.array([Phantom(settings, seed=s, functions=tracking_functions[1]).draw.stiffness_n_per_m2
+                   for s in range(n)])
+    # the same seed draws the same phantom, and its model carries the drawn K_T
+    again = Phantom(settings, seed=7, functions=tracking_functions[1])
+    assert again.draw.stiffness_n_per_m2 == kt[7] and list(again.tissue.stiffnesses) == [kt[7]]
+    # a normal truncated below the floor: never at or under it (a clip would pile 4.7 % of the draws on it)
+    assert kt.min() > STIFFNESS_FLOOR
+    ref = truncnorm((STIFFNESS_FLOOR - mu) / sigma, np.inf, loc=mu, scale=sigma)  # mean 3369, std 1459 N/m²
+    # sample mean and std within 4 standard errors (two-sided 6e-5 chance for a correct draw): SE of the
+    # mean σ/√n = 33 N/m²; SE of the std √((m4/σ⁴ - 1) / (4 n)) σ = 22 N/m² with the truncated normal's
+    # kurtosis (measured 0.1 and 0.4 SE off; a draw clipped at the floor would be 4.8 SE low in mean)
+    se_mean = ref.std() / np.sqrt(n)
+    kurtosis = ref.stats(moments="k") + 3.0
+    se_std = ref.std() * np.sqrt((kurtosis - 1.0) / (4 * n))
+    assert abs(kt.mean() - ref.mean()) < 4 * se_mean
+    assert abs(kt.std(ddof=1) - ref.std()) < 4 * se_std
+    # and its shape: Kolmogorov-Smirnov against the truncated normal's CDF, p > 1e-4 (measured 0.55; a draw
+    # clipped at the floor instead of truncated gives 1e-5)
+    assert kstest(kt, ref.cdf).pvalue > 1e-4
+
+
+def test_phantom_at_the_estimators_stiffness_still_predicts_another_tip(tracking_functions):
+    """Model mismatch beyond K_T: at the estimator's own K_T (3202 N/m²) the plant's tip after 5 cm differs."""
+    from mpc_needle import Discretisation, NeedleModel, run_steps
+    from mpc_needle.estimation.factory import estimator_model
+
+    ts = _estimator_and_plant_settings()
+    ph = Phantom(replace(ts.phantom, motion="still", duration_s=1.0, stiffness_n_per_m2=ts.model_stiffness_n_per_m2),
+                 seed=0, functions=tracking_functions[1])
+    est = estimator_model(ph.needle, ts.phantom.tissue, ts.phantom.bevel_direction, ts.model_stiffness_n_per_m2,
+                          ts.discretisation, tracking_functions[0])
+    assert list(ph.tissue.stiffnesses) == list(est.tissue.stiffnesses) == [3202.0]
+    plant_tip = run_steps(ph.model, "insert:0.05").tip_m[-1]
+    model_tip = run_steps(est, "insert:0.05").tip_m[-1]
+    deflection = plant_tip[1]  # the bevel (+y) bends both toward +y, 2.7 mm
+    assert deflection > 2e-3 and model_tip[1] > 2e-3
+    # the two differ by more than twice the shape solve's discretisation error bound (1e-3 of the deflection,
+    # tests/model/test_analytic_beam.py): the plant is another model, not the same one solved more finely
+    # (measured 7e-3 of the deflection, 19 µm)
+    mismatch = np.linalg.norm(plant_tip - model_tip)
+    assert mismatch > 2e-3 * deflection
+    # and what differs is the cut path: the bevel pulls through the open cut piece, one cut segment long
+    # (README, Limitations).  The estimator's needle (1 cm, order 3) with the plant's 0.5 mm cut path gives the
+    # plant's tip within that 1e-3 bound (measured 2e-5)
+    hybrid = NeedleModel(ph.needle, est.tissue, Discretisation(0.01, 3, 0.5e-3), backend="vm")
+    hybrid_tip = run_steps(hybrid, "insert:0.05").tip_m[-1]
+    assert np.linalg.norm(plant_tip - hybrid_tip) < 1e-3 * deflection < mismatch
