@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ParameterError, check_choice, check_range
-from ..io.archive import from_dict, read_json, write_json
+from ..io.archive import from_dict, read_json, save_figure, write_json
 from ..io.provenance import provenance, to_jsonable
 from ..model.robot_params import load_robot
 from ..sim.motion_profiles import PROFILES
@@ -195,10 +195,8 @@ class ComparisonResult:
                "fig5_series": [{"key": list(k), **s} for k, s in sorted(self.series.items())]}
         written = [md, write_json(out / "compare.json", doc)]
         if figures:
-            for motion in sorted({key[0] for key in self.series}):
-                p = out / f"fig5_{motion}.png"
-                self.plot(motion=motion).savefig(p, dpi=110)
-                written.append(p)
+            written += [save_figure(self.plot(motion=motion), out / f"fig5_{motion}.png")
+                        for motion in sorted({key[0] for key in self.series})]
         return written
 
     @classmethod

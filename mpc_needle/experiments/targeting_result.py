@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.archive import from_dict, load_arrays, read_json, save_arrays, write_json
+from ..io.archive import from_dict, load_arrays, read_json, save_arrays, save_figure, write_json
 from ..io.provenance import provenance
 from ..sim.phantom import PhantomDraw
 from .targeting_settings import TargetingSettings
@@ -169,10 +169,8 @@ class TargetingResult:
                "provenance": provenance()}
         written.append(write_json(out / f"{name}.json", doc))
         if figures:
-            for kind in ("fig5", "paths", "velocity"):
-                p = out / f"{name}-{kind}.png"
-                self.plot(kind=kind).savefig(p, dpi=110)
-                written.append(p)
+            written += [save_figure(self.plot(kind=kind), out / f"{name}-{kind}.png")
+                        for kind in ("fig5", "paths", "velocity")]
         return written
 
     @classmethod

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ParameterError
-from ..io.archive import from_dict, load_arrays, read_json, save_arrays, write_json
+from ..io.archive import from_dict, load_arrays, read_json, save_arrays, save_figure, write_json
 from ..io.provenance import provenance
 from ..sim.phantom import PhantomDraw
 from .tracking_settings import TrackingSettings
@@ -289,13 +289,9 @@ def save_tracking(results: list[TrackingResult], out_dir: str | Path, figures: b
     written.append(write_json(out / "track.json", doc))
     if figures:
         first = results[0]
-        p = out / "fig3_errors.png"
-        first.plot(kind="fig3").savefig(p, dpi=110)
-        written.append(p)
-        for rate in first.settings.rates_hz:
-            p = out / f"fig4_cut_paths_{rate_key(rate)}hz.png"
-            first.plot(kind="fig4", rate_hz=rate).savefig(p, dpi=110)
-            written.append(p)
+        written.append(save_figure(first.plot(kind="fig3"), out / "fig3_errors.png"))
+        written += [save_figure(first.plot(kind="fig4", rate_hz=rate), out / f"fig4_cut_paths_{rate_key(rate)}hz.png")
+                    for rate in first.settings.rates_hz]
     return written
 
 

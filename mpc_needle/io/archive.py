@@ -22,7 +22,11 @@ import numpy as np
 from ..errors import ParameterError
 from .provenance import to_jsonable
 
-__all__ = ["write_json", "read_json", "save_arrays", "load_arrays", "from_dict", "changed_fields", "content_id"]
+__all__ = ["write_json", "read_json", "save_arrays", "load_arrays", "save_figure", "from_dict", "changed_fields",
+           "content_id"]
+
+#: Resolution of the figures saved with results, dots per inch.
+FIGURE_DPI = 110
 
 
 def write_json(path: str | Path, document: dict) -> Path:
@@ -60,6 +64,14 @@ def load_arrays(path: str | Path) -> dict[str, np.ndarray]:
             return {k: data[k] for k in data.files}
     except (OSError, ValueError) as exc:
         raise ParameterError("result file", str(p), f"a readable .npz file ({exc})") from None
+
+
+def save_figure(figure, path: str | Path) -> Path:
+    """Save a matplotlib figure of a result (format from the suffix, :data:`FIGURE_DPI`); the path."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(p, dpi=FIGURE_DPI)
+    return p
 
 
 def _convert(tp: Any, value: Any) -> Any:

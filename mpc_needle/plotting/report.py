@@ -20,6 +20,7 @@ from ..experiments.comparison import ComparisonResult, format_markdown
 from ..experiments.sweep_results import SweepResult, format_summary
 from ..experiments.targeting_result import TargetingResult
 from ..experiments.tracking_result import format_table, load_tracking, summarise
+from ..io.archive import save_figure
 
 __all__ = ["make_report"]
 
@@ -57,8 +58,7 @@ def _compare_section(d: Path, written: list[Path]) -> list[str]:
     result = ComparisonResult.load(d)
     lines = ["## Controller comparison", "", format_markdown(result), ""]
     if result.errors_by_configuration():
-        p = d / "report_compare_errors.png"
-        result.plot(motion="errors").savefig(p, dpi=110)
+        p = save_figure(result.plot(motion="errors"), d / "report_compare_errors.png")
         written.append(p)
         lines += [f"![targeting error per configuration]({p.name})", ""]
     for img in sorted(d.glob("fig5_*.png")):
@@ -74,8 +74,7 @@ def _sweep_section(d: Path, written: list[Path]) -> list[str]:
         lines += [f"{len(failed)} failed trials: " + "; ".join(f"{r['trial_id']} (seed {r['seed']}): {r['error']}"
                                                                for r in failed), ""]
     if result.errors_by_point():
-        p = d / "report_sweep_errors.png"
-        result.plot().savefig(p, dpi=110)
+        p = save_figure(result.plot(), d / "report_sweep_errors.png")
         written.append(p)
         lines += [f"![targeting error per grid point]({p.name})", ""]
     return lines
