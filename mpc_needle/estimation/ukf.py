@@ -31,7 +31,7 @@ raised:
 The log keeps counters of every kind of event and the last
 :data:`LOG_MESSAGES` messages, so memory stays bounded on long runs.
 Frames that arrive late or out of order are handled by
-:class:`mpc_needle.measurement_timeline.MeasurementTimeline`.
+:class:`mpc_needle.estimation.timeline.MeasurementTimeline`.
 """
 
 from __future__ import annotations

@@ -3,9 +3,9 @@
 The needle is inserted into the phantom (the issue-3 plant: finer
 discretisation, drawn K_T, breathing motion the filter does not know) and
 then held while the tissue breathes.  The cameras film it every frame; the
-:class:`~mpc_needle.faults.FaultInjector` removes all points during periodic
+:class:`~mpc_needle.sim.faults.FaultInjector` removes all points during periodic
 dropouts (and applies any other fault asked for); the frames reach the UKF
-through a :class:`~mpc_needle.measurement_timeline.MeasurementTimeline`.
+through a :class:`~mpc_needle.estimation.timeline.MeasurementTimeline`.
 Nothing is stored per frame: per window (default one simulated minute) the
 run keeps the mean and maximum of the lateral estimation error and of the
 model tip error, the standard deviation of the estimate, and the resident memory.
@@ -150,7 +150,7 @@ class SoakResult:
     estimator_log : dict
         The estimator's counters (rejections, repairs, gate bypasses, regularisations).
     timeline : dict
-        :class:`~mpc_needle.measurement_timeline.TimelineStats` as a dictionary.
+        :class:`~mpc_needle.estimation.timeline.TimelineStats` as a dictionary.
     seconds : float
         Wall time, s.
     """

@@ -116,7 +116,7 @@ class CaseRun:
     seconds : float
         Wall time of this run, s.
     timeline : dict
-        :class:`~mpc_needle.measurement_timeline.TimelineStats` of the UKF
+        :class:`~mpc_needle.estimation.timeline.TimelineStats` of the UKF
         cases (frames received, rewinds for out-of-order arrival, late drops).
     """
 

@@ -46,7 +46,7 @@ class CutPath:
         """Move the last node to (l, P); l must exceed the previous node's l.
 
         Used only by the measured-tip correction of the cut-path end
-        (:meth:`~mpc_needle.model.NeedleModel.correct_cut_end`).
+        (:meth:`~mpc_needle.model.needle_model.NeedleModel.correct_cut_end`).
         """
         if self.count == 0:
             raise ValueError("the cut path has no node to replace")

@@ -8,11 +8,11 @@ current state.
 
 Insertion mechanics
 -------------------
-* L_free / L_ins: see :mod:`mpc_needle.geometry`.
+* L_free / L_ins: see :mod:`mpc_needle.model.geometry`.
 * Cut path: nodes (l, P) in the tissue frame.  While the tip advances beyond
   the last node, the piece from the last frozen node to the tip's cutting
   point is solved for together with the needle (see
-  :mod:`mpc_needle.symbolic_model`); whenever that piece reaches the cut-path
+  :mod:`mpc_needle.model.codegen.symbolic_model`); whenever that piece reaches the cut-path
   segment length h_T a node is frozen on it, so frozen segments are h_T long.
   An update that does not advance the tip (lateral motion, rotation,
   withdrawal) first freezes the current end, so the already-cut path never
@@ -116,7 +116,7 @@ class NeedleModel:
     surface_point, surface_normal : array_like
         Tissue surface plane (m) and its unit normal pointing into the tissue.
     backend : {"auto", "compiled", "vm"}
-        How the generated functions are evaluated (see :mod:`mpc_needle.codegen`).
+        How the generated functions are evaluated (see :mod:`mpc_needle.model.codegen.build`).
     functions : ModelFunctions, optional
         Pre-loaded functions for this discretisation (shared between models).
 
@@ -516,7 +516,7 @@ class NeedleModel:
 
     @property
     def inputs(self) -> np.ndarray:
-        """Copy of the packed input vector of the last solve (see :class:`~mpc_needle.layout.ShapeLayout`)."""
+        """Copy of the packed input vector of the last solve (see :class:`~mpc_needle.model.codegen.layout.ShapeLayout`)."""
         return self._z.copy()
 
     def _grow(self, l_open: float, node: np.ndarray, l_tip: float, cut: np.ndarray) -> None:

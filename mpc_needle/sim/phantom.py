@@ -8,7 +8,7 @@ It is deliberately not the estimator's model:
   insertions at different places of the phantom (3203 ± 1614 N/m²,
   truncated below at 500 N/m²); for a layered tissue the first layer's K_T
   is drawn from its spread and every layer is scaled by the same factor;
-* a lateral motion from :mod:`mpc_needle.motion_profiles`, which no
+* a lateral motion from :mod:`mpc_needle.sim.motion_profiles`, which no
   estimator motion model matches.
 
 The needle is the same physical needle (same parameter file, bevel tip).
@@ -52,7 +52,7 @@ class PhantomSettings:
     tissue : str
         Tissue file whose first layer gives the mean and spread of K_T.
     motion : str
-        Motion profile, one of :data:`mpc_needle.motion_profiles.PROFILES`.
+        Motion profile, one of :data:`mpc_needle.sim.motion_profiles.PROFILES`.
     duration_s : float
         Length of the motion profile, s.
     discretisation : Discretisation
