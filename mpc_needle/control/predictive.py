@@ -40,7 +40,7 @@ import osqp
 import scipy.sparse as sps
 
 from ..errors import ParameterError, check_finite, check_positive, check_range
-from ..model.geometry import exp_so3, skew
+from ..model.geometry import skew
 from ..model.needle_model import NeedleModel
 from ..model.robot_params import RobotParams
 from ..model.tissue_stretch import lateral_basis, station_depths, stretch_jacobian, stretch_vectors
@@ -208,30 +208,12 @@ class PredictiveController:
 
     # ------------------------------------------------------------- rollout
     def _rollout(self, model: NeedleModel, plan: np.ndarray, offset_at: Callable[[float], np.ndarray] | None):
+        """The model driven along the plan (:meth:`NeedleModel.rollout`), with the tissue translation the
+        motion model forecasts for each step."""
         s = self.settings
-        dt = s.step_s
-        N = s.horizon_steps
-        snap = model.snapshot()
-        tips, dirs, jacs = [], [], []
-        p, R = model.position, model.rotation
-        try:
-            for k in range(N):
-                st = model.state
-                tips.append(st.tip.copy())
-                dirs.append(st.tip_direction / np.linalg.norm(st.tip_direction))
-                jacs.append(model.tip_jacobian())
-                u = plan[6 * k: 6 * k + 6]
-                p = p + u[:3] * dt
-                R = exp_so3(u[3:] * dt) @ R
-                if offset_at is not None:
-                    model.tissue_offset = offset_at((k + 1) * dt)
-                model.update(p, R)
-            st = model.state
-            tips.append(st.tip.copy())
-            dirs.append(st.tip_direction / np.linalg.norm(st.tip_direction))
-        finally:
-            model.restore(snap)
-        return np.array(tips), np.array(dirs), jacs
+        dt, N = s.step_s, s.horizon_steps
+        offsets = None if offset_at is None else np.array([offset_at((k + 1) * dt) for k in range(N)])
+        return model.rollout(plan, dt, offsets)
 
     def linearise(self, model: NeedleModel, plan: np.ndarray,
                   offset_at: Callable[[float], np.ndarray] | None = None):

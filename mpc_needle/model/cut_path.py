@@ -18,22 +18,68 @@ class CutPath:
     ----------
     capacity : int
         Initial storage (grows as needed).
+    counter : ndarray, optional
+        A one-element float64 array to keep the node count in (the model's
+        scalar state, shared with its compiled kernel); a private one by default.
+
+    Notes
+    -----
+    The node arrays are reallocated when the capacity is exceeded;
+    :attr:`generation` counts the reallocations, so that code holding pointers
+    to them (the compiled kernel) knows when to take them again.
     """
 
-    def __init__(self, capacity: int = 256) -> None:
+    def __init__(self, capacity: int = 256, counter: np.ndarray | None = None) -> None:
         self._l = np.empty(capacity)
         self._p = np.empty((capacity, 3))
         self._slope = np.zeros((capacity, 3))  # slope of the segment starting at each node
-        self.count = 0
+        self._counter = np.zeros(1) if counter is None else counter
+        self._counter[0] = 0.0
+        self.generation = 0
+
+    @property
+    def count(self) -> int:
+        """Number of nodes."""
+        return int(self._counter[0])
+
+    @count.setter
+    def count(self, value: int) -> None:
+        self._counter[0] = float(value)
+
+    @property
+    def capacity(self) -> int:
+        """Nodes the present buffers hold."""
+        return len(self._l)
+
+    @property
+    def buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The node arrays (l, P, slope) as stored, for the compiled kernel (valid until :attr:`generation` changes)."""
+        return self._l, self._p, self._slope
+
+    def reserve(self, capacity: int) -> None:
+        """Make room for at least ``capacity`` nodes."""
+        if capacity > len(self._l):
+            n = max(capacity, 2 * len(self._l))
+            for name in ("_l", "_p", "_slope"):
+                old = getattr(self, name)
+                new = np.zeros((n, *old.shape[1:]))
+                new[: len(old)] = old
+                setattr(self, name, new)
+            self.generation += 1
+
+    def assign(self, other: "CutPath") -> None:
+        """Become a copy of ``other`` in place (the buffers stay, unless they must grow)."""
+        self.reserve(other.capacity)
+        k = other.capacity
+        self._l[:k], self._p[:k], self._slope[:k] = other._l, other._p, other._slope
+        self.count = other.count
 
     def append(self, l_m: float, point_m: np.ndarray) -> None:
         """Append node (l, P); l must exceed the last node's l."""
         if self.count and not l_m > self._l[self.count - 1]:
             raise ValueError(f"cut-path nodes must have increasing l (got {l_m} after {self._l[self.count - 1]})")
         if self.count == len(self._l):
-            self._l = np.concatenate([self._l, np.empty(len(self._l))])
-            self._p = np.concatenate([self._p, np.empty_like(self._p)])
-            self._slope = np.concatenate([self._slope, np.zeros_like(self._slope)])
+            self.reserve(self.count + 1)
         k = self.count
         self._l[k] = l_m
         self._p[k] = point_m
@@ -87,10 +133,7 @@ class CutPath:
     def copy(self) -> "CutPath":
         """An independent copy."""
         out = CutPath(max(1, len(self._l)))
-        out._l[:] = self._l
-        out._p[:] = self._p
-        out._slope[:] = self._slope
-        out.count = self.count
+        out.assign(self)
         return out
 
     @property

@@ -51,6 +51,16 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(theta) / theta * K + (1 - math.cos(theta)) / theta ** 2 * K @ K
 
 
+def rotate(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """R v for a 3 × 3 matrix, summed in a fixed order (the compiled kernel's, whatever BLAS numpy uses)."""
+    return R[:, 0] * v[0] + R[:, 1] * v[1] + R[:, 2] * v[2]
+
+
+def dot3(a: np.ndarray, b: np.ndarray) -> float:
+    """a · b of two 3-vectors, summed in a fixed order (see :func:`rotate`)."""
+    return float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+
+
 def check_pose(position: np.ndarray, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Validate a base pose and return it as float arrays."""
     p = np.array(position, dtype=float)
@@ -74,11 +84,11 @@ _DIAG = (np.arange(3), np.arange(3))
 def axis_distance_to_surface(position: np.ndarray, direction: np.ndarray, surface_point: np.ndarray,
                              surface_normal: np.ndarray) -> float:
     """Signed distance (m) from the base to the surface plane along the base axis."""
-    cos = float(surface_normal @ direction)
-    if cos <= 1e-3:
+    cos = dot3(surface_normal, direction)
+    if not cos > 1e-3:
         raise ParameterError("base_rotation", f"shaft·normal = {cos:.3g}",
                              "shaft pointing into the tissue (cosine to the surface normal > 1e-3)")
-    return float(surface_normal @ (surface_point - position)) / cos
+    return dot3(surface_normal, surface_point - position) / cos
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:

@@ -33,12 +33,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ParameterError
+from .codegen import kernel as K
 from .codegen.build import ModelFunctions, load_functions
 from .codegen.layout import ShapeLayout
 from .codegen.quadrature import NUMPY, gauss_legendre, stations
 from .codegen.spline_basis import SplineBasis, spline_basis
 from .cut_path import CutPath
-from .geometry import axis_distance_to_surface, check_pose, frame_with_z, interpolate_poses
+from .geometry import (
+    ROTATION_TOL,
+    axis_distance_to_surface,
+    check_pose,
+    exp_so3,
+    frame_with_z,
+    interpolate_poses,
+    rotate,
+)
 from .params import Discretisation, NeedleParams, TissueParams
 
 #: Advance (m) below which the tip is considered not to cut.
@@ -47,9 +56,8 @@ ADVANCE_TOL = 1e-12
 _BEVEL_DIRECTIONS = {"+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0)}
 
 
-@dataclass(frozen=True)
 class ShapeState:
-    """Solved needle shape after an update.
+    """Solved needle shape after an update (read-only; SI units).
 
     Attributes
     ----------
@@ -63,14 +71,47 @@ class ShapeState:
         L_free and L_ins, m.
     cut_point : ndarray, shape (3,)
         Where the tip cuts (tip + bevel offset), m.
+
+    Notes
+    -----
+    It holds one read-only copy of the solve's packed output and reads its
+    fields out of it on access, so that a model update makes one copy and no
+    more (an update takes a few microseconds).
     """
 
-    control: np.ndarray
-    tip: np.ndarray
-    tip_direction: np.ndarray
-    free_length_m: float
-    inserted_length_m: float
-    cut_point: np.ndarray
+    __slots__ = ("_values", "_slices")
+
+    def __init__(self, values: np.ndarray, slices: dict[str, slice]) -> None:
+        values.flags.writeable = False
+        self._values, self._slices = values, slices
+
+    @property
+    def control(self) -> np.ndarray:
+        return self._values[self._slices["control"]].reshape(-1, 3)
+
+    @property
+    def tip(self) -> np.ndarray:
+        return self._values[self._slices["tip"]]
+
+    @property
+    def tip_direction(self) -> np.ndarray:
+        return self._values[self._slices["tip_direction"]]
+
+    @property
+    def free_length_m(self) -> float:
+        return float(self._values[self._slices["free_length"].start])
+
+    @property
+    def inserted_length_m(self) -> float:
+        return float(self._values[self._slices["inserted_length"].start])
+
+    @property
+    def cut_point(self) -> np.ndarray:
+        return self._values[self._slices["cut_point"]]
+
+    def __repr__(self) -> str:
+        return (f"ShapeState(tip={self.tip.tolist()}, free_length_m={self.free_length_m}, "
+                f"inserted_length_m={self.inserted_length_m})")
 
 
 @dataclass(frozen=True)
@@ -119,6 +160,11 @@ class NeedleModel:
         How the generated functions are evaluated (see :mod:`mpc_needle.model.codegen.build`).
     functions : ModelFunctions, optional
         Pre-loaded functions for this discretisation (shared between models).
+    mechanics : {"auto", "kernel", "python"}
+        Where :meth:`update` runs its mechanics: in the compiled kernel
+        (:mod:`mpc_needle.model.codegen.kernel`; "auto" uses it when the
+        functions are compiled) or in Python (the reference; what runs with
+        CasADi's VM).  The results are the same.
 
     Notes
     -----
@@ -129,7 +175,7 @@ class NeedleModel:
     def __init__(self, needle: NeedleParams, tissue: TissueParams, discretisation: Discretisation | None = None,
                  *, bevel_direction: str | np.ndarray = "+y", surface_point=(0.0, 0.0, 0.0),
                  surface_normal=(0.0, 0.0, 1.0), backend: str = "auto",
-                 functions: ModelFunctions | None = None) -> None:
+                 functions: ModelFunctions | None = None, mechanics: str = "auto") -> None:
         self.needle = needle
         self.tissue = tissue
         self.discretisation = discretisation or Discretisation()
@@ -166,6 +212,7 @@ class NeedleModel:
         self._z = np.zeros(lay.input_size)
         self._out = np.zeros(lay.output_size)
         self._jac = np.zeros(36)
+        self._scratch_z, self._scratch_out = np.zeros(lay.input_size), np.zeros(lay.output_size)
         self._z[self._sl["length"]] = L
         self._z[self._sl["bending_stiffness"]] = needle.bending_stiffness_nm2
         self._z[self._sl["cut_offset"]] = self._offset_local
@@ -174,8 +221,31 @@ class NeedleModel:
         self._layer_bounds = tissue.boundaries_m
         self._layer_k = tissue.stiffnesses
         self._uniform_k = float(self._layer_k[0]) if len(self._layer_k) == 1 else None
+        # the state the compiled kernel shares (see mpc_needle.model.codegen.kernel): the base pose, the
+        # scalars (pending cut end, anchor, tissue offsets, node count) and the constants
+        self._pose = np.zeros(12)
+        self._position, self._rotation = self._pose[:3], self._pose[3:].reshape(3, 3)
+        self._new_pose = np.zeros(12)  # the pose handed to the kernel
+        self._kernel_pose = K.ctypes.c_void_p(self._new_pose.ctypes.data)
+        self._scalars = np.zeros(len(K.SCALARS))
+        s = {name: i for i, name in enumerate(K.SCALARS)}
+        self._tissue_offset = self._scalars[s["offset_x"]:s["offset_x"] + 3]
+        self._filled_offset = self._scalars[s["filled_x"]:s["filled_x"] + 3]  # offset the cut inputs were filled with
+        self._counter = self._scalars[s["cut_count"]:s["cut_count"] + 1]
+        self._constants = np.array([L, h_t, self._open_from, *self._offset_local, *self.surface_point,
+                                    *self.surface_normal, math.nan if self._uniform_k is None else self._uniform_k,
+                                    len(self._layer_k), ROTATION_TOL, ADVANCE_TOL, 0.0])
+        self._layer_bounds_c = np.array(self._layer_bounds, dtype=float) if len(self._layer_bounds) else np.zeros(1)
+        self._layer_k_c = np.array(self._layer_k, dtype=float)
+        if mechanics not in ("auto", "kernel", "python"):
+            raise ParameterError("mechanics", mechanics, "auto | kernel | python")
+        if mechanics == "kernel" and self.functions.kernel is None:
+            raise ParameterError("mechanics", mechanics, "auto or python: these functions have no compiled kernel "
+                                 f"({self.functions.report.backend})")
+        # None with CasADi's VM (or by request): the Python mechanics below run instead
+        self._kernel = None if mechanics == "python" else self.functions.kernel
+        self._kstruct, self._kbound = None, None
         self.tissue_offset = np.zeros(3)
-        self._filled_offset = np.zeros(3)  # tissue offset the cut-path inputs were filled with
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -190,16 +260,52 @@ class NeedleModel:
         If a pose is given, the base then moves there as in :meth:`update`
         (an inserted pose is reached by inserting along the way, cutting a path).
         """
-        self.cut_path = CutPath(max(64, int(2 * self.needle.length_m / self.discretisation.cut_segment_length_m)))
-        self._pending: tuple[float, np.ndarray] | None = None
+        self.cut_path = CutPath(max(64, int(2 * self.needle.length_m / self.discretisation.cut_segment_length_m)),
+                                counter=self._counter)
+        self._pending = None
         self._anchor_l = 0.0  # l of the node placed by the last measured-tip correction, m
         self._end_corrected = False  # the pending end was moved by correct_cut_end since the last solve
         p0, R0 = self.initial_pose()
-        self._position, self._rotation = p0, R0
+        self._set_pose(p0, R0)
         self._state = self._solve(p0, R0, self.free_length(p0, R0))
         if position is None and rotation is None:
             return self._state
         return self.update(p0 if position is None else position, R0 if rotation is None else rotation)
+
+    # the scalar state, kept in the buffer the compiled kernel shares
+    @property
+    def _pending(self) -> tuple[float, np.ndarray] | None:
+        """The open end of the cut path (l, P in the tissue frame), not yet a node, or None."""
+        s = self._scalars
+        return (float(s[1]), s[2:5].copy()) if s[0] != 0.0 else None
+
+    @_pending.setter
+    def _pending(self, value: tuple[float, np.ndarray] | None) -> None:
+        s = self._scalars
+        if value is None:
+            s[0] = 0.0
+        else:
+            s[0], s[1], s[2:5] = 1.0, value[0], value[1]
+
+    @property
+    def _anchor_l(self) -> float:
+        return float(self._scalars[5])
+
+    @_anchor_l.setter
+    def _anchor_l(self, value: float) -> None:
+        self._scalars[5] = value
+
+    @property
+    def _end_corrected(self) -> bool:
+        return bool(self._scalars[6])
+
+    @_end_corrected.setter
+    def _end_corrected(self, value: bool) -> None:
+        self._scalars[6] = 1.0 if value else 0.0
+
+    def _set_pose(self, p: np.ndarray, R: np.ndarray) -> None:
+        self._pose[:3] = p
+        self._pose[3:] = np.reshape(R, 9)
 
     @property
     def position(self) -> np.ndarray:
@@ -226,7 +332,7 @@ class NeedleModel:
         v = np.asarray(value, float)
         if v.shape != (3,) or not np.all(np.isfinite(v)):
             raise ParameterError("tissue_offset", value, "3 finite numbers (m)")
-        self._tissue_offset = v.copy()
+        self._tissue_offset[:] = v
         self._z[self._sl["surface_point"]] = self.surface_point + v
 
     # ----------------------------------------------------------------- update
@@ -253,6 +359,22 @@ class NeedleModel:
         -------
         ShapeState
         """
+        if self._kernel is not None:
+            p, R = np.asarray(position, dtype=float), np.asarray(rotation, dtype=float)
+            if p.shape == (3,) and R.shape == (3, 3):
+                new = self._new_pose
+                new[:3] = p
+                new[3:] = R.reshape(9)
+                rc = self._kernel_update()
+                if rc == K.OK:
+                    self._state = self._state_from_out()
+                    return self._state
+                if rc != K.E_ROTATION:  # nothing was changed: the Python checks raise the precise error
+                    self._raise(rc, position, rotation)
+        return self._update_python(position, rotation)
+
+    def _update_python(self, position: np.ndarray, rotation: np.ndarray) -> ShapeState:
+        """:meth:`update` in Python: the reference of the compiled kernel, and what runs with CasADi's VM."""
         p, R = check_pose(position, rotation)
         L = self.needle.length_m
         L_free = self.free_length(p, R)
@@ -260,12 +382,55 @@ class NeedleModel:
         h_t = self.discretisation.cut_segment_length_m
         if advance > h_t:
             steps = int(math.ceil(advance / h_t - 1e-9))
-            poses = interpolate_poses(self._position, self._rotation, p, R, steps)
+            poses = interpolate_poses(self._position.copy(), self._rotation.copy(), p, R, steps)
             for pi, Ri in poses[:-1]:
-                self._position, self._rotation = pi, Ri
+                self._set_pose(pi, Ri)
                 self._solve(pi, Ri, self.free_length(pi, Ri))
-        self._position, self._rotation = p, R
+        self._set_pose(p, R)
         return self._solve(p, R, L_free)
+
+    # ------------------------------------------------------------- the kernel
+    def _bind_kernel(self) -> None:
+        """Point the kernel's struct at this model's buffers (again after the cut path reallocated them)."""
+        cp = self.cut_path
+        cut_l, cut_p, cut_slope = cp.buffers
+        self._constants[-1] = cp.capacity
+        bufs = (self._z, self._out, self._jac, self._pose, self._scalars, self._constants, cut_l, cut_p, cut_slope,
+                self._layer_bounds_c, self._layer_k_c, self._kernel.w, self._kernel.iw)
+        self._kstruct = K.KernelModel(*(b.ctypes.data for b in bufs))
+        self._kref = K.ctypes.byref(self._kstruct)
+        self._kbound = (id(cp), cp.generation)
+
+    def _kernel_update(self) -> int:
+        return self._kernel_call(self._kernel.update, self._kernel_pose)
+
+    def _kernel_call(self, fun, *args) -> int:
+        """A kernel call on this model's buffers (rebinding them first if the cut path reallocated its own)."""
+        cp = self.cut_path
+        if self._kbound != (id(cp), cp.generation):
+            self._bind_kernel()
+        rc = fun(self._kref, *args)
+        if rc == K.E_CAPACITY:  # nothing was changed: make room and try again
+            cp.reserve(2 * cp.capacity + int(self.needle.length_m / self.discretisation.cut_segment_length_m))
+            self._bind_kernel()
+            rc = fun(self._kref, *args)
+        return rc
+
+    def _raise(self, rc: int, position, rotation) -> None:
+        """Raise the error of a failed kernel call, as the Python implementation words it."""
+        if rc in (K.E_POSE, K.E_SURFACE, K.E_BELOW):
+            p, R = check_pose(position, rotation)
+            self.free_length(p, R)  # raises for E_SURFACE / E_BELOW
+        if rc == K.E_OPEN:
+            raise RuntimeError("open cut piece is longer than the open rule covers; updates should be subdivided")
+        if rc == K.E_NONFINITE:
+            raise FloatingPointError("shape solve returned non-finite values")
+        if rc == K.E_JACOBIAN:
+            raise FloatingPointError("tip Jacobian has non-finite values")
+        raise RuntimeError(f"the model kernel failed (code {rc})")
+
+    def _state_from_out(self) -> ShapeState:
+        return ShapeState(self._out.copy(), self._osl)  # one copy; the state reads its fields from it
 
     def _stiffness(self, l_m: np.ndarray) -> np.ndarray | float:
         if self._uniform_k is not None:
@@ -278,7 +443,7 @@ class NeedleModel:
         off = self._tissue_offset
         cp = self.cut_path
         if cp.count == 0 and L_ins > ADVANCE_TOL:
-            cp.append(0.0, p + L_free * R[:, 2] + R @ self._offset_local - off)
+            cp.append(0.0, p + L_free * R[:, 2] + rotate(R, self._offset_local) - off)
         l_end = self._pending[0] if self._pending is not None else (cp.length if cp.count else math.inf)
         advancing = cp.count > 0 and L_ins > l_end + ADVANCE_TOL
         if not advancing and self._pending is not None:
@@ -313,23 +478,19 @@ class NeedleModel:
         if self.cut_path.count:
             pts, tans = self.cut_path.sample(l_reg)
         else:  # nothing cut yet: the path is the entry point (rest frame), not the world origin
-            entry = p + L_free * R[:, 2] + R @ self._offset_local - self._tissue_offset
+            entry = p + L_free * R[:, 2] + rotate(R, self._offset_local) - self._tissue_offset
             pts, tans = np.broadcast_to(entry, (len(l_reg), 3)), np.zeros((len(l_reg), 3))
         z[sl["cut_points"]] = (pts + self._tissue_offset).ravel()
-        self._filled_offset = self._tissue_offset.copy()
+        self._filled_offset[:] = self._tissue_offset
         z[sl["cut_tangents"]] = tans.ravel()
         z[sl["stiffness_regular"]] = self._stiffness(l_reg)
         z[sl["stiffness_open"]] = self._stiffness(st.s_open.ravel() - L_free)
 
     def _evaluate(self) -> ShapeState:
         self._calls.shape()
-        out, osl = self._out.copy(), self._osl  # one copy; the state holds views of it
-        if not math.isfinite(out.sum()):
+        if not math.isfinite(self._out.sum()):
             raise FloatingPointError("shape solve returned non-finite values")
-        out.flags.writeable = False
-        return ShapeState(out[osl["control"]].reshape(-1, 3), out[osl["tip"]], out[osl["tip_direction"]],
-                          float(out[osl["free_length"]][0]), float(out[osl["inserted_length"]][0]),
-                          out[osl["cut_point"]])
+        return self._state_from_out()
 
     def peek(self, position: np.ndarray | None = None, rotation: np.ndarray | None = None,
              tissue_offset: np.ndarray | None = None) -> ShapeState:
@@ -343,7 +504,7 @@ class NeedleModel:
         p, R = check_pose(self._position if position is None else position,
                           self._rotation if rotation is None else rotation)
         saved_z, saved_out = self._z.copy(), self._out.copy()
-        saved_off, saved_filled = self._tissue_offset, self._filled_offset
+        saved_off, saved_filled = self._tissue_offset.copy(), self._filled_offset.copy()
         try:
             if tissue_offset is not None:
                 self.tissue_offset = tissue_offset
@@ -353,7 +514,7 @@ class NeedleModel:
         finally:
             self._z[:] = saved_z
             self._out[:] = saved_out
-            self._tissue_offset, self._filled_offset = saved_off, saved_filled
+            self._tissue_offset[:], self._filled_offset[:] = saved_off, saved_filled
 
     def refresh(self) -> ShapeState:
         """Solve again at the current pose after :attr:`tissue_offset` or the cut-path end changed.
@@ -363,6 +524,12 @@ class NeedleModel:
         insertion); otherwise the open piece of the last solve, if any, is
         kept and translated with the tissue.
         """
+        if self._kernel is not None:
+            rc = self._kernel_call(self._kernel.refresh)
+            if rc != K.OK:
+                self._raise(rc, self._position.copy(), self._rotation.copy())
+            self._state = self._state_from_out()
+            return self._state
         sl, L = self._sl, self.needle.length_m
         p, R = self._position, self._rotation
         cp = self.cut_path
@@ -440,18 +607,19 @@ class NeedleModel:
     def snapshot(self) -> ModelSnapshot:
         """Save the model's state (cut path, pose, shape, tissue offset) for :meth:`restore`."""
         return ModelSnapshot(self.cut_path.copy(), self._pending, self._anchor_l, self._end_corrected,
-                             self._position, self._rotation, self._state,
+                             self._position.copy(), self._rotation.copy(), self._state,
                              self._tissue_offset.copy(), self._filled_offset.copy(), self._z.copy(),
                              self._out.copy())
 
     def restore(self, snap: ModelSnapshot) -> None:
         """Return to a state saved by :meth:`snapshot` (e.g. after a look-ahead prediction)."""
-        self.cut_path = snap.cut_path.copy()
+        self.cut_path.assign(snap.cut_path)
         self._pending = snap.pending
         self._anchor_l, self._end_corrected = snap.anchor_l, snap.end_corrected
-        self._position, self._rotation, self._state = snap.position, snap.rotation, snap.state
-        self._tissue_offset = snap.tissue_offset.copy()
-        self._filled_offset = snap.filled_offset.copy()
+        self._set_pose(snap.position, snap.rotation)
+        self._state = snap.state
+        self._tissue_offset[:] = snap.tissue_offset
+        self._filled_offset[:] = snap.filled_offset
         self._z[:] = snap.inputs
         self._out[:] = snap.outputs
 
@@ -478,10 +646,20 @@ class NeedleModel:
         offs = np.asarray(offsets_m, float).reshape(-1, 3)
         if not np.all(np.isfinite(offs)):
             raise ParameterError("offsets_m", "non-finite", "finite tissue translations (m)")
-        B = self.basis.matrix(s, self.needle.length_m)
         out = np.empty((len(offs), len(s), 3))
         n = self.surface_normal
         lateral = np.abs((offs - self._filled_offset) @ n) < 1e-15
+        B = self.basis.matrix(s, self.needle.length_m)
+        if lateral.all() and self._kernel is not None:  # all the solves in one call
+            offs = np.ascontiguousarray(offs)
+            controls = np.empty((len(offs), self.layout.size, 3))
+            rc = self._kernel_call(self._kernel.controls, offs.ctypes.data, len(offs), controls.ctypes.data,
+                                   self._scratch_z.ctypes.data, self._scratch_out.ctypes.data)
+            if rc != K.OK:
+                raise FloatingPointError("shape solve returned non-finite values")
+            for i in range(len(offs)):
+                out[i] = B @ controls[i]
+            return out
         if not lateral.all():  # a translation along the normal changes L_free: solve each in full
             for i, off in enumerate(offs):
                 out[i] = B @ self.peek(tissue_offset=off).control
@@ -516,7 +694,7 @@ class NeedleModel:
 
     @property
     def inputs(self) -> np.ndarray:
-        """Copy of the packed input vector of the last solve (see :class:`~mpc_needle.model.codegen.layout.ShapeLayout`)."""
+        """Copy of the packed input vector of the last solve (:class:`~mpc_needle.model.codegen.layout.ShapeLayout`)."""
         return self._z.copy()
 
     def _grow(self, l_open: float, node: np.ndarray, l_tip: float, cut: np.ndarray) -> None:
@@ -539,10 +717,75 @@ class NeedleModel:
         about its shaft, carried to the tip about d_t (no torsion).  It
         includes the effect of the cut made while inserting.
         """
+        if self._kernel is not None:
+            if self._kernel_call(self._kernel.tip_jacobian) != K.OK:
+                raise FloatingPointError("tip Jacobian has non-finite values")
+            return self._jac.reshape(6, 6).copy()
         self._calls.tip_jacobian()
         if not math.isfinite(self._jac.sum()):
             raise FloatingPointError("tip Jacobian has non-finite values")
         return self._jac.reshape(6, 6).copy()
+
+    def rollout(self, plan: np.ndarray, dt_s: float, offsets_m: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Drive the model along a plan of base screws and return the tip, its direction and its Jacobian
+        at every step; the model is left as it was.
+
+        Parameters
+        ----------
+        plan : array_like, shape (N, 6) or (6 N,)
+            Base velocity screws (v, ω) held for ``dt_s`` each, m/s and rad/s (world frame, ω about the base).
+        dt_s : float
+            Duration of a step, s.
+        offsets_m : array_like, shape (N, 3), optional
+            The tissue translation after each step, m (None: unchanged).
+
+        Returns
+        -------
+        tips, directions : ndarray, shape (N + 1, 3)
+            Tip positions (m) and unit tip directions at steps 0 .. N.
+        jacobians : ndarray, shape (N, 6, 6)
+            :meth:`tip_jacobian` at steps 0 .. N - 1.
+
+        Notes
+        -----
+        The pose after step k is p + v dt and exp([ω dt]×) R; each step is an :meth:`update` (it cuts).
+        With the compiled kernel the updates and Jacobians are one call.
+        """
+        u = np.asarray(plan, dtype=float).reshape(-1, 6)
+        N = len(u)
+        offs = None if offsets_m is None else np.ascontiguousarray(offsets_m, dtype=float).reshape(N, 3)
+        poses = np.empty((N, 12))
+        p, R = self.position, self.rotation
+        for k in range(N):
+            p = p + u[k, :3] * dt_s
+            R = exp_so3(u[k, 3:] * dt_s) @ R
+            poses[k, :3], poses[k, 3:] = p, R.reshape(9)
+        tips, dirs, jacs = np.empty((N + 1, 3)), np.empty((N + 1, 3)), np.empty((N, 6, 6))
+        snap = self.snapshot()
+        try:
+            rc = K.E_ROTATION
+            if self._kernel is not None:
+                rc = self._kernel_call(self._kernel.rollout, poses.ctypes.data, N,
+                                       None if offs is None else offs.ctypes.data, tips.ctypes.data,
+                                       dirs.ctypes.data, jacs.ctypes.data)
+                if rc not in (K.OK, K.E_ROTATION):
+                    self._raise(rc, self._position.copy(), self._rotation.copy())
+            if rc == K.E_ROTATION:  # the Python reference (a subdivided step with a rotation, or no kernel)
+                self.restore(snap)
+                for k in range(N + 1):
+                    tips[k], dirs[k] = self.state.tip, self.state.tip_direction
+                    if k == N:
+                        break
+                    jacs[k] = self.tip_jacobian()
+                    if offs is not None:
+                        self.tissue_offset = offs[k]
+                    self.update(poses[k, :3], poses[k, 3:].reshape(3, 3))
+        finally:
+            self.restore(snap)
+        for k in range(N + 1):  # one norm per row, as np.linalg.norm of a vector computes it
+            dirs[k] = dirs[k] / np.linalg.norm(dirs[k])
+        return tips, dirs, jacs
 
     def points(self, s_m: np.ndarray) -> np.ndarray:
         """Needle points at arc lengths ``s_m`` from the base (m), shape (k, 3)."""

@@ -72,6 +72,13 @@ def test_nonfinite_jacobian_stops_when_the_reactive_fallback_fails_too(inserted,
     # a Jacobian with a NaN that slips past the model's own check: the QP data is non-finite, and the
     # reactive law's least squares fails on it too
     monkeypatch.setattr(inserted, "tip_jacobian", lambda: np.full((6, 6), math.nan))
+    real_rollout = inserted.rollout
+
+    def nan_rollout(*args, **kw):  # the rollout's Jacobians (one kernel call with the compiled model) too
+        tips, dirs, jacs = real_rollout(*args, **kw)
+        return tips, dirs, np.full_like(jacs, math.nan)
+
+    monkeypatch.setattr(inserted, "rollout", nan_rollout)
     step = ctrl.step(inserted, TARGET, V0)
     assert step.status == "fallback: non-finite QP data; reactive failed: stop"
     np.testing.assert_array_equal(step.command, np.zeros(6))
@@ -82,6 +89,7 @@ def test_nonfinite_jacobian_stops_when_the_reactive_fallback_fails_too(inserted,
         raise FloatingPointError("tip Jacobian has non-finite values")  # the model's own check
 
     monkeypatch.setattr(inserted, "tip_jacobian", raising)
+    monkeypatch.setattr(inserted, "rollout", lambda *args, **kw: raising())  # its Jacobians are checked too
     step = ctrl.step(inserted, TARGET, V0)
     assert step.status == ("fallback: linearisation failed (tip Jacobian has non-finite values); "
                            "reactive failed: stop")

@@ -51,6 +51,7 @@ subclass named), and the same message only once per process.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import fcntl
 import hashlib
 import json
@@ -69,11 +70,14 @@ from typing import Callable, Iterator
 import casadi as ca
 import numpy as np
 
+from .kernel import kernel_source
 from .layout import ShapeLayout
 
 #: Compiler flags; part of the cache key.  -O1: the generated straight-line code
 #: runs as fast as with -O2 (measured on the order-5 layout) and compiles 4× faster.
-CFLAGS = ("-O1", "-fPIC", "-shared", "-fno-fast-math")
+#: No fused multiply-adds (-ffp-contract=off): the kernel's arithmetic is the Python
+#: reference's, operation for operation, on every architecture.
+CFLAGS = ("-O1", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off")
 
 #: Libraries linked after the source; part of the cache key.
 _LIBS = ("-lm",)
@@ -83,7 +87,7 @@ CODEGEN_OPTIONS = {"with_header": False}
 
 #: Version of the entry layout (file names, manifest fields, symbol names looked
 #: up on load); part of the cache key.  Bump it when any of these changes.
-ENTRY_FORMAT = 2
+ENTRY_FORMAT = 3
 
 #: Modules whose source is hashed into the cache key: they write the expressions,
 #: hence the generated C.  This module is deliberately not among them: what it
@@ -93,7 +97,7 @@ ENTRY_FORMAT = 2
 #: rest of this file (locking, fault detection, fallbacks, warnings) does not
 #: change a library, and hashing it would make every edit of that plumbing
 #: recompile every cached layout (~40 s each).
-_SOURCES = ("symbolic_model.py", "symbolic_lu.py", "quadrature.py", "spline_basis.py", "layout.py")
+_SOURCES = ("symbolic_model.py", "symbolic_lu.py", "quadrature.py", "spline_basis.py", "layout.py", "kernel.py")
 
 #: Seconds a compilation may take before it counts as failed.
 _COMPILE_TIMEOUT_S = 1800
@@ -272,13 +276,71 @@ class BuildReport:
 
 
 @dataclass(frozen=True, eq=False)
+class Kernel:
+    """The compiled model kernel of a library (:mod:`mpc_needle.model.codegen.kernel`), called through ctypes.
+
+    Attributes
+    ----------
+    library : ctypes.CDLL
+    update : ctypes function
+        ``update(model, pose) -> int``: :meth:`NeedleModel.update` in C.
+    w, iw : ndarray
+        Work arrays of the generated solve (scratch, shared by the models of the layout).
+    """
+
+    library: ctypes.CDLL
+    update: Callable
+    refresh: Callable
+    tip_jacobian: Callable
+    controls: Callable
+    rollout: Callable
+    w: np.ndarray
+    iw: np.ndarray
+
+
+#: The kernel's entry points and their argument types (``model`` is a pointer to its struct; see kernel.py).
+_KERNEL_ARGS = {
+    "update": [ctypes.c_void_p, ctypes.c_void_p],
+    "refresh": [ctypes.c_void_p],
+    "tip_jacobian": [ctypes.c_void_p],
+    "controls": [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p,
+                 ctypes.c_void_p],
+    "rollout": [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p,
+                ctypes.c_void_p, ctypes.c_void_p],
+}
+
+
+def _kernel(lib: Path, layout: ShapeLayout) -> Kernel:
+    """The kernel of a built library (AttributeError/OSError if the library does not hold it)."""
+    key = layout.key()
+    dll = ctypes.CDLL(str(lib))
+    work = getattr(dll, f"shape_{key}_work")
+    sizes = [ctypes.c_longlong() for _ in range(4)]
+    work(*(ctypes.byref(s) for s in sizes))
+    jac_sizes = [ctypes.c_longlong() for _ in range(4)]
+    getattr(dll, f"tipjac_{key}_work")(*(ctypes.byref(s) for s in jac_sizes))
+    funs = {}
+    for name, args in _KERNEL_ARGS.items():
+        f = getattr(dll, f"mpcn_{name}_{key}")
+        f.argtypes, f.restype = args, ctypes.c_int
+        funs[name] = f
+    n_w = max(1, sizes[3].value, jac_sizes[3].value)
+    n_iw = max(1, sizes[2].value, jac_sizes[2].value)
+    return Kernel(dll, **funs, w=np.zeros(n_w), iw=np.zeros(n_iw, dtype=np.int64))
+
+
+@dataclass(frozen=True, eq=False)
 class ModelFunctions:
-    """Callable shape and Jacobian functions of one layout, with fast buffers."""
+    """Callable shape and Jacobian functions of one layout, with fast buffers.
+
+    ``kernel`` is the compiled model kernel (None with CasADi's VM: the models then run their Python mechanics).
+    """
 
     layout: ShapeLayout
     shape: ca.Function
     tip_jacobian: ca.Function
     report: BuildReport
+    kernel: Kernel | None = None
 
     def bind(self, z: np.ndarray, out: np.ndarray, jac: np.ndarray) -> "BoundCalls":
         """Zero-copy evaluators writing ``shape(z)`` into ``out`` and the Jacobian into ``jac``.
@@ -303,7 +365,7 @@ class BoundCalls:
     buffers: tuple
 
 
-_Loaded = tuple[ca.Function, ca.Function, Path]
+_Loaded = tuple[ca.Function, ca.Function, Path, Kernel]
 
 
 def _sha(path: Path) -> str:
@@ -360,9 +422,14 @@ def _check(entry: Path, layout: ShapeLayout) -> _Loaded | str:
         return f"library {name} does not match its checksum (truncated or modified)"
     key = layout.key()
     try:
-        return ca.external(f"shape_{key}", str(lib)), ca.external(f"tipjac_{key}", str(lib)), lib
+        shape, jac = ca.external(f"shape_{key}", str(lib)), ca.external(f"tipjac_{key}", str(lib))
     except RuntimeError as exc:
         return f"library {name} does not load: {_dl_error(exc, lib)}"
+    try:
+        kernel = _kernel(lib, layout)
+    except (OSError, AttributeError) as exc:
+        return f"library {name} has no model kernel ({exc})"
+    return shape, jac, lib, kernel
 
 
 @contextlib.contextmanager
@@ -416,6 +483,8 @@ def _build(entry: Path, layout: ShapeLayout, compiler: str) -> None:
             gen.add(funs["shape"])
             gen.add(funs["tip_jacobian"])
             gen.generate(str(tmp) + os.sep)
+            with src.open("a") as fh:  # the model's update mechanics, calling the generated solve
+                fh.write(kernel_source(layout))
         except RuntimeError as exc:
             raise _BuildFailed(f"CasADi's code generator failed: {str(exc).strip()[-300:]}") from exc
         try:
@@ -615,4 +684,4 @@ def load_functions(layout: ShapeLayout, backend: str = "auto") -> ModelFunctions
     if note is not None:
         _warn_once(*note, stacklevel=2)
     report = BuildReport("compiled", built, time.perf_counter() - t0, str(loaded[2]))
-    return ModelFunctions(layout, loaded[0], loaded[1], report)
+    return ModelFunctions(layout, loaded[0], loaded[1], report, loaded[3])
