@@ -174,6 +174,17 @@ class PredictiveController:
         self._w_u = 1.0 / scale ** 2
         self._S = np.tile(scale, N)
         self._build_patterns()
+        # the parts of the QP that are the same at every step
+        n, dt = self._n, s.step_s
+        self._W = np.tile(self._w_u, N)
+        self._Dm = np.eye(n) - np.eye(n, k=-6)
+        self._P_effort = s.effort_weight * np.diag(self._W)
+        self._P_smooth = s.smoothness_weight * self._Dm.T @ np.diag(self._W) @ self._Dm
+        self._A0 = np.zeros((self._rows, n))
+        self._A0[:n] = np.eye(n)
+        self._A0[n: 2 * n] = self._Dm
+        self._v_lo, self._v_hi = -np.tile(self._vmax, N), np.tile(self._vmax, N)
+        self._da = np.tile(self._amax * dt, N)
         self.last_qp: QPData | None = None
         self._Js: np.ndarray | None = None
         self._Js_age = 0
@@ -294,11 +305,10 @@ class PredictiveController:
         P += s.terminal_weight * w_e * M_hit.T @ M_hit
         q += s.terminal_weight * w_e * M_hit.T @ c_hit
         # effort (deviation from nominal insertion) and smoothness (from the robot's velocity)
-        W = np.tile(self._w_u, N)
-        P += s.effort_weight * np.diag(W)
+        W, Dm = self._W, self._Dm
+        P += self._P_effort
         q -= s.effort_weight * W * nominal
-        Dm = np.eye(n) - np.eye(n, k=-6)
-        P += s.smoothness_weight * Dm.T @ np.diag(W) @ Dm
+        P += self._P_smooth
         u_prev = np.zeros(n)
         u_prev[:6] = robot_velocity
         q -= s.smoothness_weight * Dm.T @ (W * u_prev)
@@ -311,14 +321,12 @@ class PredictiveController:
         P += w_r * sel.T @ sel
         q -= w_r * sel.T @ np.full(N, roll_des)
 
-        # constraints
-        A = np.zeros((self._rows, n))
+        # constraints (the velocity and acceleration rows are the same every step)
+        A = self._A0.copy()
         lo = np.zeros(self._rows)
         hi = np.zeros(self._rows)
-        A[:n] = np.eye(n)
-        lo[:n], hi[:n] = -np.tile(self._vmax, N), np.tile(self._vmax, N)
-        A[n: 2 * n] = Dm
-        da = np.tile(self._amax * dt, N)
+        lo[:n], hi[:n] = self._v_lo, self._v_hi
+        da = self._da
         lo[n: 2 * n], hi[n: 2 * n] = -da + u_prev, da + u_prev
         for k in range(N):
             A[2 * n + k, 6 * k: 6 * k + 3] = d_b

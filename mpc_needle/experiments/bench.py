@@ -32,8 +32,9 @@ STEP_M = 5e-6
 SEGMENT_COUNTS = (13, 26, 52, 104)
 
 TARGETS = {
-    "model_update_ms": "<= 0.1",
-    "tip_jacobian_ms": "<= 0.2",
+    "model_update_ms": "<= 0.010",
+    "plant_update_ms": "<= 0.03",
+    "tip_jacobian_ms": "<= 0.010",
     "vm_speedup_update": ">= 5",
     "vm_speedup_jacobian": ">= 5",
     "vm_speedup_shape_call": ">= 5",
@@ -41,17 +42,21 @@ TARGETS = {
     "segments_ratio_104_13": "<= 10",
     "codegen_cold_s": "<= 60",
     "warm_start_s": "<= 1",
-    "ukf_step_ms": "<= 1",
+    "ukf_step_ms": "<= 0.2",
     "track_experiment_s": "<= 10",
-    "predictive_step_ms": "<= 5",
-    "reactive_step_ms": "<= 0.5",
-    "target_run_s": "<= 10",
+    "predictive_step_ms": "<= 1.5",
+    "predictive_step_p95_ms": "<= 3",
+    "reactive_step_ms": "<= 0.05",
+    "target_run_s": "<= 2",
+    "reactive_run_s": "<= 0.5",
+    "compare_s": "<= 45",
 }
 
 
 #: The rows of :func:`format_table`: label, key of the ``--json`` object, unit.
 ROWS = [
     ("model update (geometry + cut path + solve)", "model_update_ms", "ms"),
+    ("plant update (phantom: 5 mm segments, order 5, 0.5 mm cut path)", "plant_update_ms", "ms"),
     ("  of which the compiled shape call", "shape_call_only_ms", "ms"),
     ("tip Jacobian (6x6, AD through the solve)", "tip_jacobian_ms", "ms"),
     ("  of which the compiled Jacobian call", "jacobian_call_only_ms", "ms"),
@@ -74,6 +79,7 @@ ROWS = [
     ("  p95", "predictive_step_p95_ms", "ms"),
     ("targeting run, 10 cm, MPC + UKF at 1 Hz, 1 kHz ruckig", "target_run_s", "s"),
     ("  the same with reactive control", "reactive_run_s", "s"),
+    ("default compare (48 trials, 2 workers, warm cache)", "compare_s", "s"),
     ("cold code generation + compile", "codegen_cold_s", "s"),
     ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
     ("  of which loading the model in process", "warm_start_in_process_s", "s"),
@@ -168,6 +174,15 @@ def _control_bench() -> dict:
     return out
 
 
+def _compare_s() -> float:
+    """Wall time of the README's main job, ``compare`` on its defaults (48 trials, 2 workers), code cached."""
+    from .comparison import ComparisonSettings, run_comparison
+
+    t0 = time.perf_counter()
+    run_comparison(ComparisonSettings(), quiet=True)
+    return time.perf_counter() - t0
+
+
 def run_bench(quick: bool = False) -> dict:
     """Run all benchmarks and return the ``--json`` object."""
     reps = 200 if quick else 2000
@@ -204,6 +219,9 @@ def run_bench(quick: bool = False) -> dict:
     model = _inserted()
     out["segments"] = model.layout.segments
     out["model_update_ms"] = _update_ms(model, reps)
+    from ..sim.phantom import PhantomSettings
+
+    out["plant_update_ms"] = _update_ms(_inserted(PhantomSettings().discretisation), reps)
     out["tip_jacobian_ms"] = _median_ms(model.tip_jacobian, reps)
     z, res, jac = model.inputs, np.zeros(model.layout.output_size), np.zeros(36)  # must outlive the calls
     calls = model.functions.bind(z, res, jac)
@@ -240,6 +258,8 @@ def run_bench(quick: bool = False) -> dict:
     out["ukf_step_ms"] = _ukf_step_ms(model, max(50, reps // 10))
     out.update(_track_experiment_s(1 if quick else 3))
     out.update(_control_bench())
+    if not quick:
+        out["compare_s"] = _compare_s()
     out["cache_dir"] = str(cache_dir())
     out["targets"] = TARGETS
     return out

@@ -14,6 +14,8 @@ bound within one control period, nor while the robot stops after it.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from .geometry import check_pose, exp_so3
@@ -21,12 +23,19 @@ from .needle_model import NeedleModel, ShapeState
 
 
 def lateral_basis(normal: np.ndarray) -> np.ndarray:
-    """Two orthonormal rows spanning the plane perpendicular to ``normal``."""
+    """Two orthonormal rows spanning the plane perpendicular to ``normal`` (read-only; computed once per normal)."""
+    return _lateral_basis(tuple(float(x) for x in np.ravel(normal)))
+
+
+@lru_cache(maxsize=64)
+def _lateral_basis(normal: tuple[float, ...]) -> np.ndarray:
     n = np.asarray(normal, float) / np.linalg.norm(normal)
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = a - (a @ n) * n
     e1 /= np.linalg.norm(e1)
-    return np.vstack([e1, np.cross(n, e1)])
+    out = np.vstack([e1, np.cross(n, e1)])
+    out.flags.writeable = False
+    return out
 
 
 def station_depths(model: NeedleModel, count: int) -> np.ndarray:

@@ -35,9 +35,9 @@ def test_bench_quick_json_has_every_documented_key_finite():
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads(proc.stdout)
     documented = {key for _, key, _ in ROWS} | set(TARGETS) | {"segments_update_ms", "segments_jacobian_ms"}
-    missing = documented - set(res)
+    missing = documented - set(res) - {"compare_s"}  # the default compare is left out of --quick
     assert not missing, f"documented keys missing: {sorted(missing)}"
-    for key in documented:
+    for key in documented & set(res):
         values = _numbers(res[key])
         assert values and all(math.isfinite(v) and v >= 0 for v in values), (key, res[key])
     assert set(res["segments_update_ms"]) == {str(n) for n in SEGMENT_COUNTS}

@@ -100,3 +100,23 @@ def test_preview_predicts_the_motion_without_moving(params):
     assert robot.at_rest
     np.testing.assert_allclose(robot.position - p0, rest[:3], rtol=0, atol=1e-7)  # < 1000 ticks
     np.testing.assert_allclose(log_so3(robot.rotation @ R0.T), rest[3:], rtol=0, atol=1e-4)
+
+
+def test_matrix_to_quaternion_is_scipys_to_the_bit():
+    """The robot's pose integration converts its rotation to a quaternion every period; the scalar conversion
+    must give scipy's ``Rotation.from_matrix`` result exactly (the runs are compared bitwise across versions)."""
+    from scipy.spatial.transform import Rotation
+
+    from mpc_needle.sim.robot import matrix_to_quaternion, quaternion_to_matrix
+
+    rng = np.random.default_rng(0)
+    for i in range(2000):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        R = quaternion_to_matrix(*q) if i % 2 else Rotation.random(rng=rng).as_matrix()
+        x, y, z, w = Rotation.from_matrix(R).as_quat()
+        assert matrix_to_quaternion(R) == (w, x, y, z)
+    # a matrix that is not orthonormal to scipy's 1e-12 goes through scipy's orthogonalisation
+    R = quaternion_to_matrix(*q) * (1 + 1e-9)
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    assert matrix_to_quaternion(R) == (w, x, y, z)
