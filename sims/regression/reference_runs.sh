@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The reference runs of the layout and performance issues: every number they write must stay the same (bitwise)
+# across refactorings.  Usage: sims/regression/reference_runs.sh OUT_DIR [--all]
+#   (--all also runs the default compare and the smoke sweep, about 4 minutes more).
+# Compare two output directories with: python sims/regression/compare_runs.py BEFORE AFTER
+set -euo pipefail
+out=${1:?usage: reference_runs.sh OUT_DIR [--all]}
+here=$(cd "$(dirname "$0")/../.." && pwd)
+mn=${MN:-mpc-needle}
+mkdir -p "$out"
+cd "$out"
+$mn shape --steps insert:0.10 --json > shape1.json
+$mn shape --steps insert:0.02,shift-y:0.002,insert:0.08 --json > shape2.json
+$mn shape --steps insert:0.02,shift-y:-0.002,insert:0.08 --json > shape3.json
+$mn shape --tip symmetric --steps insert:0.02,shift-y:0.002,insert:0.08 --json > shape2s.json
+$mn track --seed 0 --json --out track0 > track0.json
+$mn track --seed 1 --json --out track1 > track1.json
+$mn target --seed 3 --rate 1 --json --out target3 > target3.json
+for s in 0 1; do for c in reactive predictive; do
+  $mn target --seed $s --rate 1 --controller $c --json --out target-$c-$s > target-$c-$s.json
+done; done
+$mn target --seed 0 --rate 30 --motion breathing --controller predictive --motion-model periodic --json \
+  > target-breath-0.json
+if [ "${2:-}" = "--all" ]; then
+  $mn compare --seeds 2 --json --out compare > compare.json
+  $mn sweep "$here/sims/sweep-smoke.toml" --out sweep-smoke --quiet --json > sweep.json
+fi
