@@ -124,16 +124,21 @@ typedef struct {
   casadi_int *iw;
 } mpcn_model;
 
-static int mpcn_shape(mpcn_model* m) {
+typedef int (*mpcn_generated)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
+
+/* a generated function of z into ``out`` (``size`` values), checked finite; 0 or the code ``err`` */
+static int mpcn_eval(mpcn_model* m, mpcn_generated f, casadi_real* out, int size, int err) {
   const casadi_real* arg[1];
   casadi_real* res[1];
   arg[0] = m->z;
-  res[0] = m->out;
-  if (shape_@KEY@(arg, res, m->iw, m->w, 0)) return MPCN_E_NONFINITE;
+  res[0] = out;
+  if (f(arg, res, m->iw, m->w, 0)) return err;
   casadi_real sum = 0.0;
-  for (int i = 0; i < MPCN_OSIZE; ++i) sum += m->out[i];
-  return isfinite(sum) ? 0 : MPCN_E_NONFINITE;
+  for (int i = 0; i < size; ++i) sum += out[i];
+  return isfinite(sum) ? 0 : err;
 }
+
+static int mpcn_shape(mpcn_model* m) { return mpcn_eval(m, shape_@KEY@, m->out, MPCN_OSIZE, MPCN_E_NONFINITE); }
 
 /* R (row-major) times v, as numpy's R @ v for a 3 x 3 matrix: one row at a time */
 static void mpcn_rv(const casadi_real* R, const casadi_real* v, casadi_real* out) {
@@ -396,14 +401,7 @@ CASADI_SYMBOL_EXPORT int mpcn_refresh_@KEY@(mpcn_model* m) {
 
 /* the generated tip Jacobian at the present inputs, checked finite */
 CASADI_SYMBOL_EXPORT int mpcn_tip_jacobian_@KEY@(mpcn_model* m) {
-  const casadi_real* arg[1];
-  casadi_real* res[1];
-  arg[0] = m->z;
-  res[0] = m->jac;
-  if (tipjac_@KEY@(arg, res, m->iw, m->w, 0)) return MPCN_E_JACOBIAN;
-  casadi_real sum = 0.0;
-  for (int i = 0; i < 36; ++i) sum += m->jac[i];
-  return isfinite(sum) ? 0 : MPCN_E_JACOBIAN;
+  return mpcn_eval(m, tipjac_@KEY@, m->jac, 36, MPCN_E_JACOBIAN);
 }
 
 /* NeedleModel.points_for_offsets for lateral translations: the control points (NCTRL x 3 each) of the solves
