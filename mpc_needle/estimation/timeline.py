@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import check_range
-from .ukf import TissueMotionEstimator, UpdateReport
+from .ukf import TissueMotionEstimator, UpdateReport, frame_arrays
 
 __all__ = ["MeasurementTimeline", "TimelineStats", "time_key"]
 
@@ -176,23 +176,28 @@ class MeasurementTimeline:
         if key not in self._snapshots or (base_key is not None and key <= base_key):
             self._counts["dropped_late"] += 1
             return None
-        pts = np.zeros((0, 3)) if points_m is None else np.asarray(points_m, float).reshape(-1, 3)
-        arcs = np.zeros(0) if arc_lengths_m is None else np.asarray(arc_lengths_m, float).ravel()
+        pts, arcs = frame_arrays(points_m, arc_lengths_m)  # copies, checked before any state changes
         at = bisect.bisect(keys, key)
-        self._counts["applied"] += 1
         live = now == self._now_key  # the live model is still as recorded at _now_key
-        if at == len(keys):
-            return self._apply_in_order([(key, capture_s, pts, arcs)], live)[0]
-        # out of order: rewind to the state before this frame, re-apply it and the later ones
-        self._counts["rewinds"] += 1
         later = self._applied[at:]
-        self._counts["reapplied"] += len(later)
-        del self._applied[at:]
-        prev = self._applied[-1] if self._applied else None
-        x, P = (prev.x, prev.P) if prev else (self._base[2], self._base[3])
-        self.estimator.set_state(x, P)
-        frames = [(key, capture_s, pts, arcs)] + [(a.key, a.t_s, a.points, a.arcs) for a in later]
-        return self._apply_in_order(frames, live)[0]
+        saved = (list(self._applied), self.estimator.state())
+        try:
+            if later:  # out of order: rewind to the state before this frame, re-apply it and the later ones
+                del self._applied[at:]
+                prev = self._applied[-1] if self._applied else None
+                x, P = (prev.x, prev.P) if prev else (self._base[2], self._base[3])
+                self.estimator.set_state(x, P)
+            frames = [(key, capture_s, pts, arcs)] + [(a.key, a.t_s, a.points, a.arcs) for a in later]
+            report = self._apply_in_order(frames, live)[0]
+        except Exception:  # a frame the filter rejects leaves the timeline and the filter as they were
+            self._applied[:] = saved[0]
+            self.estimator.set_state(*saved[1])
+            raise
+        self._counts["applied"] += 1
+        if later:
+            self._counts["rewinds"] += 1
+            self._counts["reapplied"] += len(later)
+        return report
 
     # --------------------------------------------------------------- internals
     def _apply_in_order(self, frames: list, live: bool) -> list[UpdateReport]:
@@ -203,17 +208,19 @@ class MeasurementTimeline:
         """
         reports = []
         current = None
-        for key, t_s, pts, arcs in frames:
-            if current is None and (key != self._now_key or not live):
-                current = self.model.snapshot()  # to come back to the present afterwards
+        try:
+            for key, t_s, pts, arcs in frames:
+                if current is None and (key != self._now_key or not live):
+                    current = self.model.snapshot()  # to come back to the present afterwards
+                if current is not None:
+                    self.model.restore(self._snapshots[key])
+                t_prev = self.time_s
+                dt = self.first_dt_s if t_prev is None else t_s - t_prev
+                rep = self.estimator.step(pts, arcs, dt=dt)
+                x, P = self.estimator.state()
+                self._applied.append(_Applied(key, t_s, pts, arcs, x, P, rep))
+                reports.append(rep)
+        finally:
             if current is not None:
-                self.model.restore(self._snapshots[key])
-            t_prev = self.time_s
-            dt = self.first_dt_s if t_prev is None else t_s - t_prev
-            rep = self.estimator.step(pts, arcs, dt=dt)
-            x, P = self.estimator.state()
-            self._applied.append(_Applied(key, t_s, pts, arcs, x, P, rep))
-            reports.append(rep)
-        if current is not None:
-            self.model.restore(current)
+                self.model.restore(current)
         return reports

@@ -51,7 +51,7 @@ from ..model.needle_model import NeedleModel
 from .settings import MOTION_MODELS, EstimatorSettings
 
 __all__ = ["MOTION_MODELS", "EstimatorLog", "EstimatorSettings", "TissueMotionEstimator", "UpdateReport",
-           "MAX_INNOVATION_CONDITION", "LOG_MESSAGES"]
+           "MAX_INNOVATION_CONDITION", "LOG_MESSAGES", "frame_arrays"]
 
 #: Largest accepted condition number of the innovation covariance S.  Beyond it
 #: the inverse loses more than 6 of float64's 16 digits and the gain can break
@@ -67,6 +67,34 @@ ARC_TOLERANCE_M = 1e-9
 JUMP_MIN_POINTS = 3
 JUMP_COHERENCE = 0.8
 
+
+def frame_arrays(points_m: np.ndarray | None, arc_lengths_m: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's tracked points and arc lengths as new float64 arrays, checked to match.
+
+    Parameters
+    ----------
+    points_m : ndarray, shape (k, 3) or (3k,), or None
+        Measured needle points, m (None: no points).
+    arc_lengths_m : ndarray, shape (k,), or None
+        Arc length from the base of each point, m.
+
+    Returns
+    -------
+    points : ndarray, shape (k, 3)
+    arcs : ndarray, shape (k,)
+        Copies: a caller may reuse its buffers for the next frame.
+
+    Raises
+    ------
+    ParameterError
+        If the number of arc lengths is not the number of points.
+    """
+    pts = np.zeros((0, 3)) if points_m is None else np.array(points_m, float).reshape(-1, 3)
+    arcs = np.zeros(0) if arc_lengths_m is None else np.array(arc_lengths_m, float).ravel()
+    if len(arcs) != len(pts):
+        raise ParameterError("arc_lengths_m", len(arcs), f"one arc length per point ({len(pts)})")
+    return pts, arcs
+
 @dataclass(frozen=True)
 class UpdateReport:
     """What one :meth:`TissueMotionEstimator.step` did.
@@ -78,7 +106,9 @@ class UpdateReport:
     mahalanobis2 : ndarray
         Squared Mahalanobis distance of each finite, in-range point (before gating).
     repaired : bool
-        True if P had to be repaired to stay positive definite.
+        True if P (or its square root for the sigma points) had to be repaired to stay
+        positive definite, the state was reset, or the update was skipped because the
+        model's predicted measurements were not finite.
     gate_bypassed : bool
         True if more than half the points were beyond the gate, so that the
         frame was used ungated (the motion outran the process model).
@@ -170,6 +200,7 @@ class TissueMotionEstimator:
         self.dt = dt
         n = s.state_size
         self.log = EstimatorLog()
+        self._root_repairs = 0  # sigma-point square roots that needed P repaired (counted by _sqrt)
         points = MerweScaledSigmaPoints(n, alpha=s.alpha, beta=s.beta, kappa=s.kappa, sqrt_method=self._sqrt)
         self.ukf = UnscentedKalmanFilter(dim_x=n, dim_z=3, dt=dt, hx=None, fx=self._fx, points=points)
         self.ukf.x, self.ukf.P = self._initial_state()
@@ -222,6 +253,7 @@ class TissueMotionEstimator:
             return scipy.linalg.cholesky(P, lower=False)
         except (np.linalg.LinAlgError, ValueError):
             fixed = self._nearest_spd(P)
+            self._root_repairs += 1
             self.log.add("repair", "sigma-point square root failed; P projected onto SPD matrices")
             return scipy.linalg.cholesky(fixed, lower=False)
 
@@ -289,16 +321,16 @@ class TissueMotionEstimator:
         dt = self.dt if dt is None else float(dt)
         if not (math.isfinite(dt) and dt > 0):
             raise ParameterError("dt", dt, "a finite time step > 0 (s)")
+        pts, arcs = frame_arrays(points_m, arc_lengths_m)  # checked before the filter changes
         ukf.Q = self._process_noise(dt)
+        roots = self._root_repairs
         ukf.predict(dt=dt)
-        repaired = self._keep_spd()
-        if repaired:  # the sigma points of the update must come from the repaired prior
+        if self._keep_spd():  # the sigma points of the update must come from the repaired prior
             ukf.sigmas_f = ukf.points_fn.sigma_points(ukf.x, ukf.P)
             ukf.x_prior, ukf.P_prior = ukf.x.copy(), ukf.P.copy()
-        pts = np.zeros((0, 3)) if points_m is None else np.asarray(points_m, float).reshape(-1, 3)
-        arcs = np.zeros(0) if arc_lengths_m is None else np.asarray(arc_lengths_m, float).ravel()
-        if len(arcs) != len(pts):
-            raise ParameterError("arc_lengths_m", len(arcs), f"one arc length per point ({len(pts)})")
+            repaired = True
+        else:  # the prediction's square root may still have needed P repaired
+            repaired = self._root_repairs != roots
         finite = np.all(np.isfinite(pts), axis=1) & np.isfinite(arcs)
         bad = int((~finite).sum())
         length = self.model.needle.length_m
@@ -311,10 +343,15 @@ class TissueMotionEstimator:
             return UpdateReport(0, bad, 0, np.zeros(0), repaired, False, out)
         sig = ukf.sigmas_f
         offsets = np.array([self.offset_of(x) for x in sig])
-        H = self.model.points_for_offsets(arcs, offsets).reshape(len(sig), -1)  # (n_sigma, 3k)
         s = self.settings
         R_full = np.eye(3 * len(pts)) * s.measurement_std_m ** 2
-        zp, S = unscented_transform(H, ukf.Wm, ukf.Wc, R_full)
+        zp = S = np.array(np.nan)
+        if np.all(np.isfinite(offsets)):  # the model refuses non-finite offsets
+            try:
+                H = self.model.points_for_offsets(arcs, offsets).reshape(len(sig), -1)  # (n_sigma, 3k)
+                zp, S = unscented_transform(H, ukf.Wm, ukf.Wc, R_full)
+            except FloatingPointError:  # a shape solve that was not finite
+                pass
         if not (np.all(np.isfinite(zp)) and np.all(np.isfinite(S))):
             # the model's prediction failed (not the data): skip the update, keep the prior
             self.log.add("repair", "predicted measurements not finite; update skipped")

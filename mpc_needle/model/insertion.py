@@ -30,6 +30,8 @@ MAX_INCREMENT_M = 0.5e-3
 MAX_ROTATION_DEG = 5.0
 #: Base travel between recorded samples, m.
 RECORD_EVERY_M = 1e-3
+#: Arc length between the points of ``final_points_m``, m.
+POINT_SPACING_M = 1e-3
 
 SCENARIOS = {
     1: "insert:0.10",
@@ -109,6 +111,24 @@ class InsertionRecord:
         }
 
 
+def final_arc_lengths(length_m: float) -> np.ndarray:
+    """Arc lengths of ``final_points_m``: every 1 mm from the base, then the tip.
+
+    Parameters
+    ----------
+    length_m : float
+        Needle length L, m (> 0).
+
+    Returns
+    -------
+    ndarray
+        0, 1 mm, 2 mm, ... below L, then L; a millimetre point within 1 nm of L is left out
+        (floating-point lengths such as 0.1 + 1e-16 m would otherwise give the tip twice).
+    """
+    s = np.arange(0.0, length_m, POINT_SPACING_M)
+    return np.r_[s[: len(s) - (length_m - s[-1] < 1e-9)], length_m]
+
+
 def run_steps(model: NeedleModel, steps: tuple[Step, ...] | str) -> InsertionRecord:
     """Apply steps to the model's base, recording the tip every 1 mm of base travel and after each step."""
     if isinstance(steps, str):
@@ -158,8 +178,7 @@ def run_steps(model: NeedleModel, steps: tuple[Step, ...] | str) -> InsertionRec
     tips_a = np.array(tips)
     rel = tips_a - s0
     lateral = rel - np.outer(rel @ n, n)
-    L = model.needle.length_m
-    s = np.r_[np.arange(0.0, L, 1e-3), L]
     _, cut = model.cut_path_points()
+    s = final_arc_lengths(model.needle.length_m)
     return InsertionRecord(np.array(depth), tips_a, np.linalg.norm(lateral, axis=1), model.points(s), cut,
                            model.state.inserted_length_m, model.state.free_length_m)
