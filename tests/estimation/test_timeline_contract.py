@@ -332,3 +332,29 @@ def test_a_late_frame_the_filter_rejects_leaves_the_timeline_and_the_model_as_th
     with pytest.raises(ParameterError, match="arc_lengths_m"):
         tl.receive(0.0, pts, arcs[:-1], arrival_s=2 * TICK)
     assert _unchanged_but_received(path, est, tl, before)
+
+
+def test_a_failure_while_re_applying_later_frames_restores_the_timeline_and_the_filter(make_chiba, monkeypatch):
+    """The late frame of 0 s rewinds the filter and re-applies the frames of 0.1 and 0.2 s; the filter fails on
+    the second of those.  The failure reaches the caller unchanged, and the timeline, the filter and the live
+    model are as before, so the same late frame can be received again and gives what it gives without the
+    failure."""
+    path, est, tl, frames = _two_applied(make_chiba)
+    before = _state(path, est, tl)
+    step, calls = est.step, []
+
+    def failing(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("injected failure")
+        return step(*args, **kwargs)
+
+    monkeypatch.setattr(est, "step", failing)
+    with pytest.raises(RuntimeError, match="injected failure"):
+        tl.receive(0.0, *frames[0], arrival_s=2 * TICK)
+    assert _unchanged_but_received(path, est, tl, before)
+    monkeypatch.setattr(est, "step", step)
+    tl.receive(0.0, *frames[0], arrival_s=2 * TICK)
+    _, ref, ref_tl, _ = _two_applied(make_chiba)
+    ref_tl.receive(0.0, *frames[0], arrival_s=2 * TICK)
+    assert tl.stats().rewinds == 1 and np.array_equal(est.ukf.x, ref.ukf.x) and np.array_equal(est.ukf.P, ref.ukf.P)

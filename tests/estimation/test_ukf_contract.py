@@ -472,3 +472,52 @@ def test_non_finite_state_is_reset_to_the_initial_estimate():
     assert rep.repaired is True
     assert list(est.log.repairs) == [SQRT_FAILED, "P not positive definite (non-finite P); projected onto SPD matrices",
                                      "non-finite state reset to the initial estimate"]
+
+
+def test_every_failed_square_root_is_reported_not_only_the_first():
+    """Two frames in a row whose prior P is not positive definite: each frame's report says it was repaired."""
+    est = TissueMotionEstimator(RigidNeedle())
+    for _ in range(2):
+        est.set_state(np.zeros(2), [[1e-6, 2e-6], [2e-6, 1e-6]])
+        assert est.step(None, None).repaired is True
+    assert list(est.log.repairs) == [SQRT_FAILED, SQRT_FAILED]
+
+
+def _perturbed_prediction(est, perturb):
+    """Make the filter's prediction return a state the repair must catch (as round-off or a model failure
+    could), leaving its sigma-point square root untouched."""
+    predict = est.ukf.predict
+
+    def wrapped(**kwargs):
+        predict(**kwargs)
+        perturb(est.ukf)
+
+    est.ukf.predict = wrapped
+
+
+def test_a_predicted_P_that_lost_definiteness_is_repaired_and_reported():
+    """The prior is fine (no square-root repair), but the predicted P has a negative eigenvalue: it is projected
+    onto the SPD matrices and the report says so."""
+    est = TissueMotionEstimator(RigidNeedle())
+
+    def negative(ukf):
+        ukf.P = np.diag([1e-6, -1e-9])
+
+    _perturbed_prediction(est, negative)
+    rep = est.step(None, None)
+    assert rep.repaired is True
+    assert np.all(np.linalg.eigvalsh(est.covariance) > 0)
+    assert len(est.log.repairs) == 1 and est.log.repairs[0].startswith("P not positive definite")
+
+
+def test_a_non_finite_predicted_state_with_a_finite_P_is_reset_and_reported():
+    est = TissueMotionEstimator(RigidNeedle())
+
+    def nan_state(ukf):
+        ukf.x = np.array([np.nan, 0.0])
+
+    _perturbed_prediction(est, nan_state)
+    rep = est.step(None, None)
+    np.testing.assert_array_equal(est.state()[0], [0.0, 0.0])
+    assert rep.repaired is True
+    assert list(est.log.repairs) == ["non-finite state reset to the initial estimate"]
