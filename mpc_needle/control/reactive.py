@@ -53,12 +53,20 @@ class ReactiveSettings:
             check_range(name, getattr(self, name), lo, hi, "reactive controller", unit=unit)
 
 
+#: Below this distance from the tip (or its axis), m, the direction toward the target is undefined.
+MIN_TARGET_DISTANCE_M = 1e-9
+#: Below this lateral offset of the cutting point from the tip axis, m, the bevel has no side (a symmetric tip).
+MIN_BEVEL_OFFSET_M = 1e-12
+
+
 def bevel_misalignment(model: NeedleModel, target_m: np.ndarray) -> tuple[float, float]:
     """Signed angle (rad) about the tip axis from the bevel direction to the target direction,
     and the target's distance from the tip axis (m).
 
-    Both directions are projected on the plane perpendicular to the tip axis;
-    the angle is zero when the target is on the axis.
+    Both directions are projected on the plane perpendicular to the tip axis.  The angle is zero when
+    either has no direction: the target within 1 nm of the tip axis (``MIN_TARGET_DISTANCE_M``), or the
+    cutting point within 1 pm of it (``MIN_BEVEL_OFFSET_M``, a symmetric tip); at those distances or more
+    it is defined.
     """
     st = model.state
     d = st.tip_direction / np.linalg.norm(st.tip_direction)
@@ -67,7 +75,7 @@ def bevel_misalignment(model: NeedleModel, target_m: np.ndarray) -> tuple[float,
     b = bevel - (bevel @ d) * d
     g = to_target - (to_target @ d) * d
     dist = float(np.linalg.norm(g))
-    if np.linalg.norm(b) < 1e-12 or dist < 1e-9:
+    if np.linalg.norm(b) < MIN_BEVEL_OFFSET_M or dist < MIN_TARGET_DISTANCE_M:
         return 0.0, dist
     return float(math.atan2(np.cross(b, g) @ d, b @ g)), dist
 
@@ -93,13 +101,18 @@ class ReactiveController:
         return float(np.clip(s.roll_gain_per_s * fade * angle, -s.max_roll_rate_rad_s, s.max_roll_rate_rad_s))
 
     def command(self, model: NeedleModel, target_m: np.ndarray) -> np.ndarray:
-        """Base velocity screw (v, ω) for the current model state, m/s and rad/s (world, about the base)."""
+        """Base velocity screw (v, ω) for the current model state, m/s and rad/s (world, about the base).
+
+        The tip is driven toward the target at ``tip_speed_m_s``; a target less than 1 nm from the tip
+        (``MIN_TARGET_DISTANCE_M``) has no direction, and the tip goes straight on along its own.
+        """
         st = model.state
         J = model.tip_jacobian()
         d = st.tip_direction / np.linalg.norm(st.tip_direction)
         to_target = np.asarray(target_m, float) - st.tip
         dist = float(np.linalg.norm(to_target))
-        v_t = self.settings.tip_speed_m_s * (to_target / dist if dist > 1e-9 else d)
+        # toward the target; one closer to the tip than 1 nm has no direction: straight on
+        v_t = self.settings.tip_speed_m_s * (to_target / dist if dist >= MIN_TARGET_DISTANCE_M else d)
         task = np.vstack([J[:3], d @ J[3:]])  # tip velocity and tip roll rate
         rhs = np.r_[v_t, self.roll_rate(model, target_m)]
         V = self._scale @ np.linalg.lstsq(task @ self._scale, rhs, rcond=1e-10)[0]

@@ -272,3 +272,32 @@ def test_a_failed_step_is_a_stop():
     assert np.array_equal(rec.command, np.zeros(6))
     assert rec.iterations == 0 and rec.solve_ms == 0.0 and math.isnan(rec.predicted_axis_error_m)
     assert rec.step_ms >= 0.0
+
+
+# ------------------------------------------------------------------------------------ degenerate directions
+#: A tip at the origin with its axis along z: lateral offsets along x and y are then exact, so the thresholds
+#: of the law (reactive.MIN_TARGET_DISTANCE_M, reactive.MIN_BEVEL_OFFSET_M) can be met exactly.
+_ORIGIN, _Z = np.zeros(3), np.array([0.0, 0.0, 1.0])
+
+
+def test_a_target_exactly_one_nanometre_off_the_axis_and_a_bevel_one_picometre_off_have_directions():
+    """At the thresholds the directions are defined (below them they are not): bevel along +x, target along +y,
+    a quarter turn counter-clockwise about +z."""
+    assert (reactive.MIN_TARGET_DISTANCE_M, reactive.MIN_BEVEL_OFFSET_M) == (1e-9, 1e-12)
+    needle = _Needle(cut_point=[1e-12, 0.0, 0.0], tip=_ORIGIN, axis=_Z)
+    angle, dist = bevel_misalignment(needle, [0.0, 1e-9, 0.03])
+    assert dist == 1e-9 and angle == pytest.approx(math.pi / 2, abs=ANGLE_TOL)
+    # just below either threshold: no direction, angle 0
+    assert bevel_misalignment(needle, [0.0, math.nextafter(1e-9, 0.0), 0.03])[0] == 0.0
+    below = _Needle(cut_point=[math.nextafter(1e-12, 0.0), 0.0, 0.0], tip=_ORIGIN, axis=_Z)
+    assert bevel_misalignment(below, [0.0, 1e-9, 0.03])[0] == 0.0
+
+
+@pytest.mark.parametrize("distance, expected", [(1e-9, [1.0, 0.0, 0.0]),
+                                                (math.nextafter(1e-9, 0.0), [0.0, 0.0, 1.0])],
+                         ids=["at 1 nm: toward it", "below 1 nm: straight on"])
+def test_a_target_a_nanometre_from_the_tip_is_driven_toward_below_that_the_tip_goes_straight_on(distance, expected):
+    """With J = I the commanded tip velocity is the base's linear velocity: 2 mm/s toward a target 1 nm from the
+    tip along +x, and along the tip's own direction (+z) for a target closer than that."""
+    V = ReactiveController().command(_Needle(tip=_ORIGIN, axis=_Z), [distance, 0.0, 0.0])
+    np.testing.assert_allclose(V[:3], 2e-3 * np.array(expected), rtol=0, atol=1e-15)

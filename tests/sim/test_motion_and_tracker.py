@@ -111,16 +111,22 @@ def test_phantom_stiffness_follows_the_truncated_spread_of_the_tissue_file(track
     # a normal truncated below the floor: never at or under it (a clip would pile 4.7 % of the draws on it)
     assert kt.min() > STIFFNESS_FLOOR
     ref = truncnorm((STIFFNESS_FLOOR - mu) / sigma, np.inf, loc=mu, scale=sigma)  # mean 3369, std 1459 N/m²
+    # the low tail, where a truncation and a clip differ: the number of draws in (500, 600] N/m² is binomial,
+    # n = 2000, p = F(600) = 0.0067 (mean 13.4, std 3.7); 1 to 32 allowed (a correct draw falls outside with a
+    # chance below 1e-5; measured 7).  A clip at or just above the floor piles its 4.7 % there (89 draws)
+    band = int(np.count_nonzero((kt > STIFFNESS_FLOOR) & (kt <= STIFFNESS_FLOOR + 100.0)))
+    assert 1 <= band <= 32, band
     # sample mean and std within 4 standard errors (two-sided 6e-5 chance for a correct draw): SE of the
     # mean σ/√n = 33 N/m²; SE of the std √((m4/σ⁴ - 1) / (4 n)) σ = 22 N/m² with the truncated normal's
-    # kurtosis (measured 0.1 and 0.4 SE off; a draw clipped at the floor would be 4.8 SE low in mean)
+    # kurtosis (measured 0.1 and 0.4 SE off; a draw clipped at the floor is 3.6 SE low in mean, so this alone
+    # would not tell a clip reliably: the band above does)
     se_mean = ref.std() / np.sqrt(n)
     kurtosis = ref.stats(moments="k") + 3.0
     se_std = ref.std() * np.sqrt((kurtosis - 1.0) / (4 * n))
     assert abs(kt.mean() - ref.mean()) < 4 * se_mean
     assert abs(kt.std(ddof=1) - ref.std()) < 4 * se_std
     # and its shape: Kolmogorov-Smirnov against the truncated normal's CDF, p > 1e-4 (measured 0.55; a draw
-    # clipped at the floor instead of truncated gives 1e-5)
+    # clipped at the floor instead of truncated gives 3e-4: the band is the sharper test of the tail)
     assert kstest(kt, ref.cdf).pvalue > 1e-4
 
 
