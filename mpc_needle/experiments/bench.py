@@ -183,6 +183,10 @@ def _compare_s() -> float:
     return time.perf_counter() - t0
 
 
+#: Keys ``--quick`` leaves out (the table says "not run" for them).
+QUICK_SKIPS = frozenset({"compare_s"})
+
+
 def run_bench(quick: bool = False) -> dict:
     """Run all benchmarks and return the ``--json`` object."""
     reps = 200 if quick else 2000
@@ -260,6 +264,7 @@ def run_bench(quick: bool = False) -> dict:
     out.update(_control_bench())
     if not quick:
         out["compare_s"] = _compare_s()
+    out["quick"] = quick
     out["cache_dir"] = str(cache_dir())
     out["targets"] = TARGETS
     return out
@@ -272,7 +277,10 @@ def format_table(res: dict) -> str:
     lines.append(f"{'quantity':<46}{'value':>12}  {'target':<8}")
     for label, key, unit in ROWS:
         val = res.get(key)
-        txt = "n/a" if val is None else f"{val:.4g} {unit}"
+        if val is None:
+            txt = "not run" if res.get("quick") and key in QUICK_SKIPS else "n/a"
+        else:
+            txt = f"{val:.4g} {unit}"
         lines.append(f"{label:<46}{txt:>12}  {TARGETS.get(key, '')}")
     lines.append("")
     lines.append("segments  update (ms)  Jacobian (ms)")

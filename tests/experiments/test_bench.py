@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from mpc_needle.experiments.bench import ROWS, SEGMENT_COUNTS, TARGETS, format_table
+from mpc_needle.experiments.bench import QUICK_SKIPS, ROWS, SEGMENT_COUNTS, TARGETS, format_table
 
 README = (Path(__file__).resolve().parents[2] / "README.md").read_text()
 
@@ -35,16 +35,18 @@ def test_bench_quick_json_has_every_documented_key_finite():
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads(proc.stdout)
     documented = {key for _, key, _ in ROWS} | set(TARGETS) | {"segments_update_ms", "segments_jacobian_ms"}
-    missing = documented - set(res) - {"compare_s"}  # the default compare is left out of --quick
+    assert res["quick"] is True
+    missing = documented - set(res) - QUICK_SKIPS  # the default compare is left out of --quick
     assert not missing, f"documented keys missing: {sorted(missing)}"
     for key in documented & set(res):
         values = _numbers(res[key])
         assert values and all(math.isfinite(v) and v >= 0 for v in values), (key, res[key])
     assert set(res["segments_update_ms"]) == {str(n) for n in SEGMENT_COUNTS}
     assert res["segments"] == 13 and res["machine"]["cpus"] >= 1
-    # every key of the table is one the run produced, and the table prints
+    # every key of the table is one the run produced, or one --quick skips (and says so), and the table prints
     table = format_table(res)
     assert "n/a" not in table and f"{res['segments']} segments" in table
+    assert table.count("not run") == len(QUICK_SKIPS & {key for _, key, _ in ROWS})
 
 
 def test_every_bench_key_the_readme_names_is_produced():
