@@ -294,6 +294,29 @@ class TissueMotionEstimator:
         J = np.column_stack([self.offset_of(e) for e in np.eye(n)])
         return J @ self.ukf.P @ J.T
 
+    def point_distribution(self, arc_lengths_m: np.ndarray, ahead_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Mean (k, 3), m, and covariance (k, 3, 3), m², of the model's needle points at ``arc_lengths_m``.
+
+        The filter's uncertainty propagated to the points by the unscented transform: the state is predicted
+        ``ahead_s`` seconds by the motion model (its process noise added), then its sigma points are passed
+        through the model.  What an image tracker searches: the needle lies within a few standard deviations of
+        the mean if the filter is consistent.  Nothing in the filter changes.
+        """
+        arcs = np.atleast_1d(np.asarray(arc_lengths_m, float))
+        if not (math.isfinite(ahead_s) and ahead_s >= 0):
+            raise ParameterError("ahead_s", ahead_s, "a finite time >= 0 (s)")
+        fn = self.ukf.points_fn
+        x, P = self.ukf.x, self.ukf.P
+        if ahead_s > 0:
+            sig = np.array([self._fx(s, ahead_s) for s in fn.sigma_points(x, P)])
+            x, P = unscented_transform(sig, fn.Wm, fn.Wc, self._process_noise(ahead_s))
+        sig = fn.sigma_points(x, P)
+        offsets = np.array([self.offset_of(s) for s in sig])
+        pts = self.model.points_for_offsets(arcs, offsets)  # (n_sigma, k, 3)
+        mean = np.einsum("s,skj->kj", fn.Wm, pts)
+        d = pts - mean[None]
+        return mean, np.einsum("s,ski,skj->kij", fn.Wc, d, d)
+
     @property
     def covariance(self) -> np.ndarray:
         """State covariance P (m², and m²/s², m²/s for velocities)."""

@@ -23,6 +23,9 @@ STREAMS: dict[str, int] = {
     "targeting-camera": 0x7A5,   # image noise of closed-loop targeting runs
     "soak-camera": 0x50A,        # image noise of soak runs
     "faults": 0xFA17,            # injected tracking faults
+    "renderer": 0x1E6,           # rendered images: gel texture, illumination, the sensor-noise bank
+    "renderer-frames": 0x1E7,    # rendered images: which noise frame and shift each image takes
+    "calibration": 0xCA1,        # the lab calibration: chessboard poses and their images
 }
 
 

@@ -1,0 +1,1 @@
+"""From images to needle points: cameras, calibration files and triangulation."""
