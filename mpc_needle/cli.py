@@ -37,6 +37,7 @@ from .model.insertion import SCENARIOS, parse_steps, run_steps
 from .model.needle_model import NeedleModel
 from .model.params import KT_MAX, Discretisation, TissueParams, available, load_needle, load_tissue
 from .sim.motion_profiles import PROFILES
+from .sim.tracker import TRACKER_KINDS
 
 DEFAULT_NEEDLE = "chiba-22g"
 DEFAULT_TISSUE = "gelatin-phantom"
@@ -246,7 +247,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     from .experiments.functions import load_experiment_functions
     from .experiments.progress import progress
     from .experiments.tracking import run_tracking
-    from .experiments.tracking_result import format_fault_counts, format_table, save_tracking, summarise
+    from .experiments.tracking_result import format_fault_counts, format_table, format_tracker, save_tracking, summarise
     from .experiments.tracking_settings import TrackingSettings
     from .sim.faults import faults_from_names
     from .sim.phantom import PhantomSettings
@@ -255,7 +256,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         raise ParameterError("--seeds", args.seeds, "1 <= N <= 1000")
     base = TrackingSettings(seed=args.seed, rates_hz=args.rates, motion_model=args.motion_model,
                             insertion_depth_m=args.depth, phantom=PhantomSettings(motion=args.motion),
-                            faults=faults_from_names(args.faults))
+                            faults=faults_from_names(args.faults), tracker_kind=args.tracker)
     funs = load_experiment_functions(base)
     results = []
     with progress(args.seeds, args.quiet or args.json or args.seeds == 1, "track") as bar:
@@ -280,6 +281,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     print(format_table(summary, args.rates))
     if base.faults.active:
         print(format_fault_counts(summary, args.rates, args.faults))
+    if "tracker" in summary:
+        print(format_tracker(summary["tracker"]))
     print(f"wall time {summary['seconds']:.1f} s")
     if args.out:
         print(f"wrote {len(written)} files to {args.out}")
@@ -482,6 +485,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", default="none", metavar="NAMES",
                    help="inject tracking faults: comma-separated among dropouts, outliers, nonfinite, spurious, "
                         "latency, or all [%(default)s]")
+    p.add_argument("--tracker", choices=TRACKER_KINDS, default="points",
+                   help="points: the plant's points with the filter's noise; images: rendered stereo images tracked "
+                        "with OpenCV, the lab calibration and the model's search region [%(default)s]")
     p.add_argument("--out", metavar="DIR", help="write figures (Fig. 3, Fig. 4), .npz time series and JSON")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -50,6 +50,8 @@ TARGETS = {
     "target_run_s": "<= 2",
     "reactive_run_s": "<= 0.5",
     "compare_s": "<= 45",
+    "image_frame_ms": "<= 1.5",
+    "image_region_speedup": ">= 3",
 }
 
 
@@ -80,6 +82,11 @@ ROWS = [
     ("targeting run, 10 cm, MPC + UKF at 1 Hz, 1 kHz ruckig", "target_run_s", "s"),
     ("  the same with reactive control", "reactive_run_s", "s"),
     ("default compare (48 trials, 2 workers, warm cache)", "compare_s", "s"),
+    ("stereo frame: render + track + triangulate, region", "image_frame_ms", "ms"),
+    ("  the same, full frame", "image_frame_full_ms", "ms"),
+    ("  track + triangulate only, region", "image_track_ms", "ms"),
+    ("  track + triangulate only, full frame", "image_track_full_ms", "ms"),
+    ("  speed-up of tracking from the region", "image_region_speedup", "x"),
     ("cold code generation + compile", "codegen_cold_s", "s"),
     ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
     ("  of which loading the model in process", "warm_start_in_process_s", "s"),
@@ -150,6 +157,34 @@ def _track_experiment_s(repeats: int) -> dict:
     t0 = time.perf_counter()
     run_tracking(TrackingSettings(), functions=funs)
     return {"track_experiment_s": statistics.median(times), "track_experiment_two_rates_s": time.perf_counter() - t0}
+
+
+def _image_bench(repeats: int) -> dict:
+    """The image pipeline on one stereo frame of the phantom 8 cm deep (seed 0): rendering with the true cameras,
+    tracking with the lab calibration, with a search region (a prediction 0.3 mm off, σ = 0.3 mm: a UKF's) and
+    without."""
+    from ..sim.image_pipeline import ImagePipeline, ImagingSettings
+    from ..sim.phantom import Phantom, PhantomSettings
+    from .functions import load_experiment_functions
+    from .tracking_settings import TrackingSettings
+
+    plant = Phantom(PhantomSettings(motion="still", duration_s=20.0), seed=0,
+                    functions=load_experiment_functions(TrackingSettings())[1])
+    p0, R = plant.initial_pose()
+    plant.step(16.0, p0 + 0.08 * R[:, 2], R)
+    L = plant.needle.length_m
+    pipe = ImagePipeline(ImagingSettings(calibration_seed=0), 0, needle_length_m=L,
+                         needle_diameter_m=plant.needle.outer_diameter_m, surface_point_m=plant.model.surface_point,
+                         surface_normal=plant.model.surface_normal)
+    arcs = np.append(np.arange(L - 0.09, L, 2e-3), L)
+    pred = (plant.model.points(arcs) + [3e-4, -2e-4, 1e-4], np.tile(np.eye(3) * 9e-8, (len(arcs), 1, 1)))
+    front, side, _, _ = pipe.film(plant, pred)
+    out = {"image_frame_ms": _median_ms(lambda: pipe.film(plant, pred), repeats),
+           "image_frame_full_ms": _median_ms(lambda: pipe.film(plant, None), repeats),
+           "image_track_ms": _median_ms(lambda: pipe.tracker.track(front, side, pred), repeats),
+           "image_track_full_ms": _median_ms(lambda: pipe.tracker.track(front, side, None), repeats)}
+    out["image_region_speedup"] = out["image_track_full_ms"] / out["image_track_ms"]
+    return out
 
 
 def _control_bench() -> dict:
@@ -262,6 +297,7 @@ def run_bench(quick: bool = False) -> dict:
     out["ukf_step_ms"] = _ukf_step_ms(model, max(50, reps // 10))
     out.update(_track_experiment_s(1 if quick else 3))
     out.update(_control_bench())
+    out.update(_image_bench(50 if quick else 300))
     if not quick:
         out["compare_s"] = _compare_s()
     out["quick"] = quick

@@ -38,11 +38,13 @@ import numpy as np
 
 from ..errors import ParameterError
 from ..estimation.factory import estimator_model, make_updater
+from ..estimation.model_updater import ModelUpdater
 from ..estimation.timeline import time_key
 from ..model.codegen.build import ModelFunctions
 from ..model.params import load_needle
 from ..sim.camera_feed import CameraFeed
 from ..sim.frames import Frame, FrameQueue
+from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom, PhantomDraw
 from .functions import load_experiment_functions
 from .tracking_result import CASES, CaseRun, Recording, TrackingResult
@@ -51,14 +53,25 @@ from .tracking_settings import TrackingSettings
 __all__ = ["record", "run_case", "run_tracking"]
 
 
-def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = None) -> tuple[Recording, PhantomDraw]:
+def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = None,
+           estimator_functions: ModelFunctions | None = None) -> tuple[Recording, PhantomDraw, ImagePipeline | None]:
     """Run the phantom along the insertion and film it.
+
+    With ``tracker_kind = "images"`` every frame is rendered and tracked
+    (:class:`~mpc_needle.sim.image_pipeline.ImagePipeline`).  The tracker
+    searches where its own model predicts the needle: a case-5 model (UKF and
+    cut-end correction at the frame rate) fed with the tracker's frames, whose
+    uncertainty sets the search region.  A frame is processed while the next
+    is exposed, so it reaches the estimators one camera period after capture.
+    The five cases then run on the tracked frames, as with the point tracker.
 
     Parameters
     ----------
     settings : TrackingSettings
     plant_functions : ModelFunctions, optional
         Generated functions of the plant discretisation (loaded if omitted).
+    estimator_functions : ModelFunctions, optional
+        Generated functions of the estimator discretisation (the image tracker's model; loaded if omitted).
 
     Returns
     -------
@@ -66,6 +79,8 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
         Every frame's odometry, truth and measurement.
     PhantomDraw
         The phantom's drawn parameters.
+    ImagePipeline or None
+        The image pipeline (its statistics and the middle frame), if images were tracked.
     """
     s = settings
     K = s.frames
@@ -81,21 +96,72 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
     pts_all, arcs_all, cuts, needles = [], [], [], []
     arrivals = times.copy()
     L = plant.needle.length_m
-    feed = CameraFeed(s.tracker, "tracking-camera", s.seed, s.faults, needle_length_m=L,
-                      surface_point_m=plant.model.surface_point, surface_normal=plant.model.surface_normal)
+    pipeline = guide = None
+    if s.tracker_kind == "images":
+        pipeline = ImagePipeline(s.imaging, s.seed, needle_length_m=L, needle_diameter_m=plant.needle.outer_diameter_m,
+                                 surface_point_m=plant.model.surface_point, surface_normal=plant.model.surface_normal)
+        guide = _guide(s, estimator_functions)
+        pipeline.keep_frame = K // 2
+    feed = CameraFeed(pipeline or s.tracker, "tracking-camera", s.seed, s.faults, needle_length_m=L,
+                      surface_point_m=plant.model.surface_point, surface_normal=plant.model.surface_normal,
+                      processing_s=1.0 / fps if pipeline is not None else 0.0)
+    last_tip = None
     for k in range(K + 1):
         plant.step(times[k], positions[k], R)
-        shot = feed.step(times[k], plant)
-        true_off[k], true_tip[k], meas_tip[k] = plant.offset, plant.model.state.tip, shot.clean.points_m[0]
-        pts_all.append(shot.sent.points_m)
-        arcs_all.append(shot.sent.arc_lengths_m)
-        arrivals[k] = shot.sent.arrival_s
+        if guide is not None:  # the tracker's own model: updated with the frames so far, it predicts this one
+            guide.step(times[k], positions[k], R, feed.arrivals(times[k]))
+            clean, sent = feed.capture(times[k], plant, True, _prediction(guide, times[k]))
+        else:
+            shot = feed.step(times[k], plant)
+            clean, sent = shot.clean, shot.sent
+        if len(clean.points_m):
+            last_tip = clean.points_m[0]
+        true_off[k], true_tip[k] = plant.offset, plant.model.state.tip
+        # a frame without a tracked tip keeps the last one (the image tracker's detection rate counts them)
+        meas_tip[k] = last_tip if last_tip is not None else plant.model.state.tip * np.nan
+        pts_all.append(sent.points_m)
+        arcs_all.append(sent.arc_lengths_m)
+        arrivals[k] = sent.arrival_s
         if k in snaps:
             cuts.append(plant.model.cut_path_points()[1])
             needles.append(plant.model.points(np.linspace(0.0, L, 60)))
+    if not np.all(np.isfinite(meas_tip)):
+        first = int(np.flatnonzero(np.all(np.isfinite(meas_tip), axis=1))[0]) if np.isfinite(meas_tip).any() else K
+        meas_tip[:first] = meas_tip[first] if first <= K else np.nan
     rec = Recording(times, positions, R, true_off, true_tip, meas_tip, tuple(pts_all), tuple(arcs_all),
                     np.array(sorted(snaps)), tuple(cuts), tuple(needles), arrivals)
-    return rec, plant.draw
+    return rec, plant.draw, pipeline
+
+
+#: Above the surface, the predicted needle given to the image tracker reaches this far, m (the entry point
+#: needs a stretch of shaft outside the tissue).
+PREDICTION_ABOVE_SURFACE_M = 0.01
+#: Arc-length step of that prediction, m.
+PREDICTION_STEP_M = 2e-3
+
+
+def _guide(s: TrackingSettings, functions: ModelFunctions | None) -> ModelUpdater:
+    """The image tracker's own model: the estimator's discretisation with a UKF and the cut-end correction
+    (case 5) at the frame rate, fed by the tracker's frames; it predicts where to search."""
+    needle = load_needle(s.phantom.needle)
+    model = estimator_model(needle, s.phantom.tissue, s.phantom.bevel_direction, s.model_stiffness_n_per_m2,
+                            s.discretisation, functions)
+    return make_updater(model, ukf=True, correct_cut_end=True, motion_model=s.motion_model, rate_hz=s.frame_rate_hz,
+                        measurement_std_m=s.tracker.noise_std_m, process_variance_m2=s.variance_at(s.frame_rate_hz),
+                        max_delay_s=s.max_delay_s)
+
+
+def _prediction(guide: ModelUpdater, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The guide's predicted needle (points from 1 cm above the surface to the tip, every 2 mm) and their
+    covariances at ``t_s``; None before the guide has a frame (search the whole images)."""
+    est, model = guide.estimator, guide.model
+    if guide.last_frame_s is None:
+        return None
+    L = model.needle.length_m
+    inserted = model.state.inserted_length_m
+    start = max(0.0, L - inserted - PREDICTION_ABOVE_SURFACE_M)
+    arcs = np.append(np.arange(start, L, PREDICTION_STEP_M), L)
+    return est.point_distribution(arcs, ahead_s=max(0.0, t_s - guide.last_frame_s))
 
 
 def _snapshot_frames(s: TrackingSettings, K: int) -> set[int]:
@@ -211,7 +277,7 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
     s = settings or TrackingSettings()
     t0 = time.perf_counter()
     est_funs, plant_funs = functions or load_experiment_functions(s)
-    rec, draw = record(s, plant_funs)
+    rec, draw, pipeline = record(s, plant_funs, est_funs)
     runs = {}
     for case in cases:
         if case in (1, 2):
@@ -221,4 +287,6 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
         else:
             for r in s.rates_hz:
                 runs[(case, r)] = run_case(case, r, rec, s, est_funs)
-    return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0)
+    if pipeline is None:
+        return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0)
+    return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0, pipeline.summary(), pipeline.kept)

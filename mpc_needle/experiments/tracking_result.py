@@ -149,6 +149,10 @@ class TrackingResult:
         ``(case, rate_hz) -> CaseRun``.
     seconds : float
         Wall time, s.
+    tracker : dict
+        The image tracker's statistics against the plant's truth (``tracker_kind = "images"``), else {}.
+    stereo_frame : StereoFrame or None
+        One frame of the image tracker (the middle one), kept for its figure; not saved with the arrays.
     """
 
     settings: TrackingSettings
@@ -156,6 +160,8 @@ class TrackingResult:
     recording: Recording
     runs: dict
     seconds: float
+    tracker: dict = field(default_factory=dict)
+    stereo_frame: object | None = None
 
     def summary(self) -> dict:
         """The ``--json`` object (Table II of this run, the phantom draw); see :func:`summarise`."""
@@ -232,9 +238,13 @@ def summarise(results: list[TrackingResult]) -> dict:
             cases[str(case)][rate_key(rate)]["timeline"] = {
                 k: (max if k == "max_delay_s" else sum)(c.timeline[k] for c in runs) for k in runs[0].timeline}
     phantom = first.phantom.to_dict() if len(results) == 1 else {"per_seed": [r.phantom.to_dict() for r in results]}
-    return {"cases": cases, "phantom": phantom, "seeds": [r.settings.seed for r in results],
-            "motion": first.settings.phantom.motion, "motion_model": first.settings.motion_model,
-            "seconds": round(sum(r.seconds for r in results), 3)}
+    out = {"cases": cases, "phantom": phantom, "seeds": [r.settings.seed for r in results],
+           "motion": first.settings.phantom.motion, "motion_model": first.settings.motion_model,
+           "seconds": round(sum(r.seconds for r in results), 3)}
+    if first.tracker:
+        out["tracker"] = first.tracker if len(results) == 1 else {"kind": first.tracker["kind"],
+                                                                   "per_seed": [r.tracker for r in results]}
+    return out
 
 
 
@@ -290,6 +300,10 @@ def save_tracking(results: list[TrackingResult], out_dir: str | Path, figures: b
     if figures:
         first = results[0]
         written.append(save_figure(first.plot(kind="fig3"), out / "fig3_errors.png"))
+        if first.stereo_frame is not None:
+            from ..plotting.images import plot_stereo_frame
+
+            written.append(save_figure(plot_stereo_frame(first.stereo_frame), out / "stereo_frame.png"))
         written += [save_figure(first.plot(kind="fig4", rate_hz=rate), out / f"fig4_cut_paths_{rate_key(rate)}hz.png")
                     for rate in first.settings.rates_hz]
     return written
@@ -346,6 +360,20 @@ def format_fault_counts(summary: dict, rates: tuple[float, ...], faults: str) ->
                          f"{c['covariance_repairs']} filter repairs/bypasses, {tl.get('rewinds', 0)} frames "
                          f"out of order (filter rewound), {tl.get('dropped_late', 0)} dropped as too late, "
                          f"max delay {1e3 * tl.get('max_delay_s', 0.0):.0f} ms")
+    return "\n".join(lines)
+
+
+def format_tracker(tracker: dict) -> str:
+    """The image tracker's line of ``track``: its errors against the plant's truth, detection and timing."""
+    runs = tracker.get("per_seed", [tracker])
+    lines = []
+    for t in runs:
+        lines.append(f"image tracker: tip error {t['tip_error_mm']['median']:.3f} mm median, "
+                     f"{t['tip_error_mm']['p95']:.3f} p95; points {t['point_error_mm']['median']:.3f} / "
+                     f"{t['point_error_mm']['p95']:.3f} mm; detected in {100 * t['detection_rate']:.1f} % of frames, "
+                     f"{t['full_frame_fallbacks']} full-frame fallbacks, region {100 * t['roi_area_fraction']:.1f} % "
+                     f"of the pixels; frame {t['frame_ms']['median']:.2f} ms median (full frame "
+                     f"{t['full_frame_ms']['median']:.2f}); calibration {t['calibration_rms_px']:.3f} px RMS")
     return "\n".join(lines)
 
 

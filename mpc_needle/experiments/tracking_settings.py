@@ -8,8 +8,9 @@ from ..errors import ParameterError, check_choice, check_range, check_seed
 from ..estimation.settings import MOTION_MODELS, process_variance_for
 from ..model.params import Discretisation, load_needle
 from ..sim.faults import TrackingFaults
+from ..sim.image_pipeline import ImagingSettings
 from ..sim.phantom import PhantomSettings
-from ..sim.tracker import StereoTracker
+from ..sim.tracker import TRACKER_KINDS, StereoTracker
 
 __all__ = ["TrackingSettings"]
 
@@ -42,6 +43,12 @@ class TrackingSettings:
     phantom : PhantomSettings
         The plant (its ``duration_s`` is set from the insertion).
     tracker : StereoTracker
+        The point tracker (``tracker_kind = "points"``): the plant's points with Gaussian noise.
+    tracker_kind : str
+        ``"points"`` (the point tracker) or ``"images"`` (rendered stereo images tracked with OpenCV, guided by
+        the tracker's own model, see :func:`~mpc_needle.experiments.tracking.record`).
+    imaging : ImagingSettings
+        The image pipeline (``tracker_kind = "images"``).
     snapshot_times_s : tuple of float
         Instants at which the cut paths are saved (paper Fig. 4), s, given
         for a 20 s insertion in [0, 20] and scaled to the actual duration.
@@ -65,6 +72,8 @@ class TrackingSettings:
     process_variance_m2: tuple[tuple[float, float], ...] = ()
     phantom: PhantomSettings = field(default_factory=PhantomSettings)
     tracker: StereoTracker = field(default_factory=StereoTracker)
+    tracker_kind: str = "points"
+    imaging: ImagingSettings = field(default_factory=ImagingSettings)
     snapshot_times_s: tuple[float, ...] = (0.5, 6.0, 13.0, 18.0)
     faults: TrackingFaults = field(default_factory=TrackingFaults)
     max_delay_s: float = 0.5
@@ -95,6 +104,7 @@ class TrackingSettings:
         check_range("prediction_depth_m", self.prediction_depth_m, 0.0, self.insertion_depth_m, src,
                     unit="m (less than the insertion depth)", low_open=True, high_open=True)
         check_choice("motion_model", self.motion_model, MOTION_MODELS, src)
+        check_choice("tracker_kind", self.tracker_kind, TRACKER_KINDS, src)
 
     @property
     def frames(self) -> int:

@@ -56,31 +56,54 @@ class CameraFeed:
         L, m (false detections beyond the tip).
     surface_point_m, surface_normal : array_like, shape (3,)
         The tissue surface at rest (false detections above it).
+    processing_s : float
+        Time from capture until the tracker's points are ready, s: 0 for the point tracker; one camera period
+        for the image pipeline, which processes a frame while the next is exposed (its measured processing time,
+        reported by the pipeline, must stay below that).
     """
 
     def __init__(self, tracker: StereoTracker, camera_stream: str, seed: int, faults: TrackingFaults | None = None,
-                 *, needle_length_m: float, surface_point_m: np.ndarray, surface_normal: np.ndarray) -> None:
+                 *, needle_length_m: float, surface_point_m: np.ndarray, surface_normal: np.ndarray,
+                 processing_s: float = 0.0) -> None:
         self.tracker = tracker
+        self.processing_s = float(processing_s)
         self.rng = stream(camera_stream, seed)
         faults = faults or TrackingFaults()
         self.injector = FaultInjector(faults, seed, needle_length_m, surface_point_m, surface_normal) \
             if faults.active else None
         self.queue = FrameQueue()
 
-    def step(self, t_s: float, phantom, image: bool = True) -> FeedStep:
+    def step(self, t_s: float, phantom, image: bool = True, prediction=None) -> FeedStep:
         """Film ``phantom`` at time ``t_s`` (s); send the frame if ``image``; return what arrived by then.
 
         The cameras draw their noise every period, image or not, so that the
         measurement of a seed does not depend on the imaging rate.  Faults are
         applied to every captured frame (a dropout is a time window, whatever
-        is sent), and only images enter the queue.
+        is sent), and only images enter the queue.  ``prediction`` (the
+        predicted needle points and covariances) guides an image tracker's
+        search; the point tracker ignores it.
         """
-        pts, arcs = self.tracker.step(phantom, self.rng)
-        clean = Frame(t_s, t_s, pts, arcs)
+        clean, sent = self.capture(t_s, phantom, image, prediction)
+        return FeedStep(clean, sent, self.arrivals(t_s))
+
+    def capture(self, t_s: float, phantom, image: bool = True, prediction=None) -> tuple[Frame, Frame | None]:
+        """Film and send (as :meth:`step`) without handing out arrivals: (the clean frame, the sent one)."""
+        if prediction is None:
+            pts, arcs = self.tracker.step(phantom, self.rng)
+        else:
+            pts, arcs = self.tracker.step(phantom, self.rng, prediction=prediction)
+        clean = Frame(t_s, t_s + self.processing_s, pts, arcs)
         frame = clean
         if self.injector is not None:
             frame = self.injector.apply(t_s, pts, arcs)
+            if self.processing_s:
+                frame = Frame(frame.capture_s, frame.arrival_s + self.processing_s, frame.points_m,
+                              frame.arc_lengths_m)
         sent = frame if image else None
         if sent is not None:
             self.queue.push(sent)
-        return FeedStep(clean, sent, self.queue.step(t_s))
+        return clean, sent
+
+    def arrivals(self, t_s: float) -> tuple[Frame, ...]:
+        """The sent frames that have reached the estimator by ``t_s`` (s), in arrival order."""
+        return self.queue.step(t_s)

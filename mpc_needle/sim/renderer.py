@@ -9,9 +9,9 @@ Each image is drawn from the *true* cameras and the plant's true needle:
   optics' blur as an analytic edge profile (exact to a fraction of a pixel),
   an optional specular streak along its shaft, and its holder above the
   surface where the base is;
-* sensor noise (Gaussian, drawn from a bank of precomputed frames with a
-  random shift, so a frame costs a copy, not 300 000 normal draws) and
-  8-bit quantisation;
+* sensor noise: Gaussian, quantised to grey levels, taken from a precomputed
+  noise image larger than the frame at a random offset (so a frame costs two
+  saturating 8-bit additions, not 300 000 normal draws);
 * optionally a partial occlusion: a blob of tissue or a tool crossing the
   view.
 
@@ -38,10 +38,18 @@ from .random_streams import stream
 
 __all__ = ["RenderSettings", "GelRenderer"]
 
-#: Half height of the drawn needle band around its centreline, px (covers the bar and its blur).
-BAND_HALF_PX = 8
-#: Noise frames kept per camera (each frame takes one at a random shift).
-NOISE_BANK = 4
+#: Margin of the precomputed noise image beyond the frame, px (each frame takes it at a random offset).
+NOISE_MARGIN_PX = 64
+
+
+#: The standard normal CDF, tabulated for the needle's blurred edges.
+_PHI_X = np.linspace(-8.0, 8.0, 3201)
+_PHI_Y = ndtr(_PHI_X)
+
+
+def _phi(x: np.ndarray) -> np.ndarray:
+    """The standard normal CDF by linear interpolation of a table (error below 1e-6, 5x faster than ndtr)."""
+    return np.interp(x, _PHI_X, _PHI_Y)
 
 
 @dataclass(frozen=True)
@@ -110,15 +118,21 @@ class GelRenderer:
     def __init__(self, rig: StereoRig, seed: int, settings: RenderSettings | None = None, *,
                  surface_point_m=(0.0, 0.0, 0.0), surface_normal=(0.0, 0.0, 1.0)) -> None:
         self.rig = rig
-        self.settings = s = settings or RenderSettings()
+        self.settings = settings or RenderSettings()
         self.surface_point = np.asarray(surface_point_m, float)
         n = np.asarray(surface_normal, float)
         self.surface_normal = n / np.linalg.norm(n)
         rng = stream("renderer", seed)
-        self._backgrounds = tuple(self._background(c, rng) for c in rig.cameras)
-        self._noise = tuple(rng.normal(0.0, s.noise_grey, (NOISE_BANK, c.height_px, c.width_px)).astype(np.float32)
-                            for c in rig.cameras)
+        self._backgrounds = tuple(np.clip(np.rint(self._background(c, rng)), 0, 255).astype(np.uint8)
+                                  for c in rig.cameras)
+        self._noise = tuple(self._noise_image(c, rng) for c in rig.cameras)
         self._rng = stream("renderer-frames", seed)
+
+    def _noise_image(self, cam: PinholeCamera, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """The sensor noise, rounded to grey levels, as its positive and negative parts (8-bit, saturating)."""
+        n = np.rint(rng.normal(0.0, self.settings.noise_grey,
+                               (cam.height_px + NOISE_MARGIN_PX, cam.width_px + NOISE_MARGIN_PX)))
+        return np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)
 
     # ---------------------------------------------------------------- background
     def _gel_mask(self, cam: PinholeCamera) -> np.ndarray:
@@ -176,19 +190,24 @@ class GelRenderer:
         vc = np.interp(cols, u, v)
         sl = np.interp(cols, 0.5 * (u[1:] + u[:-1]), slope)
         cos = 1.0 / np.sqrt(1.0 + sl * sl)
-        rows = np.round(vc)[None, :].astype(int) + np.arange(-BAND_HALF_PX, BAND_HALF_PX + 1)[:, None]
-        inside = (rows >= 0) & (rows < h)
-        d = (rows - vc[None, :]) * cos[None, :]  # distance from the centreline, px
         sig = s.blur_px
-        cover = ndtr((d + r_px) / sig) - ndtr((d - r_px) / sig)
-        # the tip: the bar ends at u_tip (along the needle, approximately along u)
-        cover *= ndtr((u[-1] - cols)[None, :] * cos[None, :] / sig)
+        half = int(math.ceil(r_px + 4.0 * sig)) + 1  # the bar and its blur; beyond it the coverage is < 1e-4
+        rows = np.round(vc).astype(int)[None, :] + np.arange(-half, half + 1)[:, None]
+        d = (rows - vc[None, :]) * cos[None, :]  # distance from the centreline, px
+        cover = _phi((d + r_px) / sig) - _phi((d - r_px) / sig)
+        # the tip: the bar ends at u_tip (along the needle, approximately along u), blurred over a few columns
+        end = cols > u[-1] - 5.0 * sig - 1.0
+        cover[:, end] *= _phi((u[-1] - cols[end])[None, :] * cos[None, end] / sig)
         shade = 1.0 - s.needle_contrast * cover
         if s.specular:
             streak = np.exp(-0.5 * ((d + 0.35 * r_px) / max(0.25 * r_px, 0.5)) ** 2)
             shade += 0.35 * cover * streak * (0.6 + 0.4 * np.sin(cols / 23.0))[None, :]
-        rr, cc = np.where(inside, rows, 0), np.broadcast_to(cols[None, :], rows.shape)
-        img[rr[inside], cc[inside]] *= shade[inside]
+        idx = rows * w + cols[None, :]
+        inside = (rows >= 0) & (rows < h)
+        if not inside.all():
+            idx, shade = idx[inside], shade[inside]
+        flat = img.reshape(-1)
+        flat[idx] = np.clip(np.rint(flat[idx] * shade), 0, 255).astype(np.uint8)
 
     def _draw_holder(self, img: np.ndarray, cam: PinholeCamera, base_m: np.ndarray, axis: np.ndarray) -> None:
         """A dark cylinder of the holder's diameter from the base backward along the shaft (beyond the image)."""
@@ -201,18 +220,19 @@ class GelRenderer:
             return
         a, b = cam.project(np.vstack([base_m, far]))
         half = max(1, int(round(0.5 * dia / cam.pixel_size_m(base_m))))
-        mask = np.zeros(img.shape, np.uint8)
-        cv2.line(mask, tuple(int(round(x * 16)) for x in a), tuple(int(round(x * 16)) for x in b), 1,
-                 thickness=2 * half, lineType=cv2.LINE_AA, shift=4)
-        img[mask > 0] *= 0.35
+        cv2.line(img, tuple(int(round(x * 16)) for x in a), tuple(int(round(x * 16)) for x in b),
+                 int(round(0.35 * self.settings.air_grey)), thickness=2 * half, lineType=cv2.LINE_AA, shift=4)
 
     def _draw_occlusion(self, img: np.ndarray, cam: PinholeCamera, points_m: np.ndarray) -> None:
         """A soft blob over the needle at two thirds of its visible length (a tissue fold or a tool)."""
         uv = cam.project(points_m[int(0.7 * (len(points_m) - 1))])[0]
         h, w = img.shape
-        yy, xx = np.ogrid[:h, :w]
+        r0, r1 = max(0, int(uv[1]) - 45), min(h, int(uv[1]) + 46)
+        c0, c1 = max(0, int(uv[0]) - 30), min(w, int(uv[0]) + 31)
+        yy, xx = np.ogrid[r0:r1, c0:c1]
         blob = np.exp(-0.5 * (((xx - uv[0]) / 9.0) ** 2 + ((yy - uv[1]) / 14.0) ** 2))
-        img[:] = img * (1 - 0.9 * blob) + self.settings.gel_grey * 0.9 * blob
+        win = img[r0:r1, c0:c1].astype(np.float32)
+        img[r0:r1, c0:c1] = np.rint(win * (1 - 0.9 * blob) + self.settings.gel_grey * 0.9 * blob).astype(np.uint8)
 
     # ---------------------------------------------------------------- frames
     def render(self, needle_points_m: np.ndarray, diameter_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -233,13 +253,15 @@ class GelRenderer:
         axis = pts[1] - pts[0]
         axis = axis / np.linalg.norm(axis)
         out = []
-        for cam, bg, noise in zip(self.rig.cameras, self._backgrounds, self._noise):
+        for cam, bg, (up, down) in zip(self.rig.cameras, self._backgrounds, self._noise):
             img = bg.copy()
             self._draw_holder(img, cam, pts[0], axis)
             self._draw_needle(img, cam, pts, diameter_m)
             if self.settings.occlusion and cam is self.rig.side:
                 self._draw_occlusion(img, cam, pts)
-            img = img + np.roll(noise[self._rng.integers(NOISE_BANK)], tuple(self._rng.integers(0, img.shape)),
-                                axis=(0, 1))
-            out.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
+            oy, ox = self._rng.integers(0, NOISE_MARGIN_PX, 2)
+            h, w = img.shape
+            cv2.add(img, up[oy:oy + h, ox:ox + w], dst=img)
+            cv2.subtract(img, down[oy:oy + h, ox:ox + w], dst=img)
+            out.append(img)
         return out[0], out[1]

@@ -19,6 +19,10 @@ import numpy as np
 
 from ..errors import check_range
 
+#: The trackers of the simulations: these points with Gaussian noise, or rendered images
+#: (:mod:`mpc_needle.sim.image_pipeline`).
+TRACKER_KINDS = ("points", "images")
+
 
 @dataclass(frozen=True)
 class StereoTracker:

@@ -21,9 +21,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter1d, median_filter
-from scipy.signal import savgol_filter
 
 from ..errors import ParameterError, check_range
+from .smoothing import savgol_smooth
 
 __all__ = ["DetectorSettings", "SearchBand", "Detection", "detect_in_band", "detect_full_frame"]
 
@@ -79,7 +79,8 @@ class SearchBand:
 
     def __post_init__(self) -> None:
         u, v, h = (np.asarray(a, float).ravel() for a in (self.u_px, self.v_px, self.half_width_px))
-        if not (len(u) == len(v) == len(h) >= 2) or not np.all(np.isfinite(np.r_[u, v, h])):
+        finite = np.all(np.isfinite(u)) and np.all(np.isfinite(v)) and np.all(np.isfinite(h))
+        if not (len(u) == len(v) == len(h) >= 2) or not finite:
             raise ParameterError("search band", (len(u), len(v), len(h)),
                                  "finite u, v, half widths of one length >= 2 (px)", "detector")
         if np.any(np.diff(u) <= 0):
@@ -131,24 +132,35 @@ class Detection:
     searched_px: int
     full_frame: bool
 
+    def __post_init__(self) -> None:
+        # the lines the centreline is extrapolated along beyond its ends (least squares over END_FIT_PX columns)
+        n = min(END_FIT_PX, len(self.u_px))
+        object.__setattr__(self, "_ends", tuple(_line(self.u_px[sl], self.v_px[sl])
+                                                for sl in (slice(0, n), slice(len(self.u_px) - n, None))))
+
     def v_at(self, u_px: np.ndarray) -> np.ndarray:
-        """The centreline's row at columns ``u_px``; beyond its ends, the line through its last
+        """The centreline's row at columns ``u_px``; beyond its ends, the line through its first or last
         :data:`END_FIT_PX` columns."""
         u = np.asarray(u_px, float)
         v = np.interp(u, self.u_px, self.v_px)
-        n = min(END_FIT_PX, len(self.u_px))
-        for sel, ends in ((u > self.u_px[-1], slice(-n, None)), (u < self.u_px[0], slice(0, n))):
-            if np.any(sel):
-                c = np.polyfit(self.u_px[ends], self.v_px[ends], 1)
-                v = np.where(sel, np.polyval(c, u), v)
-        return v
+        (u0, v0, k0), (u1, v1, k1) = self._ends
+        v = np.where(u < self.u_px[0], v0 + k0 * (u - u0), v)
+        return np.where(u > self.u_px[-1], v1 + k1 * (u - u1), v)
 
     def centreline(self, step_px: float = 1.0, extend_px: float = 0.0) -> np.ndarray:
         """Pixels (n, 2) along the centreline from its start to the tip, every ``step_px`` columns; with
         ``extend_px`` more columns on either side."""
         u = np.arange(self.u_px[0] - extend_px, self.tip_px[0] + extend_px, step_px)
-        u = np.r_[u, self.tip_px[0] + extend_px]
+        u = np.append(u, self.tip_px[0] + extend_px)
         return np.column_stack([u, self.v_at(u)])
+
+
+def _line(u: np.ndarray, v: np.ndarray) -> tuple[float, float, float]:
+    """Least-squares line through (u, v): (mean u, mean v, slope)."""
+    um, vm = float(u.sum()) / len(u), float(v.sum()) / len(v)
+    du = u - um
+    den = float(du @ du)
+    return um, vm, float(du @ (v - vm)) / den if den > 0 else 0.0
 
 
 #: Columns of each end the centreline is extrapolated from, px.
@@ -162,19 +174,19 @@ def _centreline(u: np.ndarray, v: np.ndarray, s: DetectorSettings, robust: bool)
     residual, or None.
 
     With ``robust`` (no search region), a quadratic with a generous bound first rejects peaks off the
-    needle; then centres farther than
+    needle, and the median test below runs twice; then centres farther than
     ``max_residual_px`` from their running median are outliers; the inliers, interpolated over gaps onto every
     column, are smoothed by a quadratic Savitzky-Golay filter."""
     if len(u) < s.min_columns:
         return None
-    x = (u - np.median(u)) / 100.0
+    x = (u - 0.5 * (u[0] + u[-1])) / 100.0
     keep = np.ones(len(u), bool)
     for _ in range(3 if robust else 0):
         if keep.sum() < s.min_columns:
             return None
         r = np.abs(v - np.polyval(np.polyfit(x[keep], v[keep], 2), x))
         keep = r <= max(3.0 * s.max_residual_px, 4.0 * np.median(r[keep]) + 1.0)
-    for _ in range(2):
+    for _ in range(2 if robust else 1):
         if keep.sum() < s.min_columns:
             return None
         idx = np.flatnonzero(keep)
@@ -186,7 +198,7 @@ def _centreline(u: np.ndarray, v: np.ndarray, s: DetectorSettings, robust: bool)
     grid = np.arange(uk[0], uk[-1] + 1.0)
     vg = np.interp(grid, uk, vk)
     if len(grid) >= SMOOTH_PX:
-        vg = savgol_filter(vg, SMOOTH_PX, 2, mode="interp")
+        vg = savgol_smooth(vg, SMOOTH_PX, 2)
     resid = float(np.sqrt(np.mean((vk - np.interp(uk, grid, vg)) ** 2)))
     return grid, vg, keep, resid
 
@@ -196,7 +208,7 @@ def _longest_run(cols: np.ndarray, max_gap: int) -> np.ndarray:
     if len(cols) == 0:
         return np.zeros(0, bool)
     breaks = np.flatnonzero(np.diff(cols) > max_gap + 1)
-    starts, ends = np.r_[0, breaks + 1], np.r_[breaks + 1, len(cols)]
+    starts, ends = np.concatenate(([0], breaks + 1)), np.append(breaks + 1, len(cols))
     spans = cols[ends - 1] - cols[starts]
     k = int(np.argmax(spans))
     mask = np.zeros(len(cols), bool)
@@ -248,7 +260,8 @@ def _tip(img: np.ndarray, line: Detection, u_end: float) -> float:
     centre = cv2.remap(f, uu, vv, cv2.INTER_LINEAR)[0]
     side = 0.5 * (cv2.remap(f, uu, vv - 6, cv2.INTER_LINEAR)[0] + cv2.remap(f, uu, vv + 6, cv2.INTER_LINEAR)[0])
     dip = gaussian_filter1d(side - centre, 2.0)
-    shaft = float(np.median(dip[u <= u_last]))
+    behind = dip[u <= u_last]
+    shaft = float(np.partition(behind, len(behind) // 2)[len(behind) // 2])  # its median (the upper one)
     if shaft <= 0:
         return u_last
     below = np.flatnonzero((dip < 0.5 * shaft) & (u > u_last - 4.0))
@@ -269,10 +282,10 @@ def _detection(img, cols, centres, ok, searched, full_frame, s: DetectorSettings
     if fit is None:
         return None
     grid, vg, keep, resid = fit
-    line = Detection(grid, vg, np.zeros(2), resid, int(keep.sum()), int(searched), full_frame)
-    u_tip = _tip(img, line, u_end)
-    tip = np.array([u_tip, float(line.v_at(np.array([u_tip]))[0])])
-    return Detection(grid, vg, tip, resid, int(keep.sum()), int(searched), full_frame)
+    det = Detection(grid, vg, np.zeros(2), resid, int(keep.sum()), int(searched), full_frame)
+    u_tip = _tip(img, det, u_end)
+    det.tip_px[:] = u_tip, float(det.v_at(np.array([u_tip]))[0])  # the tip, once the centreline is known
+    return det
 
 
 def _check_image(img: np.ndarray) -> np.ndarray:
@@ -283,7 +296,10 @@ def _check_image(img: np.ndarray) -> np.ndarray:
 
 
 def detect_in_band(image: np.ndarray, band: SearchBand, settings: DetectorSettings | None = None) -> Detection | None:
-    """The needle inside ``band`` of ``image``, or None if it is not there."""
+    """The needle inside ``band`` of ``image``, or None if it is not there.
+
+    The band is resampled into a strip, one column per image column and one row per pixel across the predicted
+    centreline (``cv2.remap``, bilinear), so the work is proportional to the band, not the image."""
     s = settings or DetectorSettings()
     img = _check_image(image)
     h, w = img.shape
@@ -292,14 +308,22 @@ def detect_in_band(image: np.ndarray, band: SearchBand, settings: DetectorSettin
         return None
     vc = np.interp(cols, band.u_px, band.v_px)
     half = np.interp(cols, band.u_px, band.half_width_px)
-    W = int(math.ceil(half.max())) + 4  # the window reaches 4 px beyond the band for the background
-    offs = np.arange(-W, W + 1)[:, None]
-    rows = np.rint(vc).astype(int)[None, :] + offs
-    valid = np.abs(rows - vc[None, :]) <= half[None, :] + 0.5
-    dip = _profile_dips(img, cols, rows, np.ones_like(valid), s.filter_sigma_px)
+    W = int(math.ceil(half.max())) + 4  # the strip reaches 4 px beyond the band for the background
+    offs = np.arange(-W, W + 1, dtype=np.float32)
+    # a float crop holding the strip, then the strip itself
+    r0, r1 = max(0, int(vc.min()) - W - 1), min(h, int(vc.max()) + W + 3)
+    c0, c1 = int(cols[0]), int(cols[-1]) + 1
+    crop = img[r0:r1, c0:c1].astype(np.float32)
+    map_x = np.broadcast_to((cols - c0).astype(np.float32)[None, :], (len(offs), len(cols)))
+    map_y = (vc - r0).astype(np.float32)[None, :] + offs[:, None]
+    strip = cv2.remap(crop, np.ascontiguousarray(map_x), map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    bg = (strip[:3].sum(axis=0) + strip[-3:].sum(axis=0)) / 6.0
+    k = 2 * int(math.ceil(3 * s.filter_sigma_px)) + 1
+    dip = bg[None, :] - cv2.GaussianBlur(strip, (1, k), 0, sigmaY=s.filter_sigma_px, borderType=cv2.BORDER_REPLICATE)
+    valid = (np.abs(offs)[:, None] <= half[None, :] + 0.5)
     dip = np.where(valid, dip, -np.inf)
-    peak, centre = _peaks(dip, rows)
-    return _detection(img, cols, centre, peak >= s.min_dip_grey, int(valid.sum()), False, s, band.u_px[-1])
+    peak, row = _peaks(dip, np.broadcast_to(offs[:, None], dip.shape))
+    return _detection(img, cols, vc + row, peak >= s.min_dip_grey, int(valid.sum()), False, s, band.u_px[-1])
 
 
 def detect_full_frame(image: np.ndarray, settings: DetectorSettings | None = None) -> Detection | None:

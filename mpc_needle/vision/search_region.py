@@ -56,8 +56,8 @@ def search_band(camera: PinholeCamera, mean_points_m: np.ndarray, covariances_m2
     # both ends reach k_sigma of their uncertainty along the needle, plus the margin, beyond the prediction
     start = uv[0] - (k_sigma * st[0] + margin_px) * t[0]
     tip_ext = uv[-1] + (k_sigma * st[-1] + margin_px) * t[-1]
-    u = np.r_[start[0], uv[:, 0], tip_ext[0]]
-    v = np.r_[start[1], uv[:, 1], tip_ext[1]]
-    h = np.r_[half[0], half, half[-1]]
-    order = np.r_[True, np.diff(u) > 1e-6]  # drop vertices that do not advance along the columns
+    u = np.concatenate(([start[0]], uv[:, 0], [tip_ext[0]]))
+    v = np.concatenate(([start[1]], uv[:, 1], [tip_ext[1]]))
+    h = np.concatenate(([half[0]], half, [half[-1]]))
+    order = np.concatenate(([True], np.diff(u) > 1e-6))  # drop vertices that do not advance along the columns
     return SearchBand(u[order], v[order], h[order])

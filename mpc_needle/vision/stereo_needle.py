@@ -15,19 +15,21 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from ..errors import check_range
 from .camera import StereoRig
 from .needle_detector import Detection
+from .smoothing import savgol_smooth
 from .triangulation import triangulate_normalised, triangulation_covariance
 
 __all__ = ["TrackedNeedle", "reconstruct_needle"]
 
-#: Columns between matched samples of the front centreline, px.
-MATCH_STEP_PX = 2.0
+#: Columns between matched samples of the front centreline, px (1 mm at the needle).
+MATCH_STEP_PX = 4.0
+#: Columns between the vertices of the side centreline the epipolar lines are intersected with, px.
+SIDE_STEP_PX = 2.0
 #: Window of the triangulated curve's smoothing (Savitzky-Golay, cubic), samples of MATCH_STEP_PX.
-CURVE_SMOOTH_SAMPLES = 15
+CURVE_SMOOTH_SAMPLES = 7
 #: How far each centreline is extended beyond its tip to match the other view's tip, px.
 TIP_EXTENSION_PX = 25.0
 
@@ -107,28 +109,25 @@ def reconstruct_needle(rig: StereoRig, front: Detection, side: Detection, length
     check_range("spacing_m", spacing_m, 1e-4, 0.05, "stereo needle", unit="m")
     R, T = rig.relative_pose()
     E = _skew(T) @ R
-    fc = front.centreline(MATCH_STEP_PX)
-    sc_ext = side.centreline(1.0, TIP_EXTENSION_PX)
-    fn, sn = rig.front.normalised(fc), rig.side.normalised(sc_ext)
-    matched, ok = _epipolar_match(E, fn, sn)
-    if ok.sum() < 2:
+    # each centreline extended past both its ends, undistorted once
+    fe, se = front.centreline(MATCH_STEP_PX, TIP_EXTENSION_PX), side.centreline(SIDE_STEP_PX, TIP_EXTENSION_PX)
+    fn_e, sn_e = rig.front.normalised(fe), rig.side.normalised(se)
+    fn = fn_e[(fe[:, 0] >= front.u_px[0]) & (fe[:, 0] <= front.tip_px[0])]
+    tip_fn, tip_sn = rig.front.normalised(front.tip_px[None, :]), rig.side.normalised(side.tip_px[None, :])
+    # the front centreline and the front tip against the side centreline; the side tip against the front one
+    matched, ok = _epipolar_match(E, np.vstack([fn, tip_fn]), sn_e)
+    tip_s, ok_s = _epipolar_match(E.T, tip_sn, fn_e)
+    if ok[:-1].sum() < 2 or not (ok[-1] or ok_s[0]):
         return None
-    curve = triangulate_normalised(rig, fn[ok], matched[ok])
+    a = np.vstack([fn[ok[:-1]], tip_fn[ok[-1:]], tip_s[ok_s]])
+    b = np.vstack([matched[:-1][ok[:-1]], matched[-1:][ok[-1:]], tip_sn[ok_s]])
+    X = triangulate_normalised(rig, a, b)
+    n_curve = int(ok[:-1].sum())
+    curve, tips = X[:n_curve], X[n_curve:]
     if len(curve) >= CURVE_SMOOTH_SAMPLES:
-        # the centrelines' pixel noise makes the triangulated curve wiggle by ~0.05 mm, which would lengthen
-        # it (and shift every arc length) by ~0.2 % if measured raw: smoothed over ~7 mm first
-        curve = savgol_filter(curve, CURVE_SMOOTH_SAMPLES, 3, axis=0, mode="interp")
-    # the tips: each view's tip against the other's centreline extended past its own tip
-    tip_f, ok_f = _epipolar_match(E, rig.front.normalised(front.tip_px[None, :]), sn)
-    fc_ext = front.centreline(1.0, TIP_EXTENSION_PX)
-    tip_s, ok_s = _epipolar_match(E.T, rig.side.normalised(side.tip_px[None, :]), rig.front.normalised(fc_ext))
-    tips = []
-    if ok_f[0]:
-        tips.append(triangulate_normalised(rig, rig.front.normalised(front.tip_px[None, :]), tip_f)[0])
-    if ok_s[0]:
-        tips.append(triangulate_normalised(rig, tip_s, rig.side.normalised(side.tip_px[None, :]))[0])
-    if not tips:
-        return None
+        # the centrelines' pixel noise makes the triangulated curve wiggle by a few hundredths of a millimetre:
+        # smoothed over ~7 mm, so that the distances along it are the needle's, not the wiggle's
+        curve = savgol_smooth(curve, CURVE_SMOOTH_SAMPLES, 3)
     tip = np.mean(tips, axis=0)
     # the curve behind the tip, ordered from the tip backward
     n = np.asarray(surface_normal, float)
@@ -137,7 +136,7 @@ def reconstruct_needle(rig: StereoRig, front: Detection, side: Detection, length
     behind = curve[(curve - tip) @ axis < 0][::-1]
     path = np.vstack([tip, behind])
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    dist = np.r_[0.0, np.cumsum(seg)]
+    dist = np.concatenate(([0.0], np.cumsum(seg)))
     depth = (path - np.asarray(surface_point_m, float)) @ n  # > 0 in the tissue
     entry, d_entry = None, dist[-1]
     out = np.flatnonzero(depth <= 0)

@@ -172,3 +172,44 @@ def test_breathing_with_the_periodic_model_runs_the_predictive_path(tracking_fun
     assert changes > 0.9 * SHORT.frames
     assert run.position_error_m.mean() < r.runs[(2, 1.0)].position_error_m.mean()
     assert np.all(np.isfinite(run.prediction_error_m))
+
+
+def test_track_with_the_image_tracker_reports_its_errors_against_the_truth(capsys):
+    """``track --tracker images`` on a 2 cm insertion: the cases run on tracked frames, and the ``"tracker"``
+    object reports every documented field.  Its tip error is against the plant's truth: within the issue's
+    medians (0.3 mm median, 0.8 mm p95; measured 0.05 / 0.12 mm on 3 cm), every frame detected."""
+    assert main(["track", "--tracker", "images", "--depth", "0.02", "--rates", "30", "--seed", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    t = out["tracker"]
+    assert set(t) == {"kind", "tip_error_mm", "point_error_mm", "detection_rate", "full_frame_fallbacks",
+                      "roi_area_fraction", "frame_ms", "full_frame_ms", "calibration_rms_px"}
+    assert t["kind"] == "images" and t["detection_rate"] == 1.0
+    assert t["tip_error_mm"]["median"] <= 0.3 and t["tip_error_mm"]["p95"] <= 0.8
+    assert 0 < t["roi_area_fraction"] < 0.05 and 0 < t["calibration_rms_px"] < 0.3
+    # the UKF cases see the tracked points: the tip is followed to well under a millimetre
+    assert out["cases"]["5"]["30"]["position_error_mm"][0] < 0.5
+
+
+def test_the_image_tracker_keeps_its_middle_frame_and_draws_it(tracking_functions):
+    """The stereo-frame figure of ``track --out`` holds what the tracker saw and did: both images, the search
+    region's two edges, the model's predicted needle, the detected centreline and tip, the tracked points."""
+    from mpc_needle.plotting.images import plot_stereo_frame
+
+    s = TrackingSettings(seed=2, insertion_depth_m=0.02, rates_hz=(30.0,), tracker_kind="images")
+    r = run_tracking(s, cases=(5,), functions=tracking_functions)
+    frame = r.stereo_frame
+    assert frame.index == s.frames // 2 and frame.result.needle is not None and frame.predicted_m is not None
+    fig = plot_stereo_frame(frame)
+    front, side = fig.axes
+    for ax, cam, name in ((front, frame.rig.front, "front"), (side, frame.rig.side, "side")):
+        assert ax.get_title() == f"{name} camera, frame {frame.index}"
+        assert (ax.get_xlabel(), ax.get_ylabel()) == ("u (px)", "v (px)")
+        assert len(ax.images) == 1 and ax.images[0].get_array().shape == (cam.height_px, cam.width_px)
+        lower, upper, model, centreline, tip, points = ax.lines
+        band = frame.result.bands[0 if name == "front" else 1]
+        np.testing.assert_array_equal(lower.get_ydata(), band.v_px - band.half_width_px)
+        np.testing.assert_array_equal(upper.get_ydata(), band.v_px + band.half_width_px)
+        assert len(model.get_xdata()) == len(frame.predicted_m)
+        assert len(points.get_xdata()) == len(frame.result.needle.points_m) >= 2  # 1 cm deep: 2 or 3 points
+    assert [t.get_text() for t in front.get_legend().get_texts()] == [
+        "search region", "model (predicted)", "detected centreline", "detected tip", "tracked points (every 5 mm)"]
