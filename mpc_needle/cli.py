@@ -254,6 +254,10 @@ def cmd_track(args: argparse.Namespace) -> int:
 
     if not 1 <= args.seeds <= 1000:
         raise ParameterError("--seeds", args.seeds, "1 <= N <= 1000")
+    if args.recording:
+        return _track_recording(args)
+    if args.save_recording and (args.seeds != 1 or args.tracker != "images"):
+        raise ParameterError("--save-recording", args.save_recording, "one seed with --tracker images")
     base = TrackingSettings(seed=args.seed, rates_hz=args.rates, motion_model=args.motion_model,
                             insertion_depth_m=args.depth, phantom=PhantomSettings(motion=args.motion),
                             faults=faults_from_names(args.faults), tracker_kind=args.tracker)
@@ -261,7 +265,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     results = []
     with progress(args.seeds, args.quiet or args.json or args.seeds == 1, "track") as bar:
         for i in range(args.seeds):
-            results.append(run_tracking(dataclasses.replace(base, seed=args.seed + i), functions=funs))
+            results.append(run_tracking(dataclasses.replace(base, seed=args.seed + i), functions=funs,
+                                        save_recording=args.save_recording))
             bar.update(1)
     summary = summarise(results)
     if args.out:
@@ -286,6 +291,27 @@ def cmd_track(args: argparse.Namespace) -> int:
     print(f"wall time {summary['seconds']:.1f} s")
     if args.out:
         print(f"wrote {len(written)} files to {args.out}")
+    return 0
+
+
+def _track_recording(args: argparse.Namespace) -> int:
+    """``track --recording DIR``: the image tracker and the update cases on a recording."""
+    from .experiments.replay import replay_recording
+    from .experiments.tracking_result import format_table, format_tracker, summarise
+    from .experiments.tracking_settings import TrackingSettings
+    from .io.archive import write_json
+
+    result = replay_recording(args.recording, TrackingSettings(rates_hz=args.rates, motion_model=args.motion_model))
+    summary = summarise([result])
+    if args.out:
+        write_json(Path(args.out) / "track.json", {"summary": summary, "settings": result.settings.to_dict()})
+    if args.json:
+        print(json.dumps(summary, allow_nan=False))
+        return 0
+    print(f"tracking: recording {args.recording}, {len(result.recording.times_s)} frames, "
+          f"UKF {args.motion_model}; errors against the tracked tip")
+    print(format_table(summary, args.rates))
+    print(format_tracker(summary["tracker"]))
     return 0
 
 
@@ -485,6 +511,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", default="none", metavar="NAMES",
                    help="inject tracking faults: comma-separated among dropouts, outliers, nonfinite, spurious, "
                         "latency, or all [%(default)s]")
+    p.add_argument("--save-recording", metavar="DIR",
+                   help="with --tracker images: write the run as a recording folder (calibration, images, odometry), "
+                        "its truth beside it in DIR.truth.npz")
+    p.add_argument("--recording", metavar="DIR",
+                   help="run the image tracker and the update cases on a recording folder instead of a simulation")
     p.add_argument("--tracker", choices=TRACKER_KINDS, default="points",
                    help="points: the plant's points with the filter's noise; images: rendered stereo images tracked "
                         "with OpenCV, the lab calibration and the model's search region [%(default)s]")

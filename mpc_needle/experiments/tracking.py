@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -40,12 +41,14 @@ from ..errors import ParameterError
 from ..estimation.factory import estimator_model, make_updater
 from ..estimation.model_updater import ModelUpdater
 from ..estimation.timeline import time_key
+from ..io.archive import save_arrays
 from ..model.codegen.build import ModelFunctions
 from ..model.params import load_needle
 from ..sim.camera_feed import CameraFeed
 from ..sim.frames import Frame, FrameQueue
 from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom, PhantomDraw
+from ..vision.recording import RecordingWriter
 from .functions import load_experiment_functions
 from .tracking_result import CASES, CaseRun, Recording, TrackingResult
 from .tracking_settings import TrackingSettings
@@ -54,7 +57,8 @@ __all__ = ["record", "run_case", "run_tracking"]
 
 
 def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = None,
-           estimator_functions: ModelFunctions | None = None) -> tuple[Recording, PhantomDraw, ImagePipeline | None]:
+           estimator_functions: ModelFunctions | None = None, save_recording: str | Path | None = None
+           ) -> tuple[Recording, PhantomDraw, ImagePipeline | None]:
     """Run the phantom along the insertion and film it.
 
     With ``tracker_kind = "images"`` every frame is rendered and tracked
@@ -72,6 +76,10 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
         Generated functions of the plant discretisation (loaded if omitted).
     estimator_functions : ModelFunctions, optional
         Generated functions of the estimator discretisation (the image tracker's model; loaded if omitted).
+    save_recording : path, optional
+        With images: write the run as a recording folder (:mod:`mpc_needle.vision.recording`: calibration,
+        images, odometry poses), and the phantom's truth beside it in ``<folder>.truth.npz``, which a replay
+        never reads.
 
     Returns
     -------
@@ -96,21 +104,54 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
     pts_all, arcs_all, cuts, needles = [], [], [], []
     arrivals = times.copy()
     L = plant.needle.length_m
-    pipeline = guide = None
+    pipeline = guide = writer = None
+    if save_recording is not None and s.tracker_kind != "images":
+        raise ParameterError("save_recording", str(save_recording), 'a run with tracker_kind = "images"', "track")
     if s.tracker_kind == "images":
         pipeline = ImagePipeline(s.imaging, s.seed, needle_length_m=L, needle_diameter_m=plant.needle.outer_diameter_m,
                                  surface_point_m=plant.model.surface_point, surface_normal=plant.model.surface_normal)
         guide = _guide(s, estimator_functions)
         pipeline.keep_frame = K // 2
+        if save_recording is not None:
+            writer = RecordingWriter(save_recording, pipeline.calibration.file, needle=s.phantom.needle,
+                                     tissue=s.phantom.tissue, frame_rate_hz=fps,
+                                     notes=f"simulated: seed {s.seed}, motion {s.phantom.motion}")
     feed = CameraFeed(pipeline or s.tracker, "tracking-camera", s.seed, s.faults, needle_length_m=L,
                       surface_point_m=plant.model.surface_point, surface_normal=plant.model.surface_normal,
                       processing_s=1.0 / fps if pipeline is not None else 0.0)
+    try:
+        _film(s, plant, feed, guide, writer, times, positions, R, snaps, (true_off, true_tip, meas_tip),
+              (pts_all, arcs_all, cuts, needles), arrivals)
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    if writer is not None:
+        writer.close()
+        save_arrays(Path(str(save_recording) + ".truth.npz"), {"times_s": times, "true_tips_m": true_tip,
+                                                                "true_offsets_m": true_off})
+    if not np.all(np.isfinite(meas_tip)):
+        first = int(np.flatnonzero(np.all(np.isfinite(meas_tip), axis=1))[0]) if np.isfinite(meas_tip).any() else K
+        meas_tip[:first] = meas_tip[first] if first <= K else np.nan
+    rec = Recording(times, positions, R, true_off, true_tip, meas_tip, tuple(pts_all), tuple(arcs_all),
+                    np.array(sorted(snaps)), tuple(cuts), tuple(needles), arrivals)
+    return rec, plant.draw, pipeline
+
+
+def _film(s: TrackingSettings, plant: Phantom, feed: CameraFeed, guide: ModelUpdater | None, writer, times, positions,
+          R, snaps, truth, measured, arrivals) -> None:
+    """The recording loop of :func:`record`: the phantom stepped and filmed every frame, the arrays filled."""
+    true_off, true_tip, meas_tip = truth
+    pts_all, arcs_all, cuts, needles = measured
+    L = plant.needle.length_m
     last_tip = None
-    for k in range(K + 1):
+    for k in range(len(times)):
         plant.step(times[k], positions[k], R)
         if guide is not None:  # the tracker's own model: updated with the frames so far, it predicts this one
             guide.step(times[k], positions[k], R, feed.arrivals(times[k]))
             clean, sent = feed.capture(times[k], plant, True, _prediction(guide, times[k]))
+            if writer is not None:
+                writer.add(times[k], *feed.tracker.last_images, positions[k], R)
         else:
             shot = feed.step(times[k], plant)
             clean, sent = shot.clean, shot.sent
@@ -125,12 +166,6 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
         if k in snaps:
             cuts.append(plant.model.cut_path_points()[1])
             needles.append(plant.model.points(np.linspace(0.0, L, 60)))
-    if not np.all(np.isfinite(meas_tip)):
-        first = int(np.flatnonzero(np.all(np.isfinite(meas_tip), axis=1))[0]) if np.isfinite(meas_tip).any() else K
-        meas_tip[:first] = meas_tip[first] if first <= K else np.nan
-    rec = Recording(times, positions, R, true_off, true_tip, meas_tip, tuple(pts_all), tuple(arcs_all),
-                    np.array(sorted(snaps)), tuple(cuts), tuple(needles), arrivals)
-    return rec, plant.draw, pipeline
 
 
 #: Above the surface, the predicted needle given to the image tracker reaches this far, m (the entry point
@@ -257,7 +292,8 @@ def _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, cuts, reje
 
 
 def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5),
-                 functions: tuple[ModelFunctions, ModelFunctions] | None = None) -> TrackingResult:
+                 functions: tuple[ModelFunctions, ModelFunctions] | None = None,
+                 save_recording: str | Path | None = None) -> TrackingResult:
     """Record one seeded insertion into the moving phantom and run the update cases at each rate.
 
     Cases 1 and 2 do not use images, so they run once and are reported for every rate.
@@ -269,6 +305,8 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
         Which of the cases 1-5 to run.
     functions : (ModelFunctions, ModelFunctions), optional
         From :func:`~mpc_needle.experiments.functions.load_experiment_functions` (loaded if omitted).
+    save_recording : path, optional
+        Write the run as a recording folder (``tracker_kind = "images"``), see :func:`record`.
 
     Returns
     -------
@@ -277,7 +315,7 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
     s = settings or TrackingSettings()
     t0 = time.perf_counter()
     est_funs, plant_funs = functions or load_experiment_functions(s)
-    rec, draw, pipeline = record(s, plant_funs, est_funs)
+    rec, draw, pipeline = record(s, plant_funs, est_funs, save_recording)
     runs = {}
     for case in cases:
         if case in (1, 2):

@@ -143,7 +143,8 @@ class TrackingResult:
     Attributes
     ----------
     settings : TrackingSettings
-    phantom : PhantomDraw
+    phantom : PhantomDraw or None
+        The drawn phantom (None for a replayed recording).
     recording : Recording
     runs : dict
         ``(case, rate_hz) -> CaseRun``.
@@ -196,8 +197,9 @@ class TrackingResult:
 
 
 def _stats_mm(values: np.ndarray) -> list[float] | None:
+    """[mean, std] in mm, or None if there are no values or they are unknown (a replay has no truth)."""
     v = np.asarray(values, float)
-    if v.size == 0:
+    if v.size == 0 or not np.all(np.isfinite(v)):
         return None
     return [round(float(np.mean(v)) * 1e3, 4), round(float(np.std(v)) * 1e3, 4)]
 
@@ -237,7 +239,8 @@ def summarise(results: list[TrackingResult]) -> dict:
         if runs[0].timeline:
             cases[str(case)][rate_key(rate)]["timeline"] = {
                 k: (max if k == "max_delay_s" else sum)(c.timeline[k] for c in runs) for k in runs[0].timeline}
-    phantom = first.phantom.to_dict() if len(results) == 1 else {"per_seed": [r.phantom.to_dict() for r in results]}
+    draws = [r.phantom.to_dict() if r.phantom is not None else {} for r in results]  # a replay has no phantom
+    phantom = draws[0] if len(results) == 1 else {"per_seed": draws}
     out = {"cases": cases, "phantom": phantom, "seeds": [r.settings.seed for r in results],
            "motion": first.settings.phantom.motion, "motion_model": first.settings.motion_model,
            "seconds": round(sum(r.seconds for r in results), 3)}
@@ -368,6 +371,11 @@ def format_tracker(tracker: dict) -> str:
     runs = tracker.get("per_seed", [tracker])
     lines = []
     for t in runs:
+        if "recording" in t:  # a replay: no truth to compare with
+            lines.append(f"image tracker on {t['recording']}: {t['frames']} frames, needle found in "
+                         f"{100 * t['detection_rate']:.1f} %, {t['full_frame_fallbacks']} full-frame fallbacks; "
+                         f"frame {t['frame_ms']['median']:.2f} ms median")
+            continue
         lines.append(f"image tracker: tip error {t['tip_error_mm']['median']:.3f} mm median, "
                      f"{t['tip_error_mm']['p95']:.3f} p95; points {t['point_error_mm']['median']:.3f} / "
                      f"{t['point_error_mm']['p95']:.3f} mm; detected in {100 * t['detection_rate']:.1f} % of frames, "

@@ -130,6 +130,7 @@ class ImagePipeline:
         self._frame_ms: list[float] = []
         self._full_ms: list[float] = []
         self.last: TrackResult | None = None
+        self.last_images: tuple[np.ndarray, np.ndarray] | None = None
         self.keep_frame: int | None = None  # the index of the frame to keep as :attr:`kept`
         self.kept: StereoFrame | None = None
 
@@ -147,7 +148,7 @@ class ImagePipeline:
         """Film the phantom: the tracked points (k, 3), m, tip first, and their arc lengths (k,), m; none if the
         needle was not found.  ``rng`` is unused (the renderer has its own streams)."""
         front, side, res, seconds = self.film(phantom, prediction)
-        self.last = res
+        self.last, self.last_images = res, (front, side)
         if self.keep_frame == self._frames:
             self.kept = StereoFrame(self._frames, front, side, res, None if prediction is None else prediction[0],
                                     self.calibration.rig)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
+import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -141,7 +142,25 @@ def lab_calibration(rig: StereoRig, seed: int, settings: LabCalibrationSettings 
     path = Path(cache_dir()) / "calibration" / f"{_rig_key(rig, seed, s)}.yml"
     if use_cache and path.is_file():
         cached, rms = load_rig(path)
-        return StereoCalibration(cached, float(rms), (float("nan"), float("nan")), (0, 0, 0))
+        return StereoCalibration(cached, float(rms), (float("nan"), float("nan")), (0, 0, 0), path)
+    result = _calibrate(rig, seed, s)
+    # the rig as read back from its file, so that a recording made with it (which copies the file) replays with
+    # the very same numbers
+    if use_cache:
+        try:
+            save_rig(result.rig, path, result.rms_px)
+        except OSError:  # a read-only cache: calibrate again next time, keep this one in a private folder
+            path = Path(tempfile.mkdtemp(prefix="mpc-needle-calibration-")) / "calibration.yml"
+            save_rig(result.rig, path, result.rms_px)
+    else:
+        path = Path(tempfile.mkdtemp(prefix="mpc-needle-calibration-")) / "calibration.yml"
+        save_rig(result.rig, path, result.rms_px)
+    loaded, _ = load_rig(path)
+    return StereoCalibration(loaded, result.rms_px, result.camera_rms_px, result.views_used, path)
+
+
+def _calibrate(rig: StereoRig, seed: int, s: LabCalibrationSettings) -> StereoCalibration:
+    """Render the views of seed ``seed`` and calibrate from them."""
     rng = stream("calibration", seed)
     board = s.board
     centre = np.array([0.0, 0.0, 0.03])
@@ -160,10 +179,4 @@ def lab_calibration(rig: StereoRig, seed: int, settings: LabCalibrationSettings 
     # the registration mount: the board turned toward both cameras, its centre on the axis 3 cm deep
     R_reg, t_reg = _board_facing(both, np.zeros(3), board, centre)
     reg = [render_board(cam, R_reg, t_reg, board, rng, s.noise_grey, s.blur_px) for cam in rig.cameras]
-    result = calibrate_stereo(board, front_views, side_views, pairs, (reg[0], reg[1], R_reg, t_reg))
-    if use_cache:
-        try:
-            save_rig(result.rig, path, result.rms_px)
-        except OSError:
-            pass  # a read-only cache: calibrate again next time
-    return result
+    return calibrate_stereo(board, front_views, side_views, pairs, (reg[0], reg[1], R_reg, t_reg))

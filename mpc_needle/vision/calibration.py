@@ -14,6 +14,7 @@ The functions take images and board geometry only: a user's own chessboard image
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -86,12 +87,15 @@ class StereoCalibration:
         RMS reprojection error of each camera's own calibration (front, side), px.
     views_used : tuple of int
         Views whose corners were found (front, side, both).
+    file : Path or None
+        The calibration file ``rig`` was read from, if it was saved.
     """
 
     rig: StereoRig
     rms_px: float
     camera_rms_px: tuple[float, float]
     views_used: tuple[int, int, int]
+    file: Path | None = None
 
 
 def _calibrate_one(obj: np.ndarray, corners: list[np.ndarray], size: tuple[int, int], name: str):
