@@ -254,7 +254,7 @@ def cmd_track(args: argparse.Namespace) -> int:
 
     if not 1 <= args.seeds <= 1000:
         raise ParameterError("--seeds", args.seeds, "1 <= N <= 1000")
-    if args.recording:
+    if args.recording or args.points:
         return _track_recording(args)
     if args.save_recording and (args.seeds != 1 or args.tracker != "images"):
         raise ParameterError("--save-recording", args.save_recording, "one seed with --tracker images")
@@ -295,20 +295,24 @@ def cmd_track(args: argparse.Namespace) -> int:
 
 
 def _track_recording(args: argparse.Namespace) -> int:
-    """``track --recording DIR``: the image tracker and the update cases on a recording."""
-    from .experiments.replay import replay_recording
+    """``track --recording DIR`` / ``--points FILE.csv``: the update cases on recorded data."""
+    from .experiments.replay import replay_points, replay_recording
     from .experiments.tracking_result import format_table, format_tracker, summarise
     from .experiments.tracking_settings import TrackingSettings
     from .io.archive import write_json
 
-    result = replay_recording(args.recording, TrackingSettings(rates_hz=args.rates, motion_model=args.motion_model))
+    if args.recording and args.points:
+        raise ParameterError("--points", args.points, "either --recording DIR or --points FILE.csv, not both")
+    settings = TrackingSettings(rates_hz=args.rates, motion_model=args.motion_model)
+    source = args.recording or args.points
+    result = replay_recording(source, settings) if args.recording else replay_points(source, settings)
     summary = summarise([result])
     if args.out:
         write_json(Path(args.out) / "track.json", {"summary": summary, "settings": result.settings.to_dict()})
     if args.json:
         print(json.dumps(summary, allow_nan=False))
         return 0
-    print(f"tracking: recording {args.recording}, {len(result.recording.times_s)} frames, "
+    print(f"tracking: recording {source}, {len(result.recording.times_s)} frames, "
           f"UKF {args.motion_model}; errors against the tracked tip")
     print(format_table(summary, args.rates))
     print(format_tracker(summary["tracker"]))
@@ -516,6 +520,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "its truth beside it in DIR.truth.npz")
     p.add_argument("--recording", metavar="DIR",
                    help="run the image tracker and the update cases on a recording folder instead of a simulation")
+    p.add_argument("--points", metavar="FILE.csv",
+                   help="run the update cases on points tracked by another system (t_s,arc_length_m|tip,x_m,y_m,z_m), "
+                        "with poses.csv and recording.toml beside the file")
     p.add_argument("--tracker", choices=TRACKER_KINDS, default="points",
                    help="points: the plant's points with the filter's noise; images: rendered stereo images tracked "
                         "with OpenCV, the lab calibration and the model's search region [%(default)s]")

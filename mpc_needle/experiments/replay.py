@@ -20,13 +20,13 @@ from ..model.params import load_needle
 from ..sim.frames import Frame, FrameQueue
 from ..sim.phantom import PhantomSettings
 from ..vision.image_tracker import ImageTracker
-from ..vision.recording import load_recording
+from ..vision.recording import load_points, load_recording
 from .functions import load_experiment_functions
 from .tracking import _guide, _prediction, run_case
 from .tracking_result import Recording, TrackingResult
 from .tracking_settings import TrackingSettings
 
-__all__ = ["replay_recording"]
+__all__ = ["replay_points", "replay_recording"]
 
 #: Largest rotation of the base over a recording the tracking experiment accepts, rad (it inserts along the
 #: shaft; the cases take one base rotation).
@@ -56,19 +56,8 @@ def replay_recording(root: str | Path, settings: TrackingSettings | None = None,
     t0 = time.perf_counter()
     rec = load_recording(root)
     needle = load_needle(rec.needle)
-    R = rec.rotations[0]
-    turn = np.arccos(np.clip((np.einsum("kij,ij->k", rec.rotations, R) - 1.0) / 2.0, -1.0, 1.0))
-    if np.any(turn > MAX_ROTATION_RAD):
-        k = int(np.argmax(turn > MAX_ROTATION_RAD))
-        raise ParameterError("rotation", f"{turn[k]:.3g} rad from the first pose",
-                             "a constant base rotation (the tracking experiment inserts along the shaft)",
-                             f"{rec.root / 'poses.csv'} row {k + 2}")
-    depth = float((rec.positions_m[-1] - rec.positions_m[0]) @ R[:, 2])
-    duration = float(rec.times_s[-1] - rec.times_s[0])
-    s = settings or TrackingSettings()
-    speed = depth / duration if duration > 0 else s.insertion_speed_m_s
-    s = replace(s, frame_rate_hz=rec.frame_rate_hz, insertion_speed_m_s=speed, insertion_depth_m=depth,
-                phantom=PhantomSettings(needle=rec.needle, tissue=rec.tissue), tracker_kind="images")
+    s, R = _settings(settings, rec.times_s, rec.positions_m, rec.rotations, rec.needle, rec.tissue,
+                     rec.frame_rate_hz, rec.root / "poses.csv")
     est_funs = functions[0] if functions else load_experiment_functions(s)[0]
     tracker = ImageTracker(rec.rig, needle.length_m, rec.surface_point_m, rec.surface_normal, s.imaging.tracker)
     guide = _guide(s, est_funs)
@@ -96,24 +85,78 @@ def replay_recording(root: str | Path, settings: TrackingSettings | None = None,
         pts_all.append(pts)
         arcs_all.append(arcs)
         arrivals[k] = t + period
-    good = np.flatnonzero(np.all(np.isfinite(meas_tip), axis=1))
-    if len(good) == 0:
-        raise ParameterError("recording", str(rec.root), "frames in which the needle is found")
-    for k in range(n):  # a frame without a tracked tip keeps the last one (the first found, before it)
-        if not np.all(np.isfinite(meas_tip[k])):
-            meas_tip[k] = meas_tip[good[good < k][-1]] if np.any(good < k) else meas_tip[good[0]]
-    unknown = np.full((n, 3), np.nan)
-    recording = Recording(rec.times_s - rec.times_s[0], rec.positions_m, R, unknown, unknown, meas_tip,
-                          tuple(pts_all), tuple(arcs_all), np.zeros(0, int), (), (), arrivals - rec.times_s[0])
-    runs = {}
-    for case in cases:
-        rates = s.rates_hz[:1] if case in (1, 2) else s.rates_hz
-        for r in rates:
-            run = run_case(case, r, recording, s, est_funs)
-            for rr in (s.rates_hz if case in (1, 2) else (r,)):
-                runs[(case, rr)] = replace(run, rate_hz=float(rr))
+    recording = _recording(rec.times_s, rec.positions_m, R, meas_tip, pts_all, arcs_all, arrivals, str(rec.root))
+    runs = _cases(recording, s, cases, est_funs)
     tracker_stats = {"kind": "images", "recording": str(rec.root), "frames": n, "detection_rate": found / n,
                      "full_frame_fallbacks": int(fallbacks),
                      "frame_ms": {"median": float(np.median(frame_ms)), "p95": float(np.percentile(frame_ms, 95))},
                      "calibration_rms_px": rec.calibration_rms_px}
     return TrackingResult(s, None, recording, runs, time.perf_counter() - t0, tracker_stats)
+
+
+def replay_points(path: str | Path, settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5),
+                  functions: tuple[ModelFunctions, ModelFunctions] | None = None) -> TrackingResult:
+    """The update cases on needle points tracked by another system (:func:`~mpc_needle.vision.recording.load_points`:
+    ``FILE.csv`` with ``poses.csv`` and ``recording.toml`` beside it).  The frames reach the estimators at their
+    capture times (the other system's latency is not known); the measured tip of a frame is its ``tip`` row."""
+    t0 = time.perf_counter()
+    pr = load_points(path)
+    s, R = _settings(settings, pr.times_s, pr.positions_m, pr.rotations, pr.needle, pr.tissue, pr.frame_rate_hz,
+                     Path(path).parent / "poses.csv")
+    est_funs = functions[0] if functions else load_experiment_functions(s)[0]
+    L = load_needle(pr.needle).length_m
+    meas_tip = np.full((len(pr.times_s), 3), np.nan)
+    for k, (p, a) in enumerate(zip(pr.points_m, pr.arc_lengths_m)):
+        if len(a) and a[0] >= L - 1e-9:
+            meas_tip[k] = p[0]
+    recording = _recording(pr.times_s, pr.positions_m, R, meas_tip, list(pr.points_m), list(pr.arc_lengths_m),
+                           pr.times_s.copy(), str(path))
+    runs = _cases(recording, s, cases, est_funs)
+    stats = {"kind": "points", "recording": str(path), "frames": len(pr.times_s),
+             "detection_rate": float(np.mean([len(a) > 0 for a in pr.arc_lengths_m]))}
+    return TrackingResult(s, None, recording, runs, time.perf_counter() - t0, stats)
+
+
+def _settings(settings, times, positions, rotations, needle, tissue, rate_hz, poses_file):
+    """The tracking settings of a recording (its needle, tissue, frame rate and insertion) and its base rotation,
+    which must stay constant."""
+    R = rotations[0]
+    turn = np.arccos(np.clip((np.einsum("kij,ij->k", rotations, R) - 1.0) / 2.0, -1.0, 1.0))
+    if np.any(turn > MAX_ROTATION_RAD):
+        k = int(np.argmax(turn > MAX_ROTATION_RAD))
+        raise ParameterError("rotation", f"{turn[k]:.3g} rad from the first pose",
+                             "a constant base rotation (the tracking experiment inserts along the shaft)",
+                             f"{poses_file} row {k + 2}")
+    depth = float((positions[-1] - positions[0]) @ R[:, 2])
+    duration = float(times[-1] - times[0])
+    s = settings or TrackingSettings()
+    speed = depth / duration if duration > 0 else s.insertion_speed_m_s
+    s = replace(s, frame_rate_hz=rate_hz, insertion_speed_m_s=speed, insertion_depth_m=depth,
+                phantom=PhantomSettings(needle=needle, tissue=tissue), tracker_kind="images")
+    return s, R
+
+
+def _recording(times, positions, R, meas_tip, pts_all, arcs_all, arrivals, source: str) -> Recording:
+    """A :class:`Recording` without truth; frames without a tracked tip keep the last one (the first, before it)."""
+    good = np.flatnonzero(np.all(np.isfinite(meas_tip), axis=1))
+    if len(good) == 0:
+        raise ParameterError("recording", source, "frames in which the needle tip is tracked")
+    meas_tip = meas_tip.copy()
+    for k in range(len(meas_tip)):
+        if not np.all(np.isfinite(meas_tip[k])):
+            meas_tip[k] = meas_tip[good[good < k][-1]] if np.any(good < k) else meas_tip[good[0]]
+    unknown = np.full(meas_tip.shape, np.nan)
+    t0 = times[0]
+    return Recording(times - t0, positions, R, unknown, unknown, meas_tip, tuple(pts_all), tuple(arcs_all),
+                     np.zeros(0, int), (), (), np.asarray(arrivals) - t0)
+
+
+def _cases(recording: Recording, s: TrackingSettings, cases, est_funs) -> dict:
+    """Cases 1 and 2 once (reported for every rate), the others at each rate, as :func:`run_tracking`."""
+    runs = {}
+    for case in cases:
+        for r in (s.rates_hz[:1] if case in (1, 2) else s.rates_hz):
+            run = run_case(case, r, recording, s, est_funs)
+            for rr in (s.rates_hz if case in (1, 2) else (r,)):
+                runs[(case, rr)] = replace(run, rate_hz=float(rr))
+    return runs

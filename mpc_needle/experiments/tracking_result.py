@@ -371,6 +371,10 @@ def format_tracker(tracker: dict) -> str:
     runs = tracker.get("per_seed", [tracker])
     lines = []
     for t in runs:
+        if "recording" in t and t["kind"] == "points":  # points tracked elsewhere
+            lines.append(f"points from {t['recording']}: {t['frames']} frames, "
+                         f"{100 * t['detection_rate']:.1f} % of them with points")
+            continue
         if "recording" in t:  # a replay: no truth to compare with
             lines.append(f"image tracker on {t['recording']}: {t['frames']} frames, needle found in "
                          f"{100 * t['detection_rate']:.1f} %, {t['full_frame_fallbacks']} full-frame fallbacks; "

@@ -37,10 +37,12 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import ParameterError
 from ..io.schema import Field, Table, load_toml
+from ..model.params import load_needle
 from .camera import StereoRig
 from .rig_file import load_rig
 
-__all__ = ["ImageRecording", "RecordingWriter", "load_recording", "RECORDING_SCHEMA"]
+__all__ = ["ImageRecording", "PointRecording", "RecordingWriter", "load_points", "load_recording",
+           "RECORDING_SCHEMA"]
 
 FRAMES_HEADER = ["capture_s", "left", "right"]
 POSES_HEADER = ["t_s", "x_m", "y_m", "z_m", "qx", "qy", "qz", "qw"]
@@ -168,6 +170,41 @@ def _times(values: list[float], path: Path) -> np.ndarray:
     return t
 
 
+def _poses(root: Path, times: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``poses.csv``: (times, positions, rotation matrices), checked against the frames' ``times`` if given."""
+    ppath = root / "poses.csv"
+    poses = _rows(ppath, POSES_HEADER)
+    if not poses:
+        raise ParameterError("poses", 0, "at least one pose", str(ppath))
+    if times is not None and len(poses) != len(times):
+        raise ParameterError("rows", len(poses), f"one pose per frame ({len(times)})", str(ppath))
+    vals = np.array([[_number(x, POSES_HEADER[j], f"{ppath} row {i + 2}") for j, x in enumerate(r)]
+                     for i, r in enumerate(poses)])
+    pt = _times(list(vals[:, 0]), ppath)
+    if times is not None:
+        bad = np.flatnonzero(np.abs(pt - times) > 1e-9)
+        if len(bad):
+            raise ParameterError("t_s", float(pt[bad[0]]), f"the frame's capture time {times[bad[0]]:g} s",
+                                 f"{ppath} row {bad[0] + 2}")
+    q = vals[:, 4:8]
+    norms = np.linalg.norm(q, axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1.0) > 1e-6)
+    if len(bad):
+        raise ParameterError("quaternion", q[bad[0]].tolist(), "a unit quaternion (qx, qy, qz, qw)",
+                             f"{ppath} row {bad[0] + 2}")
+    return pt, vals[:, 1:4], Rotation.from_quat(q / norms[:, None]).as_matrix()
+
+
+def _meta(root: Path) -> tuple[dict, np.ndarray, np.ndarray]:
+    """``recording.toml``: (its keys, the surface point, the unit surface normal)."""
+    meta = load_toml(root / "recording.toml", RECORDING_SCHEMA)
+    point = np.asarray(meta.get("surface_point_m", [0.0, 0.0, 0.0]), float)
+    normal = np.asarray(meta.get("surface_normal", [0.0, 0.0, 1.0]), float)
+    if not np.linalg.norm(normal) > 0:
+        raise ParameterError("surface_normal", normal.tolist(), "a non-zero vector", str(root / "recording.toml"))
+    return meta, point, normal / np.linalg.norm(normal)
+
+
 def load_recording(root: str | Path) -> ImageRecording:
     """Read and check a recording folder: the tables, the calibration, and every image's header (PNG, 8-bit grey,
     the calibration's size); :meth:`~ImageRecording.images` checks the decoded images again.
@@ -180,13 +217,12 @@ def load_recording(root: str | Path) -> ImageRecording:
     root = Path(root)
     if not root.is_dir():
         raise ParameterError("recording", str(root), "an existing recording folder")
-    meta = load_toml(root / "recording.toml", RECORDING_SCHEMA)
+    meta, point, normal = _meta(root)
     rig, rms = load_rig(root / "calibration.yml")
-    frames = _rows(root / "frames.csv", FRAMES_HEADER)
-    poses = _rows(root / "poses.csv", POSES_HEADER)
+    fpath = root / "frames.csv"
+    frames = _rows(fpath, FRAMES_HEADER)
     if not frames:
-        raise ParameterError("frames", 0, "at least one frame", str(root / "frames.csv"))
-    fpath, ppath = root / "frames.csv", root / "poses.csv"
+        raise ParameterError("frames", 0, "at least one frame", str(fpath))
     times = _times([_number(r[0], "capture_s", f"{fpath} row {i + 2}") for i, r in enumerate(frames)], fpath)
     left, right = [], []
     for i, r in enumerate(frames):
@@ -196,29 +232,79 @@ def load_recording(root: str | Path) -> ImageRecording:
                 raise ParameterError("image", name, "an existing image file", f"{fpath} row {i + 2}")
             _check_png(p, rig, f"{fpath} row {i + 2}")
             col.append(p)
-    if len(poses) != len(frames):
-        raise ParameterError("rows", len(poses), f"one pose per frame ({len(frames)})", str(ppath))
-    vals = np.array([[_number(x, POSES_HEADER[j], f"{ppath} row {i + 2}") for j, x in enumerate(r)]
-                     for i, r in enumerate(poses)])
-    pt = _times(list(vals[:, 0]), ppath)
-    bad = np.flatnonzero(np.abs(pt - times) > 1e-9)
-    if len(bad):
-        raise ParameterError("t_s", float(pt[bad[0]]), f"the frame's capture time {times[bad[0]]:g} s", f"{ppath} row "
-                             f"{bad[0] + 2}")
-    q = vals[:, 4:8]
-    norms = np.linalg.norm(q, axis=1)
-    bad = np.flatnonzero(np.abs(norms - 1.0) > 1e-6)
-    if len(bad):
-        raise ParameterError("quaternion", q[bad[0]].tolist(), "a unit quaternion (qx, qy, qz, qw)",
-                             f"{ppath} row {bad[0] + 2}")
-    rotations = Rotation.from_quat(q / norms[:, None]).as_matrix()
-    point = np.asarray(meta.get("surface_point_m", [0.0, 0.0, 0.0]), float)
-    normal = np.asarray(meta.get("surface_normal", [0.0, 0.0, 1.0]), float)
-    if not np.linalg.norm(normal) > 0:
-        raise ParameterError("surface_normal", normal.tolist(), "a non-zero vector", str(root / "recording.toml"))
-    return ImageRecording(root, rig, rms, times, tuple(left), tuple(right), vals[:, 1:4], rotations,
+    _, positions, rotations = _poses(root, times)
+    return ImageRecording(root, rig, rms, times, tuple(left), tuple(right), positions, rotations,
                           meta["needle"], meta["tissue"], float(meta["frame_rate_hz"]), meta.get("notes", ""),
-                          point, normal / np.linalg.norm(normal))
+                          point, normal)
+
+
+POINTS_HEADER = ["t_s", "arc_length_m", "x_m", "y_m", "z_m"]
+
+
+@dataclass(frozen=True, eq=False)
+class PointRecording:
+    """Needle points tracked by another system, with the odometry of their frames.
+
+    ``FILE.csv`` has the columns ``t_s,arc_length_m,x_m,y_m,z_m``: each row one point (world, m) at a frame's
+    time, its arc length from the base (m) or ``tip``.  The frames are the rows of ``poses.csv`` beside it, and
+    ``recording.toml`` beside it names the needle and the tissue; a frame with no row has no points.
+
+    Attributes
+    ----------
+    times_s : ndarray, shape (n,)
+    positions_m, rotations : ndarray
+        The base poses of the frames.
+    points_m, arc_lengths_m : tuple of ndarray
+        Each frame's points (k, 3) and their arc lengths (k,), tip first.
+    needle, tissue : str
+    frame_rate_hz : float
+    """
+
+    times_s: np.ndarray
+    positions_m: np.ndarray
+    rotations: np.ndarray
+    points_m: tuple
+    arc_lengths_m: tuple
+    needle: str
+    tissue: str
+    frame_rate_hz: float
+
+
+def load_points(path: str | Path, needle_length_m: float | None = None) -> PointRecording:
+    """Read a points file (see :class:`PointRecording`) and the poses and keys beside it.
+
+    ``needle_length_m``: the arc length a ``tip`` row stands for (default: the named needle's length).
+    """
+    path = Path(path)
+    root = path.parent
+    meta, _, _ = _meta(root)
+    times, positions, rotations = _poses(root, None)
+    length = needle_length_m if needle_length_m is not None else load_needle(meta["needle"]).length_m
+    rows = _rows(path, POINTS_HEADER)
+    per_frame: list[list] = [[] for _ in times]
+    last_t = -math.inf
+    for i, r in enumerate(rows):
+        where = f"{path} row {i + 2}"
+        t = _number(r[0], "t_s", where)
+        if t < last_t:
+            raise ParameterError("t_s", t, f"not earlier than the row before ({last_t:g} s): rows in time order",
+                                 where)
+        last_t = t
+        k = int(np.argmin(np.abs(times - t)))
+        if abs(times[k] - t) > 1e-9:
+            raise ParameterError("t_s", t, "the time of a frame of poses.csv", where)
+        arc = length if r[1].strip() == "tip" else _number(r[1], "arc_length_m", where)
+        if not 0.0 <= arc <= length + 1e-9:
+            raise ParameterError("arc_length_m", arc, f"0 <= arc_length_m <= {length:g} m (the needle) or tip",
+                                 where)
+        per_frame[k].append([arc, *(_number(x, POINTS_HEADER[j + 2], where) for j, x in enumerate(r[2:]))])
+    pts, arcs = [], []
+    for f in per_frame:
+        a = np.array(sorted(f, key=lambda row: -row[0])).reshape(-1, 4)  # tip first
+        pts.append(a[:, 1:])
+        arcs.append(a[:, 0])
+    return PointRecording(times, positions, rotations, tuple(pts), tuple(arcs), meta["needle"], meta["tissue"],
+                          float(meta["frame_rate_hz"]))
 
 
 class RecordingWriter:

@@ -66,3 +66,66 @@ def test_saving_a_recording_needs_the_image_tracker(tracking_functions, tmp_path
         run_tracking(TrackingSettings(insertion_depth_m=0.02), functions=tracking_functions,
                      save_recording=tmp_path / "r")
     assert not (tmp_path / "r").exists()
+
+
+def _write_points_folder(folder, live):
+    """The points and odometry of a live point-tracker run, as another tracking system would hand them over."""
+    import csv
+
+    from scipy.spatial.transform import Rotation
+
+    rec = live.recording
+    folder.mkdir()
+    (folder / "recording.toml").write_text('needle = "chiba-22g"\ntissue = "gelatin-phantom"\nframe_rate_hz = 30.0\n')
+    q = Rotation.from_matrix(rec.base_rotation).as_quat()
+    with (folder / "poses.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "x_m", "y_m", "z_m", "qx", "qy", "qz", "qw"])
+        for t, p in zip(rec.times_s, rec.base_positions_m):
+            w.writerow([repr(float(t)), *map(repr, map(float, p)), *map(repr, map(float, q))])
+    L = 0.126
+    with (folder / "points.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "arc_length_m", "x_m", "y_m", "z_m"])
+        for t, pts, arcs in zip(rec.times_s, rec.points_m, rec.arc_lengths_m):
+            for p, s in zip(pts, arcs):
+                w.writerow([repr(float(t)), "tip" if s == L else repr(float(s)), *map(repr, map(float, p))])
+    return folder / "points.csv"
+
+
+def test_points_from_another_tracker_give_the_live_point_tracker_run(tracking_functions, tmp_path):
+    """A point-tracker run's frames (no latency) written as a points file with its odometry: the cases on it are
+    the live run's, bitwise (every number written with repr, the rotation the identity)."""
+    from mpc_needle.experiments.replay import replay_points
+
+    s = TrackingSettings(seed=4, insertion_depth_m=0.02)
+    live = run_tracking(s, functions=tracking_functions)
+    path = _write_points_folder(tmp_path / "points", live)
+    replay = replay_points(path, s, functions=tracking_functions)
+    for key, run in live.runs.items():
+        np.testing.assert_array_equal(replay.runs[key].position_error_m, run.position_error_m)
+        np.testing.assert_array_equal(replay.runs[key].prediction_error_m, run.prediction_error_m)
+    assert replay.summary()["tracker"]["kind"] == "points"
+
+
+@pytest.mark.parametrize("edit, where, words", [
+    (lambda rows: rows.insert(3, rows.pop(5)), "row 5", "rows in time order"),  # row 4 is now the later one
+    (lambda rows: rows.__setitem__(2, rows[2].replace(rows[2].split(",")[0], "0.01", 1)), "row 3",
+     "the time of a frame"),
+    (lambda rows: rows.__setitem__(2, ",".join([rows[2].split(",")[0], "0.5", *rows[2].split(",")[2:]])),
+     "row 3", "arc_length_m <= 0.126 m"),
+    (lambda rows: rows.__setitem__(4, ",".join([*rows[4].split(",")[:2], "nan", *rows[4].split(",")[3:]])),
+     "row 5", "a finite number"),
+])
+def test_a_malformed_points_file_names_the_row(tracking_functions, tmp_path, edit, where, words):
+    from mpc_needle.experiments.replay import replay_points
+
+    live = run_tracking(TrackingSettings(seed=4, insertion_depth_m=0.02, rates_hz=(30.0,)), cases=(1,),
+                        functions=tracking_functions)
+    path = _write_points_folder(tmp_path / "points", live)
+    rows = path.read_text().splitlines()
+    edit(rows)
+    path.write_text("\n".join(rows) + "\n")
+    with pytest.raises(ParameterError) as err:
+        replay_points(path, functions=tracking_functions)
+    assert f"points.csv {where}" in str(err.value) and words in str(err.value), str(err.value)
