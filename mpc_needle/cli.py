@@ -323,7 +323,7 @@ def _compare_base(args: argparse.Namespace):
     """The settings every trial of ``compare`` shares (the grid sets controller, UKF, rate, motion and seed)."""
     from .experiments.targeting_settings import TargetingSettings
 
-    return TargetingSettings(motion_model=args.motion_model, robot=args.robot)
+    return TargetingSettings(motion_model=args.motion_model, robot=args.robot, tracker_kind=args.tracker)
 
 
 def target_settings(args: argparse.Namespace):
@@ -335,7 +335,8 @@ def target_settings(args: argparse.Namespace):
     base = load_scenario(args.scenario) if args.scenario else TargetingSettings()
     given = {"controller": args.controller, "ukf": args.ukf, "rate_hz": args.rate, "motion": args.motion,
              "seed": args.seed, "motion_model": args.motion_model, "robot": args.robot,
-             "faults": faults_from_names(args.faults) if args.faults is not None else None}
+             "faults": faults_from_names(args.faults) if args.faults is not None else None,
+             "tracker_kind": args.tracker}
     return dataclasses.replace(base, **{k: v for k, v in given.items() if v is not None})
 
 
@@ -546,6 +547,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", help="robot parameter file [needle-holder-6dof]")
     p.add_argument("--faults", metavar="NAMES",
                    help="inject tracking faults into the closed loop, as for track --faults [none]")
+    p.add_argument("--tracker", choices=TRACKER_KINDS,
+                   help="points, or images: rendered stereo images tracked with OpenCV in the UKF's predicted "
+                        "region [points]")
     p.add_argument("--out", metavar="DIR", help="write Fig. 5, paths, velocity figures, .npz and JSON")
     p.add_argument("--animate", metavar="FILE.gif", help="save an animation of the insertion (two views)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -577,6 +581,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motion-model", choices=MOTION_MODELS, default="random-walk",
                    help="UKF process model [%(default)s]")
     p.add_argument("--robot", default="needle-holder-6dof", help="robot parameter file [%(default)s]")
+    p.add_argument("--tracker", choices=TRACKER_KINDS, default="points",
+                   help="points, or images (rendered stereo images tracked with OpenCV) [%(default)s]")
     p.add_argument("--out", metavar="DIR", default="compare-results",
                    help="write compare.md, compare.json and Fig. 5 per motion [%(default)s]")
     p.add_argument("--json", action="store_true", help="print the configurations as JSON")

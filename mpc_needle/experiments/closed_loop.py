@@ -139,13 +139,16 @@ class ClosedLoop:
     plans_at_bound : bool
         The controller plans within the guard's own bound, so that its active stretch constraints count
         as the bound holding it back (see :attr:`ControlStep.bound_active`).
+    prediction : callable, optional
+        ``t -> (points, covariances)`` of the predicted needle, or None: where an image tracker searches
+        (:func:`~mpc_needle.experiments.image_guidance.predicted_needle`).
     """
 
     def __init__(self, base, plant: Phantom, feed: CameraFeed, updater: ModelUpdater, *, period_s: float,
                  image_every: int = 1, controller: Controller | None = None, guard: StretchGuard | None = None,
                  target_m: np.ndarray | None = None, tip_bias: TipBias | None = None,
                  recorder: Recorder | None = None, supervisor: Supervisor | None = None,
-                 plans_at_bound: bool = False) -> None:
+                 plans_at_bound: bool = False, prediction=None) -> None:
         if controller is not None and target_m is None:
             raise ValueError("a controlled loop needs a target")
         self.base, self.plant, self.feed, self.updater = base, plant, feed, updater
@@ -156,6 +159,7 @@ class ClosedLoop:
         self.recorder = recorder or Recorder()
         self.supervisor = supervisor or Supervisor()
         self.plans_at_bound = bool(plans_at_bound)
+        self.prediction = prediction
         self.periods = 0
         self.done = False
         self.last_update: ModelUpdate | None = None
@@ -181,7 +185,8 @@ class ClosedLoop:
         p, R = self.base.position, self.base.rotation
         self.plant.step(t, p, R)
         image = self.periods % self.image_every == 0
-        feed = self.feed.step(t, self.plant, image=image and self.updater.active)
+        predicted = self.prediction(t) if self.prediction is not None else None
+        feed = self.feed.step(t, self.plant, image=image and self.updater.active, prediction=predicted)
         update = self.updater.step(t, p, R, feed.arrived, capture=image, before_frames=self.recorder.before_frames)
         if self.tip_bias is not None:
             self._update_bias(update)

@@ -22,7 +22,8 @@ from ..sim.phantom import PhantomSettings
 from ..vision.image_tracker import ImageTracker
 from ..vision.recording import load_points, load_recording
 from .functions import load_experiment_functions
-from .tracking import _guide, _prediction, run_case
+from .image_guidance import predicted_needle
+from .tracking import _guide, run_case
 from .tracking_result import Recording, TrackingResult
 from .tracking_settings import TrackingSettings
 
@@ -71,7 +72,7 @@ def replay_recording(root: str | Path, settings: TrackingSettings | None = None,
     for k in range(n):
         t = float(rec.times_s[k])
         guide.step(t, rec.positions_m[k], rec.rotations[k], queue.step(t))
-        res = tracker.track(*rec.images(k), _prediction(guide, t))
+        res = tracker.track(*rec.images(k), predicted_needle(guide, t))
         frame_ms.append(res.ms)
         fallbacks += res.fallbacks
         if res.needle is not None and len(res.needle.points_m):

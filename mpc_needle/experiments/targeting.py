@@ -32,10 +32,12 @@ from ..estimation.factory import estimator_model, make_updater
 from ..model.codegen.build import ModelFunctions
 from ..model.robot_params import load_robot
 from ..sim.camera_feed import CameraFeed
+from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom
 from ..sim.robot import Robot
 from .closed_loop import ClosedLoop, ControlStep, Supervisor
 from .functions import load_experiment_functions
+from .image_guidance import predicted_needle
 from .targeting_recorder import TargetingRecorder, axis_distance
 from .targeting_result import REACH_TOLERANCE_M, TargetingResult
 from .targeting_settings import TargetingSettings
@@ -129,8 +131,14 @@ def build_targeting_loop(settings: TargetingSettings,
     robot = Robot(robot_params, *plant.initial_pose())
     surface_point, normal = plant.model.surface_point, plant.model.surface_normal
     target = s.target_position(surface_point, normal)
-    feed = CameraFeed(s.tracker, "targeting-camera", s.seed, s.faults, needle_length_m=plant.needle.length_m,
-                      surface_point_m=surface_point, surface_normal=normal)
+    pipeline = None
+    if s.tracker_kind == "images":
+        pipeline = ImagePipeline(s.imaging, s.seed, needle_length_m=plant.needle.length_m,
+                                 needle_diameter_m=plant.needle.outer_diameter_m, surface_point_m=surface_point,
+                                 surface_normal=normal)
+    feed = CameraFeed(pipeline or s.tracker, "targeting-camera", s.seed, s.faults,
+                      needle_length_m=plant.needle.length_m, surface_point_m=surface_point, surface_normal=normal,
+                      processing_s=1.0 / s.control_rate_hz if pipeline is not None else 0.0)
     reactive = ReactiveController(s.reactive)
     predictive = s.predictive
     if predictive.stretch_bound_m > s.max_stretch_m:  # the MPC plans within the run's safety bound
@@ -144,7 +152,8 @@ def build_targeting_loop(settings: TargetingSettings,
     loop = ClosedLoop(robot, plant, feed, updater, period_s=1.0 / s.control_rate_hz, image_every=s.image_every,
                       controller=controller, guard=guard, target_m=target, tip_bias=tip_bias, recorder=recorder,
                       supervisor=supervisor,
-                      plans_at_bound=s.controller == "predictive" and predictive.stretch_bound_m >= s.max_stretch_m)
+                      plans_at_bound=s.controller == "predictive" and predictive.stretch_bound_m >= s.max_stretch_m,
+                      prediction=(lambda t: predicted_needle(updater, t)) if pipeline is not None else None)
     return loop, supervisor, recorder
 
 
@@ -187,6 +196,7 @@ def run_targeting(settings: TargetingSettings | None = None,
     updater = loop.updater
     estimation = {"timeline": updater.timeline.stats().to_dict() if updater.timeline is not None else {},
                   "estimator_log": updater.estimator.log.counters() if updater.estimator is not None else {}}
+    tracker = loop.feed.tracker.summary() if s.tracker_kind == "images" else {}
     return TargetingResult(s, loop.plant.draw, err, depth_err, reached, supervisor.end_reason, series,
                            tuple(recorder.statuses), motion, target, tuple(recorder.cut_paths),
-                           time.perf_counter() - t_wall, estimation)
+                           time.perf_counter() - t_wall, estimation, tracker)

@@ -75,6 +75,8 @@ class TargetingResult:
     estimation : dict
         The measurement timeline's counters (frames received, rewinds, late drops) and the
         UKF's log counters (rejected points, repairs); empty without the UKF.
+    tracker : dict
+        The image tracker's statistics against the plant's truth (``tracker_kind = "images"``), else {}.
     """
 
     settings: TargetingSettings
@@ -90,6 +92,7 @@ class TargetingResult:
     cut_paths: tuple
     seconds: float
     estimation: dict = field(default_factory=dict)
+    tracker: dict = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -133,6 +136,8 @@ class TargetingResult:
         }
         if self.settings.faults.active:
             out["faults"] = self.estimation
+        if self.tracker:
+            out["tracker"] = self.tracker
         return out
 
     # ------------------------------------------------------------------ figures
@@ -165,7 +170,8 @@ class TargetingResult:
         doc = {"summary": self.summary(), "settings": self.settings.to_dict(), "motion": self.motion,
                "result": {"targeting_error_m": self.targeting_error_m, "final_depth_error_m": self.final_depth_error_m,
                           "reached": bool(self.reached), "end_reason": self.end_reason, "seconds": self.seconds,
-                          "phantom": self.phantom.to_dict(), "estimation": self.estimation},
+                          "phantom": self.phantom.to_dict(), "estimation": self.estimation,
+                          "tracker": self.tracker},
                "provenance": provenance()}
         written.append(write_json(out / f"{name}.json", doc))
         if figures:
@@ -188,7 +194,8 @@ class TargetingResult:
         statuses = tuple(str(x) for x in arrays.pop("qp_status"))
         return cls(from_dict(TargetingSettings, doc["settings"]), PhantomDraw(**res["phantom"]),
                    res["targeting_error_m"], res["final_depth_error_m"], res["reached"], res["end_reason"], arrays,
-                   statuses, doc["motion"], target, cuts, res["seconds"], res.get("estimation", {}))
+                   statuses, doc["motion"], target, cuts, res["seconds"], res.get("estimation", {}),
+                   res.get("tracker", {}))
 
     @staticmethod
     def find(directory: str | Path) -> list[Path]:

@@ -22,9 +22,10 @@ from ..io.schema import Field, check_fields
 from ..model.params import KT_MAX, Discretisation, load_needle
 from ..model.tissue_stretch import lateral_basis
 from ..sim.faults import TrackingFaults
+from ..sim.image_pipeline import ImagingSettings
 from ..sim.motion_profiles import PROFILES
 from ..sim.phantom import PhantomSettings
-from ..sim.tracker import StereoTracker
+from ..sim.tracker import TRACKER_KINDS, StereoTracker
 
 __all__ = ["CONTROLLERS", "TARGETING_FIELDS", "TargetingSettings"]
 
@@ -34,6 +35,8 @@ CONTROLLERS = ("reactive", "predictive")
 #: own checks, by scenario files and by the ``[fixed]`` table of sweeps.
 TARGETING_FIELDS: tuple[Field, ...] = (
     Field("controller", "str", choices=CONTROLLERS, doc="base velocity controller"),
+    Field("tracker_kind", "str", choices=TRACKER_KINDS,
+          doc="points: the plant's points with Gaussian noise; images: rendered stereo images tracked with OpenCV"),
     Field("ukf", "bool", doc="update the model's tissue translation with the UKF"),
     Field("rate_hz", "float", minimum=0.0, exclusive_minimum=True, maximum=1000.0, unit="Hz",
           doc="imaging rate; must divide control_rate_hz"),
@@ -121,6 +124,13 @@ class TargetingSettings:
     phantom : PhantomSettings
         The plant (motion is taken from ``motion``).
     tracker : StereoTracker
+        The point tracker (``tracker_kind = "points"``).
+    tracker_kind : str
+        ``"points"`` or ``"images"``: rendered stereo images tracked with the lab calibration, searching where
+        the UKF predicts the needle (the whole images without the UKF); a frame reaches the estimator one camera
+        period after capture.
+    imaging : ImagingSettings
+        The image pipeline (``tracker_kind = "images"``).
     faults : TrackingFaults
         Faults injected into the frames the estimator receives (dropouts,
         outliers, NaN/inf, false detections, latency); none by default.  The
@@ -152,6 +162,8 @@ class TargetingSettings:
     tracker: StereoTracker = field(default_factory=StereoTracker)
     faults: TrackingFaults = field(default_factory=TrackingFaults)
     max_delay_s: float = 0.5
+    tracker_kind: str = "points"
+    imaging: ImagingSettings = field(default_factory=ImagingSettings)
 
     def __post_init__(self) -> None:
         src = "target"

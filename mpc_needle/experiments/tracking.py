@@ -50,6 +50,7 @@ from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom, PhantomDraw
 from ..vision.recording import RecordingWriter
 from .functions import load_experiment_functions
+from .image_guidance import predicted_needle
 from .tracking_result import CASES, CaseRun, Recording, TrackingResult
 from .tracking_settings import TrackingSettings
 
@@ -149,7 +150,7 @@ def _film(s: TrackingSettings, plant: Phantom, feed: CameraFeed, guide: ModelUpd
         plant.step(times[k], positions[k], R)
         if guide is not None:  # the tracker's own model: updated with the frames so far, it predicts this one
             guide.step(times[k], positions[k], R, feed.arrivals(times[k]))
-            clean, sent = feed.capture(times[k], plant, True, _prediction(guide, times[k]))
+            clean, sent = feed.capture(times[k], plant, True, predicted_needle(guide, times[k]))
             if writer is not None:
                 writer.add(times[k], *feed.tracker.last_images, positions[k], R)
         else:
@@ -168,13 +169,6 @@ def _film(s: TrackingSettings, plant: Phantom, feed: CameraFeed, guide: ModelUpd
             needles.append(plant.model.points(np.linspace(0.0, L, 60)))
 
 
-#: Above the surface, the predicted needle given to the image tracker reaches this far, m (the entry point
-#: needs a stretch of shaft outside the tissue).
-PREDICTION_ABOVE_SURFACE_M = 0.01
-#: Arc-length step of that prediction, m.
-PREDICTION_STEP_M = 2e-3
-
-
 def _guide(s: TrackingSettings, functions: ModelFunctions | None) -> ModelUpdater:
     """The image tracker's own model: the estimator's discretisation with a UKF and the cut-end correction
     (case 5) at the frame rate, fed by the tracker's frames; it predicts where to search."""
@@ -184,19 +178,6 @@ def _guide(s: TrackingSettings, functions: ModelFunctions | None) -> ModelUpdate
     return make_updater(model, ukf=True, correct_cut_end=True, motion_model=s.motion_model, rate_hz=s.frame_rate_hz,
                         measurement_std_m=s.tracker.noise_std_m, process_variance_m2=s.variance_at(s.frame_rate_hz),
                         max_delay_s=s.max_delay_s)
-
-
-def _prediction(guide: ModelUpdater, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """The guide's predicted needle (points from 1 cm above the surface to the tip, every 2 mm) and their
-    covariances at ``t_s``; None before the guide has a frame (search the whole images)."""
-    est, model = guide.estimator, guide.model
-    if guide.last_frame_s is None:
-        return None
-    L = model.needle.length_m
-    inserted = model.state.inserted_length_m
-    start = max(0.0, L - inserted - PREDICTION_ABOVE_SURFACE_M)
-    arcs = np.append(np.arange(start, L, PREDICTION_STEP_M), L)
-    return est.point_distribution(arcs, ahead_s=max(0.0, t_s - guide.last_frame_s))
 
 
 def _snapshot_frames(s: TrackingSettings, K: int) -> set[int]:

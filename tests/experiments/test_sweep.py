@@ -110,3 +110,13 @@ def test_a_failing_trial_is_recorded_and_the_others_go_on(tmp_path, monkeypatch)
     one_hz = [s for s in summary if s["rate_hz"] == 1.0][0]
     assert one_hz["trials"] == 2 and one_hz["failed"] == 1 and one_hz["error_mean_mm"] is not None
     assert one_hz["success_rate"] <= 0.5  # the failed trial counts as a miss
+
+
+def test_a_sweep_may_fix_the_image_tracker(tmp_path):
+    from mpc_needle.experiments.sweep_spec import load_sweep
+
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "img"\nseeds = 1\n[grid]\nmotion = ["still"]\n[fixed]\ntracker_kind = "images"\n'
+                 'target_depth_m = 0.02\n')
+    spec = load_sweep(f)
+    assert {t.settings.tracker_kind for t in spec.trials()} == {"images"}

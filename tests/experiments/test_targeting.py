@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from mpc_needle.cli import main
+from mpc_needle.errors import ParameterError
 from mpc_needle.experiments.targeting import run_targeting
 from mpc_needle.experiments.targeting_settings import TargetingSettings
 
@@ -71,3 +72,31 @@ def test_target_cli_json(capsys):
 def test_target_cli_rejects_a_rate_that_does_not_divide_30(capsys):
     assert main(["target", "--rate", "7"]) == 2
     assert "rate" in capsys.readouterr().err
+
+
+def test_the_closed_loop_reaches_the_target_with_the_image_tracker(tracking_functions, tmp_path):
+    """Still tissue, the reactive law, UKF at 30 Hz, frames from rendered images: the paper's still case reaches
+    its target (within the 1 mm reach tolerance; measured 0.1 mm on 3 cm), the image tracker reports its errors
+    against the truth, and the saved run loads with them."""
+    from mpc_needle.experiments.targeting_result import TargetingResult
+
+    s = replace(SHORT, controller="reactive", tracker_kind="images")
+    r = run_targeting(s, functions=tracking_functions)
+    assert r.reached and r.targeting_error_m < 1e-3
+    t = r.summary()["tracker"]
+    assert t["kind"] == "images" and t["detection_rate"] == 1.0 and t["tip_error_mm"]["median"] < 0.3
+    # the UKF's prediction guided the search: a region of a few percent of the pixels, not the whole images
+    assert 0 < t["roi_area_fraction"] < 0.05
+    r.save(tmp_path, figures=False)
+    assert TargetingResult.load(tmp_path / f"{r.name}.json").tracker == r.tracker
+
+
+def test_scenario_files_take_the_tracker(tmp_path):
+    from mpc_needle.experiments.scenario import load_scenario
+
+    f = tmp_path / "s.toml"
+    f.write_text('[scenario]\ndescription = "images"\ntracker_kind = "images"\n')
+    assert load_scenario(f).tracker_kind == "images"
+    f.write_text('[scenario]\ndescription = "bad"\ntracker_kind = "cameras"\n')
+    with pytest.raises(ParameterError, match="tracker_kind"):
+        load_scenario(f)
