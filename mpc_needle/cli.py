@@ -243,6 +243,10 @@ def _rates(text: str) -> tuple[float, ...]:
     return rates
 
 
+#: Frames between the images of ``track --animate``.
+ANIMATION_EVERY = 15
+
+
 def cmd_track(args: argparse.Namespace) -> int:
     from .experiments.functions import load_experiment_functions
     from .experiments.progress import progress
@@ -258,6 +262,8 @@ def cmd_track(args: argparse.Namespace) -> int:
         return _track_recording(args)
     if args.save_recording and (args.seeds != 1 or args.tracker != "images"):
         raise ParameterError("--save-recording", args.save_recording, "one seed with --tracker images")
+    if args.animate and (args.tracker != "images" or not args.animate.lower().endswith(".gif")):
+        raise ParameterError("--animate", args.animate, "a .gif file name, with --tracker images")
     base = TrackingSettings(seed=args.seed, rates_hz=args.rates, motion_model=args.motion_model,
                             insertion_depth_m=args.depth, phantom=PhantomSettings(motion=args.motion),
                             faults=faults_from_names(args.faults), tracker_kind=args.tracker)
@@ -266,11 +272,16 @@ def cmd_track(args: argparse.Namespace) -> int:
     with progress(args.seeds, args.quiet or args.json or args.seeds == 1, "track") as bar:
         for i in range(args.seeds):
             results.append(run_tracking(dataclasses.replace(base, seed=args.seed + i), functions=funs,
-                                        save_recording=args.save_recording))
+                                        save_recording=args.save_recording,
+                                        keep_frames_every=ANIMATION_EVERY if args.animate and i == 0 else 0))
             bar.update(1)
     summary = summarise(results)
     if args.out:
         written = save_tracking(results, args.out)
+    if args.animate:
+        from .plotting.images import animate_stereo_frames
+
+        animate_stereo_frames(results[0].stereo_frames, args.animate)
     if args.json:
         print(json.dumps(summary, allow_nan=False))
         return 0
@@ -288,6 +299,8 @@ def cmd_track(args: argparse.Namespace) -> int:
         print(format_fault_counts(summary, args.rates, args.faults))
     if "tracker" in summary:
         print(format_tracker(summary["tracker"]))
+    if args.animate:
+        print(f"wrote {args.animate}")
     print(f"wall time {summary['seconds']:.1f} s")
     if args.out:
         print(f"wrote {len(written)} files to {args.out}")
@@ -521,6 +534,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "its truth beside it in DIR.truth.npz")
     p.add_argument("--recording", metavar="DIR",
                    help="run the image tracker and the update cases on a recording folder instead of a simulation")
+    p.add_argument("--animate", metavar="FILE.gif",
+                   help="with --tracker images: a GIF of the tracked images (every 15th frame)")
     p.add_argument("--points", metavar="FILE.csv",
                    help="run the update cases on points tracked by another system (t_s,arc_length_m|tip,x_m,y_m,z_m), "
                         "with poses.csv and recording.toml beside the file")

@@ -58,8 +58,8 @@ __all__ = ["record", "run_case", "run_tracking"]
 
 
 def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = None,
-           estimator_functions: ModelFunctions | None = None, save_recording: str | Path | None = None
-           ) -> tuple[Recording, PhantomDraw, ImagePipeline | None]:
+           estimator_functions: ModelFunctions | None = None, save_recording: str | Path | None = None,
+           keep_frames_every: int = 0) -> tuple[Recording, PhantomDraw, ImagePipeline | None]:
     """Run the phantom along the insertion and film it.
 
     With ``tracker_kind = "images"`` every frame is rendered and tracked
@@ -81,6 +81,8 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
         With images: write the run as a recording folder (:mod:`mpc_needle.vision.recording`: calibration,
         images, odometry poses), and the phantom's truth beside it in ``<folder>.truth.npz``, which a replay
         never reads.
+    keep_frames_every : int
+        With images, keep every n-th tracked stereo frame on the pipeline (for an animation; 0: none).
 
     Returns
     -------
@@ -113,6 +115,7 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
                                  surface_point_m=plant.model.surface_point, surface_normal=plant.model.surface_normal)
         guide = _guide(s, estimator_functions)
         pipeline.keep_frame = K // 2
+        pipeline.keep_every = int(keep_frames_every)
         if save_recording is not None:
             writer = RecordingWriter(save_recording, pipeline.calibration.file, needle=s.phantom.needle,
                                      tissue=s.phantom.tissue, frame_rate_hz=fps,
@@ -274,7 +277,7 @@ def _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, cuts, reje
 
 def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5),
                  functions: tuple[ModelFunctions, ModelFunctions] | None = None,
-                 save_recording: str | Path | None = None) -> TrackingResult:
+                 save_recording: str | Path | None = None, keep_frames_every: int = 0) -> TrackingResult:
     """Record one seeded insertion into the moving phantom and run the update cases at each rate.
 
     Cases 1 and 2 do not use images, so they run once and are reported for every rate.
@@ -288,6 +291,8 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
         From :func:`~mpc_needle.experiments.functions.load_experiment_functions` (loaded if omitted).
     save_recording : path, optional
         Write the run as a recording folder (``tracker_kind = "images"``), see :func:`record`.
+    keep_frames_every : int
+        With images, keep every n-th tracked stereo frame in ``stereo_frames`` (for an animation; 0: none).
 
     Returns
     -------
@@ -296,7 +301,7 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
     s = settings or TrackingSettings()
     t0 = time.perf_counter()
     est_funs, plant_funs = functions or load_experiment_functions(s)
-    rec, draw, pipeline = record(s, plant_funs, est_funs, save_recording)
+    rec, draw, pipeline = record(s, plant_funs, est_funs, save_recording, keep_frames_every)
     runs = {}
     for case in cases:
         if case in (1, 2):
@@ -308,4 +313,5 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
                 runs[(case, r)] = run_case(case, r, rec, s, est_funs)
     if pipeline is None:
         return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0)
-    return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0, pipeline.summary(), pipeline.kept)
+    return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0, pipeline.summary(), pipeline.kept,
+                          tuple(pipeline.kept_frames))

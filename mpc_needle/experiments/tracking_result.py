@@ -154,6 +154,8 @@ class TrackingResult:
         The image tracker's statistics against the plant's truth (``tracker_kind = "images"``), else {}.
     stereo_frame : StereoFrame or None
         One frame of the image tracker (the middle one), kept for its figure; not saved with the arrays.
+    stereo_frames : tuple of StereoFrame
+        Frames kept for an animation (``run_tracking(keep_frames_every=n)``); not saved with the arrays.
     """
 
     settings: TrackingSettings
@@ -163,6 +165,7 @@ class TrackingResult:
     seconds: float
     tracker: dict = field(default_factory=dict)
     stereo_frame: object | None = None
+    stereo_frames: tuple = ()
 
     def summary(self) -> dict:
         """The ``--json`` object (Table II of this run, the phantom draw); see :func:`summarise`."""

@@ -133,6 +133,8 @@ class ImagePipeline:
         self.last_images: tuple[np.ndarray, np.ndarray] | None = None
         self.keep_frame: int | None = None  # the index of the frame to keep as :attr:`kept`
         self.kept: StereoFrame | None = None
+        self.keep_every: int = 0  # also keep every n-th frame in :attr:`kept_frames` (0: none), for animations
+        self.kept_frames: list[StereoFrame] = []
 
     def film(self, phantom, prediction: tuple[np.ndarray, np.ndarray] | None = None):
         """Render the phantom and track it: (front, side images, TrackResult, render + track time in s)."""
@@ -149,9 +151,14 @@ class ImagePipeline:
         needle was not found.  ``rng`` is unused (the renderer has its own streams)."""
         front, side, res, seconds = self.film(phantom, prediction)
         self.last, self.last_images = res, (front, side)
-        if self.keep_frame == self._frames:
-            self.kept = StereoFrame(self._frames, front, side, res, None if prediction is None else prediction[0],
-                                    self.calibration.rig)
+        every = self.keep_every
+        if self.keep_frame == self._frames or (every and self._frames % every == 0):
+            frame = StereoFrame(self._frames, front, side, res, None if prediction is None else prediction[0],
+                                self.calibration.rig)
+            if self.keep_frame == self._frames:
+                self.kept = frame
+            if every and self._frames % every == 0:
+                self.kept_frames.append(frame)
         self._frames += 1
         self._fallbacks += res.fallbacks
         self._frame_ms.append(1e3 * seconds)

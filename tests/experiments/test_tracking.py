@@ -213,3 +213,16 @@ def test_the_image_tracker_keeps_its_middle_frame_and_draws_it(tracking_function
         assert len(points.get_xdata()) == len(frame.result.needle.points_m) >= 2  # 1 cm deep: 2 or 3 points
     assert [t.get_text() for t in front.get_legend().get_texts()] == [
         "search region", "model (predicted)", "detected centreline", "detected tip", "tracked points (every 5 mm)"]
+
+
+def test_track_animates_the_tracked_images(tmp_path, capsys):
+    """``--animate``: a GIF of every 15th tracked stereo frame (2 cm at 5 mm/s, 30 Hz: frames 0-120, so 9)."""
+    from PIL import Image
+
+    gif = tmp_path / "t.gif"
+    assert main(["track", "--tracker", "images", "--depth", "0.02", "--rates", "30", "--animate", str(gif),
+                 "--quiet"]) == 0
+    with Image.open(gif) as im:
+        assert im.n_frames == 9
+    assert main(["track", "--depth", "0.02", "--animate", str(tmp_path / "p.gif")]) == 2  # points: no images
+    assert "--animate" in capsys.readouterr().err
