@@ -88,10 +88,12 @@ class CameraFeed:
 
     def capture(self, t_s: float, phantom, image: bool = True, prediction=None) -> tuple[Frame, Frame | None]:
         """Film and send (as :meth:`step`) without handing out arrivals: (the clean frame, the sent one)."""
-        if prediction is None:
-            pts, arcs = self.tracker.step(phantom, self.rng)
+        blind = self.injector is not None and self.injector.faults.in_dropout(t_s)
+        if getattr(self.tracker, "films_images", False):
+            # a dropout blinds the image pipeline itself (no images), so it must find the needle again after it
+            pts, arcs = self.tracker.step(phantom, self.rng, prediction=prediction, blind=blind)
         else:
-            pts, arcs = self.tracker.step(phantom, self.rng, prediction=prediction)
+            pts, arcs = self.tracker.step(phantom, self.rng)
         clean = Frame(t_s, t_s + self.processing_s, pts, arcs)
         frame = clean
         if self.injector is not None:

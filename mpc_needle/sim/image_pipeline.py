@@ -99,6 +99,9 @@ def _median_p95(values: list[float]) -> dict:
 class ImagePipeline:
     """Renders and tracks the plant, frame by frame.
 
+    In a dropout (``blind``) no images are taken; the frames it then takes until the needle is tracked again
+    are counted (``refound_frames``).
+
     Parameters
     ----------
     settings : ImagingSettings
@@ -135,6 +138,9 @@ class ImagePipeline:
         self.kept: StereoFrame | None = None
         self.keep_every: int = 0  # also keep every n-th frame in :attr:`kept_frames` (0: none), for animations
         self.kept_frames: list[StereoFrame] = []
+        self._blind = False
+        self._since_blind: int | None = None  # frames taken since the last dropout ended, until found
+        self._refound: list[int] = []
 
     def film(self, phantom, prediction: tuple[np.ndarray, np.ndarray] | None = None):
         """Render the phantom and track it: (front, side images, TrackResult, render + track time in s)."""
@@ -145,10 +151,20 @@ class ImagePipeline:
         res = self.tracker.track(front, side, prediction)
         return front, side, res, time.perf_counter() - t0
 
+    #: :class:`~mpc_needle.sim.camera_feed.CameraFeed` passes predictions and dropouts to trackers that film.
+    films_images = True
+
     def step(self, phantom, rng: np.random.Generator | None = None,
-             prediction: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+             prediction: tuple[np.ndarray, np.ndarray] | None = None,
+             blind: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Film the phantom: the tracked points (k, 3), m, tip first, and their arc lengths (k,), m; none if the
-        needle was not found.  ``rng`` is unused (the renderer has its own streams)."""
+        needle was not found, or ``blind`` (a dropout: no images).  ``rng`` is unused (the renderer has its own
+        streams)."""
+        if blind:
+            self._blind = True
+            return np.zeros((0, 3)), np.zeros(0)
+        if self._blind:
+            self._blind, self._since_blind = False, 0
         front, side, res, seconds = self.film(phantom, prediction)
         self.last, self.last_images = res, (front, side)
         every = self.keep_every
@@ -169,8 +185,13 @@ class ImagePipeline:
             self.tracker.track(front, side, None)
             self._full_ms.append(1e3 * (time.perf_counter() - t0) + (self._frame_ms[-1] - res.ms))
         n = res.needle
+        if self._since_blind is not None:
+            self._since_blind += 1
         if n is None or len(n.points_m) == 0:
             return np.zeros((0, 3)), np.zeros(0)
+        if self._since_blind is not None:
+            self._refound.append(self._since_blind)
+            self._since_blind = None
         self._found += 1
         m = phantom.model
         self._tip_err.append(float(np.linalg.norm(n.tip_m - m.state.tip)))
@@ -179,8 +200,9 @@ class ImagePipeline:
         return n.points_m, n.arc_lengths_m
 
     def summary(self) -> dict:
-        """The ``"tracker"`` object of ``track --json``: errors against the plant's truth (mm), detection rate,
-        fallbacks, searched fraction, times (ms), the calibration's RMS reprojection error (px)."""
+        """The ``"tracker"`` object of ``track --json``: errors against the plant's truth (mm), detection rate
+        (of the frames taken), fallbacks, searched fraction, times (ms), the calibration's RMS reprojection error
+        (px), and per dropout the frames taken after it until the needle was tracked (1: at once)."""
         mm = lambda v: [1e3 * x for x in v]  # noqa: E731
         return {"kind": "images",
                 "tip_error_mm": _median_p95(mm(self._tip_err)),
@@ -190,4 +212,5 @@ class ImagePipeline:
                 "roi_area_fraction": float(np.median(self._searched)) if self._searched else float("nan"),
                 "frame_ms": _median_p95(self._frame_ms),
                 "full_frame_ms": _median_p95(self._full_ms),
-                "calibration_rms_px": float(self.calibration.rms_px)}
+                "calibration_rms_px": float(self.calibration.rms_px),
+                "refound_after_dropout_frames": [int(x) for x in self._refound]}

@@ -182,7 +182,8 @@ def test_track_with_the_image_tracker_reports_its_errors_against_the_truth(capsy
     out = json.loads(capsys.readouterr().out)
     t = out["tracker"]
     assert set(t) == {"kind", "tip_error_mm", "point_error_mm", "detection_rate", "full_frame_fallbacks",
-                      "roi_area_fraction", "frame_ms", "full_frame_ms", "calibration_rms_px"}
+                      "roi_area_fraction", "frame_ms", "full_frame_ms", "calibration_rms_px",
+                      "refound_after_dropout_frames"}
     assert t["kind"] == "images" and t["detection_rate"] == 1.0
     assert t["tip_error_mm"]["median"] <= 0.3 and t["tip_error_mm"]["p95"] <= 0.8
     assert 0 < t["roi_area_fraction"] < 0.05 and 0 < t["calibration_rms_px"] < 0.3
@@ -226,3 +227,17 @@ def test_track_animates_the_tracked_images(tmp_path, capsys):
         assert im.n_frames == 9
     assert main(["track", "--depth", "0.02", "--animate", str(tmp_path / "p.gif")]) == 2  # points: no images
     assert "--animate" in capsys.readouterr().err
+
+
+def test_after_a_dropout_the_image_tracker_finds_the_needle_again_within_two_frames(tracking_functions):
+    """1.5 s dropouts every 2.5 s (no images at all) while the tissue moves: the tracker's own model has only
+    its motion model to go on, the region grows with the random walk's variance, and the first frame after each
+    dropout finds the needle, in the region or by the full-frame fallback (the issue asks for 2 frames at most;
+    measured: 1 after each)."""
+    from mpc_needle.sim.faults import faults_from_names
+
+    faults = replace(faults_from_names("dropouts"), dropout_every_s=2.5, dropout_s=1.5)
+    s = TrackingSettings(seed=1, insertion_depth_m=0.04, rates_hz=(30.0,), tracker_kind="images", faults=faults)
+    t = run_tracking(s, cases=(5,), functions=tracking_functions).tracker
+    assert len(t["refound_after_dropout_frames"]) == 2  # dropouts at 2.5-4 s and 5-6.5 s of the 8 s
+    assert max(t["refound_after_dropout_frames"]) <= 2
