@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -50,6 +51,26 @@ _PHI_Y = ndtr(_PHI_X)
 def _phi(x: np.ndarray) -> np.ndarray:
     """The standard normal CDF by linear interpolation of a table (error below 1e-6, 5x faster than ndtr)."""
     return np.interp(x, _PHI_X, _PHI_Y)
+
+
+def _streak(d: np.ndarray, r_px: float) -> np.ndarray:
+    """The specular streak's profile across the needle (distance ``d`` from the centreline, px)."""
+    return np.exp(-0.5 * ((d + 0.35 * r_px) / max(0.25 * r_px, 0.5)) ** 2)
+
+
+@lru_cache(maxsize=64)
+def _profile(r_px: float, sig: float, contrast: float, specular: bool):
+    """The needle's profile across its centreline, tabulated every 1/64 px: (distance, coverage, shade).
+
+    Coverage of a bar of half width ``r_px`` blurred by a Gaussian of ``sig``: Φ((d + r)/σ) - Φ((d - r)/σ);
+    the shade multiplies the background (the core absorbs ``contrast``; the streak brightens it)."""
+    half = math.ceil(r_px + 4.0 * sig) + 2
+    x = np.arange(-half, half + 1e-9, 1.0 / 64)
+    cover = ndtr((x + r_px) / sig) - ndtr((x - r_px) / sig)
+    shade = 1.0 - contrast * cover
+    if specular:
+        shade += 0.35 * cover * _streak(x, r_px)
+    return x, cover, shade
 
 
 @dataclass(frozen=True)
@@ -194,14 +215,15 @@ class GelRenderer:
         half = int(math.ceil(r_px + 4.0 * sig)) + 1  # the bar and its blur; beyond it the coverage is < 1e-4
         rows = np.round(vc).astype(int)[None, :] + np.arange(-half, half + 1)[:, None]
         d = (rows - vc[None, :]) * cos[None, :]  # distance from the centreline, px
-        cover = _phi((d + r_px) / sig) - _phi((d - r_px) / sig)
+        x, cover_t, shade_t = _profile(round(float(r_px), 4), float(sig), float(s.needle_contrast), bool(s.specular))
+        shade = np.interp(d, x, shade_t)
         # the tip: the bar ends at u_tip (along the needle, approximately along u), blurred over a few columns
         end = cols > u[-1] - 5.0 * sig - 1.0
-        cover[:, end] *= _phi((u[-1] - cols[end])[None, :] * cos[None, end] / sig)
-        shade = 1.0 - s.needle_contrast * cover
-        if s.specular:
-            streak = np.exp(-0.5 * ((d + 0.35 * r_px) / max(0.25 * r_px, 0.5)) ** 2)
-            shade += 0.35 * cover * streak * (0.6 + 0.4 * np.sin(cols / 23.0))[None, :]
+        if np.any(end):
+            cover = np.interp(d[:, end], x, cover_t)
+            fade = _phi((u[-1] - cols[end])[None, :] * cos[None, end] / sig)
+            shade[:, end] = np.interp(d[:, end], x, shade_t) + (1.0 - fade) * s.needle_contrast * cover * \
+                (1.0 - (0.35 / s.needle_contrast if s.specular else 0.0) * _streak(d[:, end], r_px))
         idx = rows * w + cols[None, :]
         inside = (rows >= 0) & (rows < h)
         if not inside.all():
