@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..estimation.factory import estimator_model, make_updater
 from ..estimation.model_updater import ModelUpdater
+from ..model.codegen.build import ModelFunctions
+from ..model.params import load_needle
 
-__all__ = ["predicted_needle", "PREDICTION_ABOVE_SURFACE_M", "PREDICTION_STEP_M"]
+__all__ = ["predicted_needle", "tracker_guide", "PREDICTION_ABOVE_SURFACE_M", "PREDICTION_STEP_M"]
 
 #: Above the surface, the predicted needle given to the image tracker reaches this far, m (the entry point
 #: needs a stretch of shaft outside the tissue).
@@ -26,3 +29,15 @@ def predicted_needle(updater: ModelUpdater, t_s: float) -> tuple[np.ndarray, np.
     start = max(0.0, L - model.state.inserted_length_m - PREDICTION_ABOVE_SURFACE_M)
     arcs = np.append(np.arange(start, L, PREDICTION_STEP_M), L)
     return est.point_distribution(arcs, ahead_s=max(0.0, t_s - updater.last_frame_s))
+
+
+def tracker_guide(s, functions: ModelFunctions | None) -> ModelUpdater:
+    """The image tracker's own model in the tracking experiment and its replays: the estimator's discretisation
+    with a UKF and the cut-end correction (case 5) at the frame rate, fed by the tracker's frames; it predicts
+    where to search.  ``s``: the :class:`~mpc_needle.experiments.tracking_settings.TrackingSettings`."""
+    needle = load_needle(s.phantom.needle)
+    model = estimator_model(needle, s.phantom.tissue, s.phantom.bevel_direction, s.model_stiffness_n_per_m2,
+                            s.discretisation, functions)
+    return make_updater(model, ukf=True, correct_cut_end=True, motion_model=s.motion_model, rate_hz=s.frame_rate_hz,
+                        measurement_std_m=s.tracker.noise_std_m, process_variance_m2=s.variance_at(s.frame_rate_hz),
+                        max_delay_s=s.max_delay_s)

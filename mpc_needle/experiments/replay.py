@@ -22,8 +22,8 @@ from ..sim.phantom import PhantomSettings
 from ..vision.image_tracker import ImageTracker
 from ..vision.recording import load_points, load_recording
 from .functions import load_experiment_functions
-from .image_guidance import predicted_needle
-from .tracking import _guide, run_case
+from .image_guidance import predicted_needle, tracker_guide
+from .tracking import run_case
 from .tracking_result import Recording, TrackingResult
 from .tracking_settings import TrackingSettings
 
@@ -61,7 +61,7 @@ def replay_recording(root: str | Path, settings: TrackingSettings | None = None,
                      rec.frame_rate_hz, rec.root / "poses.csv")
     est_funs = functions[0] if functions else load_experiment_functions(s)[0]
     tracker = ImageTracker(rec.rig, needle.length_m, rec.surface_point_m, rec.surface_normal, s.imaging.tracker)
-    guide = _guide(s, est_funs)
+    guide = tracker_guide(s, est_funs)
     queue = FrameQueue()
     period = 1.0 / rec.frame_rate_hz
     n = len(rec)
@@ -103,7 +103,7 @@ def replay_points(path: str | Path, settings: TrackingSettings | None = None, ca
     t0 = time.perf_counter()
     pr = load_points(path)
     s, R = _settings(settings, pr.times_s, pr.positions_m, pr.rotations, pr.needle, pr.tissue, pr.frame_rate_hz,
-                     Path(path).parent / "poses.csv")
+                     Path(path).parent / "poses.csv", kind="points")
     est_funs = functions[0] if functions else load_experiment_functions(s)[0]
     L = load_needle(pr.needle).length_m
     meas_tip = np.full((len(pr.times_s), 3), np.nan)
@@ -118,7 +118,7 @@ def replay_points(path: str | Path, settings: TrackingSettings | None = None, ca
     return TrackingResult(s, None, recording, runs, time.perf_counter() - t0, stats)
 
 
-def _settings(settings, times, positions, rotations, needle, tissue, rate_hz, poses_file):
+def _settings(settings, times, positions, rotations, needle, tissue, rate_hz, poses_file, kind: str = "images"):
     """The tracking settings of a recording (its needle, tissue, frame rate and insertion) and its base rotation,
     which must stay constant."""
     R = rotations[0]
@@ -133,7 +133,7 @@ def _settings(settings, times, positions, rotations, needle, tissue, rate_hz, po
     s = settings or TrackingSettings()
     speed = depth / duration if duration > 0 else s.insertion_speed_m_s
     s = replace(s, frame_rate_hz=rate_hz, insertion_speed_m_s=speed, insertion_depth_m=depth,
-                phantom=PhantomSettings(needle=needle, tissue=tissue), tracker_kind="images")
+                phantom=PhantomSettings(needle=needle, tissue=tissue), tracker_kind=kind)
     return s, R
 
 

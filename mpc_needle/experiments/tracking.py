@@ -50,7 +50,7 @@ from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom, PhantomDraw
 from ..vision.recording import RecordingWriter
 from .functions import load_experiment_functions
-from .image_guidance import predicted_needle
+from .image_guidance import predicted_needle, tracker_guide
 from .tracking_result import CASES, CaseRun, Recording, TrackingResult
 from .tracking_settings import TrackingSettings
 
@@ -113,7 +113,7 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
     if s.tracker_kind == "images":
         pipeline = ImagePipeline(s.imaging, s.seed, needle_length_m=L, needle_diameter_m=plant.needle.outer_diameter_m,
                                  surface_point_m=plant.model.surface_point, surface_normal=plant.model.surface_normal)
-        guide = _guide(s, estimator_functions)
+        guide = tracker_guide(s, estimator_functions)
         pipeline.keep_frame = K // 2
         pipeline.keep_every = int(keep_frames_every)
         if save_recording is not None:
@@ -170,17 +170,6 @@ def _film(s: TrackingSettings, plant: Phantom, feed: CameraFeed, guide: ModelUpd
         if k in snaps:
             cuts.append(plant.model.cut_path_points()[1])
             needles.append(plant.model.points(np.linspace(0.0, L, 60)))
-
-
-def _guide(s: TrackingSettings, functions: ModelFunctions | None) -> ModelUpdater:
-    """The image tracker's own model: the estimator's discretisation with a UKF and the cut-end correction
-    (case 5) at the frame rate, fed by the tracker's frames; it predicts where to search."""
-    needle = load_needle(s.phantom.needle)
-    model = estimator_model(needle, s.phantom.tissue, s.phantom.bevel_direction, s.model_stiffness_n_per_m2,
-                            s.discretisation, functions)
-    return make_updater(model, ukf=True, correct_cut_end=True, motion_model=s.motion_model, rate_hz=s.frame_rate_hz,
-                        measurement_std_m=s.tracker.noise_std_m, process_variance_m2=s.variance_at(s.frame_rate_hz),
-                        max_delay_s=s.max_delay_s)
 
 
 def _snapshot_frames(s: TrackingSettings, K: int) -> set[int]:
