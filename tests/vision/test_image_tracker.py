@@ -49,7 +49,7 @@ def _truth(plant, snapshot, arcs):
 
 
 def test_full_frame_tracking_matches_the_plant(frames, tracker):
-    """Without a prediction.  Tip within 0.3 mm (the issue's median target; measured 0.04-0.13 mm).  Points
+    """Without a prediction.  Tip within 0.3 mm (the issue's median target; measured 0.07-0.15 mm).  Points
     within 0.2 mm of the plant's needle laterally, and within 0.4 mm of the plant's points at the same arc length:
     the plant's spline parameter is the axial coordinate of a small-deflection beam, so its curve is longer than
     its parameter by ½∫w'² (0.2 % for a 7 mm deflection), which a tracker measuring along the curve sees as an
