@@ -369,6 +369,11 @@ def format_fault_counts(summary: dict, rates: tuple[float, ...], faults: str) ->
     return "\n".join(lines)
 
 
+def _num(x, fmt: str, scale: float = 1.0) -> str:
+    """A statistic of the tracker's summary, formatted; "n/a" where it was not measured (None)."""
+    return "n/a" if x is None else format(scale * x, fmt)
+
+
 def format_tracker(tracker: dict) -> str:
     """The image tracker's line of ``track``: its errors against the plant's truth, detection and timing."""
     runs = tracker.get("per_seed", [tracker])
@@ -383,12 +388,13 @@ def format_tracker(tracker: dict) -> str:
                          f"{100 * t['detection_rate']:.1f} %, {t['full_frame_fallbacks']} full-frame fallbacks; "
                          f"frame {t['frame_ms']['median']:.2f} ms median")
             continue
-        lines.append(f"image tracker: tip error {t['tip_error_mm']['median']:.3f} mm median, "
-                     f"{t['tip_error_mm']['p95']:.3f} p95; points {t['point_error_mm']['median']:.3f} / "
-                     f"{t['point_error_mm']['p95']:.3f} mm; detected in {100 * t['detection_rate']:.1f} % of frames, "
-                     f"{t['full_frame_fallbacks']} full-frame fallbacks, region {100 * t['roi_area_fraction']:.1f} % "
-                     f"of the pixels; frame {t['frame_ms']['median']:.2f} ms median (full frame "
-                     f"{t['full_frame_ms']['median']:.2f}); calibration {t['calibration_rms_px']:.3f} px RMS")
+        tip, pts, frame, full = t["tip_error_mm"], t["point_error_mm"], t["frame_ms"], t["full_frame_ms"]
+        lines.append(f"image tracker: tip error {_num(tip['median'], '.3f')} mm median, {_num(tip['p95'], '.3f')} p95; "
+                     f"points {_num(pts['median'], '.3f')} / {_num(pts['p95'], '.3f')} mm; detected in "
+                     f"{_num(t['detection_rate'], '.1f', 100)} % of frames, {t['full_frame_fallbacks']} full-frame "
+                     f"fallbacks, region {_num(t['roi_area_fraction'], '.1f', 100)} % of the pixels; frame "
+                     f"{_num(frame['median'], '.2f')} ms median (full frame {_num(full['median'], '.2f')}); "
+                     f"calibration {t['calibration_rms_px']:.3f} px RMS")
     return "\n".join(lines)
 
 

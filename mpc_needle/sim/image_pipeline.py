@@ -90,8 +90,9 @@ class StereoFrame:
 
 
 def _median_p95(values: list[float]) -> dict:
+    """Median and 95th percentile; None for each if nothing was measured (JSON null, never NaN)."""
     if not values:
-        return {"median": float("nan"), "p95": float("nan")}
+        return {"median": None, "p95": None}
     a = np.asarray(values, float)
     return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95))}
 
@@ -202,14 +203,15 @@ class ImagePipeline:
     def summary(self) -> dict:
         """The ``"tracker"`` object of ``track --json``: errors against the plant's truth (mm), detection rate
         (of the frames taken), fallbacks, searched fraction, times (ms), the calibration's RMS reprojection error
-        (px), and per dropout the frames taken after it until the needle was tracked (1: at once)."""
+        (px), and per dropout the frames taken after it until the needle was tracked (1: at once).  What was not
+        measured is None: the full-frame times without a prediction to compare with (no UKF), for instance."""
         mm = lambda v: [1e3 * x for x in v]  # noqa: E731
         return {"kind": "images",
                 "tip_error_mm": _median_p95(mm(self._tip_err)),
                 "point_error_mm": _median_p95(mm(self._point_err)),
-                "detection_rate": self._found / self._frames if self._frames else float("nan"),
+                "detection_rate": self._found / self._frames if self._frames else None,
                 "full_frame_fallbacks": int(self._fallbacks),
-                "roi_area_fraction": float(np.median(self._searched)) if self._searched else float("nan"),
+                "roi_area_fraction": float(np.median(self._searched)) if self._searched else None,
                 "frame_ms": _median_p95(self._frame_ms),
                 "full_frame_ms": _median_p95(self._full_ms),
                 "calibration_rms_px": float(self.calibration.rms_px),

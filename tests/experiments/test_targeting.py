@@ -100,3 +100,12 @@ def test_scenario_files_take_the_tracker(tmp_path):
     f.write_text('[scenario]\ndescription = "bad"\ntracker_kind = "cameras"\n')
     with pytest.raises(ParameterError, match="tracker_kind"):
         load_scenario(f)
+
+
+def test_without_the_ukf_the_image_tracker_searches_whole_images_and_reports_no_nan(tracking_functions):
+    """No UKF, so no prediction: every frame is searched in full, the full-frame comparison is not measured, and
+    the summary says so with nulls (JSON without NaN)."""
+    s = replace(SHORT, controller="reactive", tracker_kind="images", ukf=False, target_depth_m=0.015)
+    t = run_targeting(s, functions=tracking_functions).summary()
+    json.dumps(t, allow_nan=False)
+    assert t["tracker"]["roi_area_fraction"] == 1.0 and t["tracker"]["full_frame_ms"] == {"median": None, "p95": None}
