@@ -23,7 +23,7 @@ from ..vision.image_tracker import ImageTracker
 from ..vision.recording import load_points, load_recording
 from .functions import load_experiment_functions
 from .image_guidance import predicted_needle, tracker_guide
-from .tracking import run_case
+from .tracking import carry_tips, run_case
 from .tracking_result import Recording, TrackingResult
 from .tracking_settings import TrackingSettings
 
@@ -139,13 +139,9 @@ def _settings(settings, times, positions, rotations, needle, tissue, rate_hz, po
 
 def _recording(times, positions, R, meas_tip, pts_all, arcs_all, arrivals, source: str) -> Recording:
     """A :class:`Recording` without truth; frames without a tracked tip keep the last one (the first, before it)."""
-    good = np.flatnonzero(np.all(np.isfinite(meas_tip), axis=1))
-    if len(good) == 0:
+    if not np.any(np.all(np.isfinite(meas_tip), axis=1)):
         raise ParameterError("recording", source, "frames in which the needle tip is tracked")
-    meas_tip = meas_tip.copy()
-    for k in range(len(meas_tip)):
-        if not np.all(np.isfinite(meas_tip[k])):
-            meas_tip[k] = meas_tip[good[good < k][-1]] if np.any(good < k) else meas_tip[good[0]]
+    meas_tip = carry_tips(meas_tip)
     unknown = np.full(meas_tip.shape, np.nan)
     t0 = times[0]
     return Recording(times - t0, positions, R, unknown, unknown, meas_tip, tuple(pts_all), tuple(arcs_all),

@@ -134,12 +134,21 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
         writer.close()
         save_arrays(Path(str(save_recording) + ".truth.npz"), {"times_s": times, "true_tips_m": true_tip,
                                                                 "true_offsets_m": true_off})
-    if not np.all(np.isfinite(meas_tip)):
-        first = int(np.flatnonzero(np.all(np.isfinite(meas_tip), axis=1))[0]) if np.isfinite(meas_tip).any() else K
-        meas_tip[:first] = meas_tip[first] if first <= K else np.nan
-    rec = Recording(times, positions, R, true_off, true_tip, meas_tip, tuple(pts_all), tuple(arcs_all),
+    rec = Recording(times, positions, R, true_off, true_tip, carry_tips(meas_tip), tuple(pts_all), tuple(arcs_all),
                     np.array(sorted(snaps)), tuple(cuts), tuple(needles), arrivals)
     return rec, plant.draw, pipeline
+
+
+def carry_tips(tips: np.ndarray) -> np.ndarray:
+    """Measured tips (n, 3) with the frames that have none (NaN rows) filled: each keeps the last tracked tip,
+    and those before the first tracked one take it (the image tracker's detection rate counts such frames).
+    All NaN stays all NaN."""
+    out = np.array(tips, float)
+    good = np.flatnonzero(np.all(np.isfinite(out), axis=1))
+    if len(good) == 0 or len(good) == len(out):
+        return out
+    last = np.maximum.accumulate(np.where(np.all(np.isfinite(out), axis=1), np.arange(len(out)), -1))
+    return out[np.where(last >= 0, last, good[0])]
 
 
 def _film(s: TrackingSettings, plant: Phantom, feed: CameraFeed, guide: ModelUpdater | None, writer, times, positions,
@@ -148,7 +157,6 @@ def _film(s: TrackingSettings, plant: Phantom, feed: CameraFeed, guide: ModelUpd
     true_off, true_tip, meas_tip = truth
     pts_all, arcs_all, cuts, needles = measured
     L = plant.needle.length_m
-    last_tip = None
     for k in range(len(times)):
         plant.step(times[k], positions[k], R)
         if guide is not None:  # the tracker's own model: updated with the frames so far, it predicts this one
@@ -159,11 +167,8 @@ def _film(s: TrackingSettings, plant: Phantom, feed: CameraFeed, guide: ModelUpd
         else:
             shot = feed.step(times[k], plant)
             clean, sent = shot.clean, shot.sent
-        if len(clean.points_m):
-            last_tip = clean.points_m[0]
         true_off[k], true_tip[k] = plant.offset, plant.model.state.tip
-        # a frame without a tracked tip keeps the last one (the image tracker's detection rate counts them)
-        meas_tip[k] = last_tip if last_tip is not None else plant.model.state.tip * np.nan
+        meas_tip[k] = clean.points_m[0] if len(clean.points_m) else np.nan  # filled by carry_tips
         pts_all.append(sent.points_m)
         arcs_all.append(sent.arc_lengths_m)
         arrivals[k] = sent.arrival_s

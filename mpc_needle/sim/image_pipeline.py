@@ -181,7 +181,7 @@ class ImagePipeline:
         self._frame_ms.append(1e3 * seconds)
         self._searched.append(res.searched_fraction)
         every = self.settings.full_frame_every
-        if every and prediction is not None and self._frames % every == 1 % every:  # (counted from 1)
+        if every and prediction is not None and (self._frames - 1) % every == 0:  # frames 1, 1 + n, ...
             t0 = time.perf_counter()
             self.tracker.track(front, side, None)
             self._full_ms.append(1e3 * (time.perf_counter() - t0) + (self._frame_ms[-1] - res.ms))

@@ -16,7 +16,7 @@ morphological black-hat, and fits the centreline robustly.  No ground truth ente
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -216,14 +216,14 @@ def _longest_run(cols: np.ndarray, max_gap: int) -> np.ndarray:
     return mask
 
 
-def _profile_dips(img: np.ndarray, cols: np.ndarray, rows: np.ndarray, valid: np.ndarray, sigma: float):
-    """Filtered dips (rows x cols) of the windows ``rows`` (2W+1, n) in ``cols``; invalid pixels -inf."""
+def _profile_dips(img: np.ndarray, cols: np.ndarray, rows: np.ndarray, sigma: float):
+    """Filtered dips (rows x cols) of the windows ``rows`` (2W+1, n) in ``cols``; rows outside the image -inf."""
     h = img.shape[0]
     win = img[np.clip(rows, 0, h - 1), cols[None, :]].astype(np.float32)
     # the background: the mean of the window's three outer rows on either side, clear of the ~3 px needle
     bg = (win[:3].sum(axis=0) + win[-3:].sum(axis=0)) / 6.0
     dip = gaussian_filter1d(bg[None, :] - win, sigma, axis=0, mode="nearest")
-    return np.where(valid & (rows >= 0) & (rows < h), dip, -np.inf)
+    return np.where((rows >= 0) & (rows < h), dip, -np.inf)
 
 
 def _peaks(dip: np.ndarray, rows: np.ndarray):
@@ -282,10 +282,9 @@ def _detection(img, cols, centres, ok, searched, full_frame, s: DetectorSettings
     if fit is None:
         return None
     grid, vg, keep, resid = fit
-    det = Detection(grid, vg, np.zeros(2), resid, int(keep.sum()), int(searched), full_frame)
-    u_tip = _tip(img, det, u_end)
-    det.tip_px[:] = u_tip, float(det.v_at(np.array([u_tip]))[0])  # the tip, once the centreline is known
-    return det
+    line = Detection(grid, vg, np.zeros(2), resid, int(keep.sum()), int(searched), full_frame)
+    u_tip = _tip(img, line, u_end)  # the tip, once the centreline is known
+    return replace(line, tip_px=np.array([u_tip, float(line.v_at(np.array([u_tip]))[0])]))
 
 
 def _check_image(img: np.ndarray) -> np.ndarray:
@@ -339,7 +338,7 @@ def detect_full_frame(image: np.ndarray, settings: DetectorSettings | None = Non
     ok = peak >= 0.6 * s.min_dip_grey
     # sub-pixel rows from the image itself, in a window around each column's peak
     rows = m[None, :] + np.arange(-6, 7)[:, None]
-    dip = _profile_dips(img, cols, rows, np.ones(rows.shape, bool), s.filter_sigma_px)
+    dip = _profile_dips(img, cols, rows, s.filter_sigma_px)
     dpk, centre = _peaks(dip, rows)
     ok &= dpk >= s.min_dip_grey
     return _detection(img, cols, centre, ok, h * w, True, s, float(w - 1))
