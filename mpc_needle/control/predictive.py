@@ -253,8 +253,10 @@ class PredictiveController:
 
     # ------------------------------------------------------------------ QP
     def build_qp(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
-                 offset_at: Callable[[float], np.ndarray] | None = None) -> tuple[QPData, float]:
-        """Linearise along the rollout and assemble the QP (dense); also returns the predicted end error, m."""
+                 offset_at: Callable[[float], np.ndarray] | None = None,
+                 stretch_offset_m: np.ndarray | None = None) -> tuple[QPData, float]:
+        """Linearise along the rollout and assemble the QP (dense); also returns the predicted end error, m
+        (``stretch_offset_m``: as for :meth:`step`)."""
         s = self.settings
         N, n, dt = s.horizon_steps, self._n, s.step_s
         g = np.asarray(target_m, float)
@@ -335,9 +337,11 @@ class PredictiveController:
         if model.state.inserted_length_m > 1e-4 and model.cut_path.count > 1:
             depths = station_depths(model, s.stretch_stations)
             O = _OCTAGON @ B  # four directions in the lateral plane, 45° apart
-            now = (stretch_vectors(model, depths) @ O.T).ravel()  # (4k,)
+            o = stretch_offset_m
+            now = (stretch_vectors(model, depths, None, o) @ O.T).ravel()  # (4k,)
             if self._Js is None or self._Js_age >= s.stretch_jacobian_every:
-                self._Js = np.einsum("ij,kjl->kil", O, stretch_jacobian(model, depths)).reshape(-1, 6)  # (4k, 6)
+                self._Js = np.einsum("ij,kjl->kil", O, stretch_jacobian(model, depths, tissue_offset=o)
+                                     ).reshape(-1, 6)  # (4k, 6)
                 self._Js_age = 0
             self._Js_age += 1
             Js = self._Js
@@ -354,8 +358,12 @@ class PredictiveController:
         return QPData(0.5 * (P + P.T), q, A, lo, hi), predicted
 
     def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
-             offset_at: Callable[[float], np.ndarray] | None = None) -> StepRecord:
+             offset_at: Callable[[float], np.ndarray] | None = None,
+             stretch_offset_m: np.ndarray | None = None) -> StepRecord:
         """Plan and return the first command; falls back to the reactive law if the QP is not solved.
+
+        ``stretch_offset_m`` (m, world): the tissue translation at which the stretch rows are evaluated
+        (the :class:`~mpc_needle.control.protocol.Controller` protocol); None: the model's own.
 
         Only OSQP's "solved" is accepted.  Every other status falls back to the
         reactive command (a stop if that fails too), recorded as
@@ -373,7 +381,7 @@ class PredictiveController:
         t0 = time.perf_counter()
         s = self.settings
         try:
-            qp, predicted = self.build_qp(model, target_m, robot_velocity, offset_at)
+            qp, predicted = self.build_qp(model, target_m, robot_velocity, offset_at, stretch_offset_m)
         except (FloatingPointError, ValueError, ZeroDivisionError, RuntimeError, np.linalg.LinAlgError) as exc:
             self.plan = None
             return self._fallback(model, target_m, f"fallback: linearisation failed ({exc})", 0, 0.0, t0, math.nan)

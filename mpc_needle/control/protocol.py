@@ -54,7 +54,8 @@ class Controller(Protocol):
     """
 
     def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
-             offset_at: Callable[[float], np.ndarray] | None = None) -> StepRecord:
+             offset_at: Callable[[float], np.ndarray] | None = None,
+             stretch_offset_m: np.ndarray | None = None) -> StepRecord:
         """One control period.
 
         Parameters
@@ -62,12 +63,16 @@ class Controller(Protocol):
         model : NeedleModel
             The estimator's model at the robot's present pose, updated with the latest estimate.
         target_m : ndarray, shape (3,)
-            Where the model tip should go, m (world).
+            Where the model tip should go, m (world): the target minus the visual tip correction, so that
+            the tip velocity toward it is the one from visual feedback (paper eq. 14).
         robot_velocity : ndarray, shape (6,)
             The robot's present base screw (v, ω), m/s and rad/s.
         offset_at : callable, optional
             ``tau -> tissue translation (m) predicted tau seconds ahead``, or None when the
             motion model predicts none.
+        stretch_offset_m : ndarray, shape (3,), optional
+            The tissue translation (m, world) at which a controller with stretch constraints evaluates the
+            stretch, or None for the model's own (see :mod:`mpc_needle.estimation.tip_placement`).
 
         Returns
         -------

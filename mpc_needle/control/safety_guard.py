@@ -121,12 +121,16 @@ class StretchGuard:
         the surface alone while the cut path has a single node (the entry point: deeper, it is not yet cut)."""
         return station_depths(model, self.stations) if model.cut_path.count > 1 else np.zeros(1)
 
-    def _vectors(self, model: NeedleModel, l_m: np.ndarray, state: ShapeState | None = None) -> np.ndarray:
-        """Lateral stretch vectors (k, 2) at ``l_m``, zero while the needle is out of the tissue, m."""
+    def _vectors(self, model: NeedleModel, l_m: np.ndarray, state: ShapeState | None = None,
+                 tissue_offset: np.ndarray | None = None) -> np.ndarray:
+        """Lateral stretch vectors (k, 2) at ``l_m``, zero while the needle is out of the tissue, m
+        (``tissue_offset``: see :meth:`step`; ``state`` must then be a shape there)."""
+        if state is None and tissue_offset is not None:
+            state = model.peek(tissue_offset=tissue_offset)
         st = model.state if state is None else state
         if st.inserted_length_m <= 0.0 or model.cut_path.count == 0:
             return np.zeros((len(l_m), 2))
-        return stretch_vectors(model, l_m, st) @ self._basis(model).T
+        return stretch_vectors(model, l_m, st, tissue_offset) @ self._basis(model).T
 
     def _basis(self, model: NeedleModel) -> np.ndarray:
         """:func:`lateral_basis` of the model's surface normal (kept: it is the same every step)."""
@@ -135,16 +139,20 @@ class StretchGuard:
             self._basis_key, self._basis_rows = key, lateral_basis(model.surface_normal)
         return self._basis_rows
 
-    def stretch(self, model: NeedleModel) -> float:
-        """The model's largest lateral stretch at the guard's stations, m (what the guard bounds)."""
-        return float(np.max(np.linalg.norm(self._vectors(model, self.stations_for(model)), axis=1)))
+    def stretch(self, model: NeedleModel, tissue_offset: np.ndarray | None = None) -> float:
+        """The model's largest lateral stretch at the guard's stations, m (what the guard bounds;
+        ``tissue_offset``: see :meth:`step`)."""
+        return float(np.max(np.linalg.norm(self._vectors(model, self.stations_for(model), None, tissue_offset),
+                                           axis=1)))
 
     def _look(self, model: NeedleModel, robot, command: np.ndarray, l_m: np.ndarray,
-              moves: tuple | None = None) -> np.ndarray:
+              moves: tuple | None = None, tissue_offset: np.ndarray | None = None) -> np.ndarray:
         """Lateral stretch vectors (2, k, 2) after one period of ``command`` and at rest after it, m
-        (``moves``: its :meth:`Robot.preview`, if already computed)."""
+        (``moves``: its :meth:`Robot.preview`, if already computed; ``tissue_offset``: see :meth:`step`)."""
         moves = robot.preview(command, self.period_s) if moves is None else moves
-        return np.array([self._vectors(model, l_m, model.peek(model.position + d[:3], exp_so3(d[3:]) @ model.rotation))
+        o = tissue_offset
+        return np.array([self._vectors(model, l_m, model.peek(model.position + d[:3], exp_so3(d[3:]) @ model.rotation,
+                                                              tissue_offset=o), o)
                          for d in moves])
 
     @staticmethod
@@ -204,7 +212,8 @@ class StretchGuard:
             return None
         return np.clip(np.asarray(res.x) * _SCALE, -v_max, v_max)  # OSQP meets the box to its tolerance only
 
-    def step(self, model: NeedleModel, command: np.ndarray, robot) -> StretchLimit:
+    def step(self, model: NeedleModel, command: np.ndarray, robot,
+             tissue_offset: np.ndarray | None = None) -> StretchLimit:
         """Correct ``command`` (6,) so that the model's lateral stretch stays within the bound.
 
         Parameters
@@ -215,6 +224,13 @@ class StretchGuard:
             Base screw (v, ω), m/s and rad/s, world frame, ω about the base point.
         robot : Robot
             The robot that will follow it (its present velocity and limits; :meth:`Robot.preview`).
+        tissue_offset : array_like, shape (3,), optional
+            Where the guard places the model's tissue, m (world): the stretch is that of the model peeked with
+            this translation (:func:`~mpc_needle.model.tissue_stretch.stretch_vectors`).  None: the model's own
+            :attr:`~mpc_needle.model.needle_model.NeedleModel.tissue_offset`.  A loop whose model is not updated
+            passes the translation that puts the model tip on the measured one
+            (:func:`~mpc_needle.estimation.tip_placement.tissue_offset_for_tip`): the model's own tissue never
+            moves, and its stretch would grow with every command that follows the real tissue.
 
         Returns
         -------
@@ -225,7 +241,8 @@ class StretchGuard:
             # nothing cut yet (the first contact makes the rest cut path), or a non-finite command (the robot stops it)
             return StretchLimit(V, False, 0.0, 0.0)
         l = self.stations_for(model)
-        now = np.linalg.norm(self._vectors(model, l), axis=1)
+        o = None if tissue_offset is None else np.asarray(tissue_offset, float)
+        now = np.linalg.norm(self._vectors(model, l, None, o), axis=1)
         limit = np.maximum(self.bound_m, now)
         allowed = limit + STRETCH_SLACK_M
         stop = np.zeros(6)
@@ -235,14 +252,14 @@ class StretchGuard:
             if float(now.max()) + reach <= self.bound_m:
                 # screening: no point of the needle can move far enough to reach the bound
                 return StretchLimit(V, False, float(now.max()), float(now.max()) + reach)
-            r = self._look(model, robot, V, l, moves)
+            r = self._look(model, robot, V, l, moves, o)
             f = np.linalg.norm(r, axis=2)  # (2, k)
             if np.all(f <= allowed):
                 return StretchLimit(V, False, float(now.max()), float(f.max()))
             # linearised about V: |r_ji(V')| ≈ |r_ji(V)| + n_jiᵀ J_i D_j (V' - V) <= limit_i
             keep = f > 1e-9
             n = r / np.maximum(f, 1e-300)[..., None]
-            J = np.einsum("ij,kjl->kil", self._basis(model), stretch_jacobian(model, l))  # (k, 2, 6)
+            J = np.einsum("ij,kjl->kil", self._basis(model), stretch_jacobian(model, l, tissue_offset=o))  # (k, 2, 6)
             D = self._sensitivity(robot, V, moves)
             G = np.einsum("jki,kil,jlm->jkm", n, J, D)[keep]
             f_V = f[keep]
@@ -252,7 +269,7 @@ class StretchGuard:
                 out = self._nearest(V, G, goal - f_V + G @ V, np.asarray(robot.params.max_velocity, float))
                 if out is None:
                     break
-                f_out = np.linalg.norm(self._look(model, robot, out, l), axis=2)
+                f_out = np.linalg.norm(self._look(model, robot, out, l, None, o), axis=2)
                 if np.all(f_out <= allowed):
                     return StretchLimit(out, True, float(now.max()), float(f_out.max()))
                 best = out
@@ -260,14 +277,14 @@ class StretchGuard:
             lo, hi, f_lo = 0.0, 1.0, None  # the largest fraction of it that passes
             for _ in range(6):
                 mid = 0.5 * (lo + hi)
-                f_mid = np.linalg.norm(self._look(model, robot, mid * best, l), axis=2)
+                f_mid = np.linalg.norm(self._look(model, robot, mid * best, l, None, o), axis=2)
                 if np.all(f_mid <= allowed):
                     lo, f_lo = mid, f_mid
                 else:
                     hi = mid
             if f_lo is not None:
                 return StretchLimit(lo * best, True, float(now.max()), float(f_lo.max()))
-            f_stop = np.linalg.norm(self._look(model, robot, stop, l), axis=2)
+            f_stop = np.linalg.norm(self._look(model, robot, stop, l, None, o), axis=2)
             if np.all(f_stop <= allowed):
                 return StretchLimit(stop, True, float(now.max()), float(f_stop.max()))
             return StretchLimit(stop, True, float(now.max()), float(f_stop.max()),

@@ -1,4 +1,10 @@
-"""Offset-free targeting: a low-pass estimate of the measured-minus-model tip offset.
+"""Visual feedback of the tip: a low-pass estimate of the measured-minus-model tip offset.
+
+Paper eq. 14 takes the desired tip velocity from visual feedback: toward the
+target from the *measured* tip.  Aiming the model tip at ``target - bias`` is
+that law between image frames too (the model's prediction corrected by the
+last measurements), in every configuration: the UKF, where it runs, changes
+only the model (its Jacobian and predictions).
 
 The model tip and the measured tip differ by what the model gets wrong (the
 plant's K_T, its discretisation, the tissue motion the filter has not caught

@@ -14,8 +14,10 @@ One period, in order (the path of a camera frame through the loop):
    pose and the arrived frames, each applied in capture order with the model
    of its capture time, and the UKF's estimate
    (:meth:`ModelUpdater.step <mpc_needle.estimation.model_updater.ModelUpdater.step>`);
-   the offset-free tip bias takes the measured tips
-   (:meth:`TipBias.step <mpc_needle.control.tip_bias.TipBias.step>`);
+   the visual tip correction takes the measured tips, with or without the UKF
+   (:meth:`TipBias.step <mpc_needle.control.tip_bias.TipBias.step>`; paper
+   eq. 14: the desired tip velocity comes from visual feedback, the UKF
+   changes only the model);
 5. **supervisor** -- the run's end conditions (target depth, time limit,
    unreachable within the stretch bound); a stopping run commands zero;
 6. **controller** -- the next base screw
@@ -23,7 +25,9 @@ One period, in order (the path of a camera frame through the loop):
 7. **safety guard** -- the command is limited so that the model's tissue
    stretch stays within its bound
    (:meth:`StretchGuard.step <mpc_needle.control.safety_guard.StretchGuard.step>`)
-   and sent to the robot.
+   and sent to the robot.  A model that no filter updates is checked with its
+   tissue placed where its tip meets the measured one
+   (:attr:`ClosedLoop.stretch_offset_m`, :mod:`mpc_needle.estimation.tip_placement`).
 
 A recorder (see :class:`Recorder`) is shown each period's state and command
 and owns the series.  A loop without a controller (the soak test) moves a
@@ -41,6 +45,7 @@ from ..control.protocol import Controller, StepRecord
 from ..control.safety_guard import StretchGuard, StretchLimit
 from ..control.tip_bias import TipBias
 from ..estimation.model_updater import TIP_GATE_M, ModelUpdate, ModelUpdater
+from ..estimation.tip_placement import tissue_offset_for_tip
 from ..model.needle_model import NeedleModel
 from ..sim.camera_feed import CameraFeed, FeedStep
 from ..sim.phantom import Phantom
@@ -133,7 +138,8 @@ class ClosedLoop:
     target_m : ndarray, optional
         The target, m (world); required with a controller.
     tip_bias : TipBias, optional
-        Offset-free correction of the aim.
+        The visual tip correction of the aim (measured minus model tip, low-passed), with or without a UKF.
+        Image frames are captured when the updater or it uses them.
     recorder : Recorder, optional
     supervisor : Supervisor, optional
     plans_at_bound : bool
@@ -164,11 +170,24 @@ class ClosedLoop:
         self.done = False
         self.last_update: ModelUpdate | None = None
         self.last_feed: FeedStep | None = None
+        self._stretch_offset: np.ndarray | None = None
 
     @property
     def model(self) -> NeedleModel:
         """The estimator's model."""
         return self.updater.model
+
+    @property
+    def stretch_offset_m(self) -> np.ndarray | None:
+        """Where the stretch checks place the model's tissue, m (world), or None for the model's own.
+
+        None when a UKF updates the model.  Without one, the translation that puts the model tip on the measured
+        tip (the model tip plus the tip correction), set at each frame that moves the correction
+        (:func:`~mpc_needle.estimation.tip_placement.tissue_offset_for_tip`); the model's own before the first.
+        """
+        if self.updater.estimator is not None or self.tip_bias is None:
+            return None
+        return self.model.tissue_offset if self._stretch_offset is None else self._stretch_offset
 
     @property
     def time_s(self) -> float:
@@ -186,12 +205,13 @@ class ClosedLoop:
         self.plant.step(t, p, R)
         image = self.periods % self.image_every == 0
         predicted = self.prediction(t) if self.prediction is not None else None
-        feed = self.feed.step(t, self.plant, image=image and self.updater.active, prediction=predicted)
+        sees = self.updater.active or self.tip_bias is not None  # someone uses the frames
+        feed = self.feed.step(t, self.plant, image=image and sees, prediction=predicted)
         p_odo, R_odo = self.plant.odometry(p, R)  # what the robot reports (the true pose without odometry noise)
         update = self.updater.step(t, p_odo, R_odo, feed.arrived, capture=image,
                                    before_frames=self.recorder.before_frames)
         if self.tip_bias is not None:
-            self._update_bias(update)
+            self._update_bias(feed.arrived)
         self.last_feed, self.last_update = feed, update
         self.recorder.record_state(self, feed, update)
         if self.controller is None:
@@ -211,24 +231,33 @@ class ClosedLoop:
         self.base.set_command(control.command)
         self.periods += 1
 
-    def _update_bias(self, update: ModelUpdate) -> None:
-        """Measured minus model tip at each applied frame's capture (a late frame against the model of then)."""
+    def _update_bias(self, frames) -> None:
+        """Measured minus model tip at each arrived frame's capture (a late frame against the model of then)."""
         model = self.model
         length = model.needle.length_m
-        for frame in update.frames:
+        bias = self.tip_bias
+        moved = False
+        for frame in frames:
             tip, then = frame.tip(length), self.updater.tip_at(frame.capture_s)
-            # a tip farther than TIP_GATE_M from the model's is a false detection, as for the cut-end correction
-            if tip is not None and then is not None and np.linalg.norm(tip - then) < TIP_GATE_M:
-                self.tip_bias.step(tip, then, model.state.inserted_length_m)
+            # a tip whose offset is farther than TIP_GATE_M from the correction is a false detection (as for the
+            # cut-end correction); against the correction, not the model tip, so that a model no filter
+            # updates, which drifts from the measured tip by the tissue's motion, keeps its feedback
+            if tip is not None and then is not None and np.linalg.norm(tip - then - bias.bias_m) < TIP_GATE_M:
+                before = bias.bias_m.copy()
+                bias.step(tip, then, model.state.inserted_length_m)
+                moved = moved or not np.array_equal(before, bias.bias_m)
+        if moved and self.updater.estimator is None:
+            self._stretch_offset = tissue_offset_for_tip(model, bias.bias_m)
 
     def _control(self, t: float) -> ControlStep:
         model = self.model
         aim = self.target_m - (self.tip_bias.bias_m if self.tip_bias is not None else 0.0)
         offset_at = self.updater.offset_forecast(t)
+        placed = self.stretch_offset_m
         t0 = time.perf_counter()
-        record = self.controller.step(model, aim, self.base.velocity, offset_at)
+        record = self.controller.step(model, aim, self.base.velocity, offset_at, placed)
         ms = 1e3 * (time.perf_counter() - t0)
-        limit = self.guard.step(model, record.command, self.base) if self.guard is not None else None
+        limit = self.guard.step(model, record.command, self.base, placed) if self.guard is not None else None
         command = limit.command if limit is not None else record.command
         # the controller's own stretch rows count only where they are the safety bound: below it they are
         # its planning choice, and it may then plan to the target depth and miss

@@ -148,7 +148,7 @@ def build_targeting_loop(settings: TargetingSettings,
     guard = StretchGuard(s.max_stretch_m, 1.0 / s.control_rate_hz)
     recorder = TargetingRecorder(guard, target, surface_point, normal)
     supervisor = TargetingSupervisor(s, recorder)
-    tip_bias = TipBias(s.tip_bias_time_s, 1.0 / s.rate_hz) if s.ukf else None
+    tip_bias = TipBias(s.tip_bias_time_s, 1.0 / s.rate_hz)  # visual feedback, with or without the UKF
     loop = ClosedLoop(robot, plant, feed, updater, period_s=1.0 / s.control_rate_hz, image_every=s.image_every,
                       controller=controller, guard=guard, target_m=target, tip_bias=tip_bias, recorder=recorder,
                       supervisor=supervisor,

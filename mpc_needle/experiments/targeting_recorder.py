@@ -99,7 +99,7 @@ class TargetingRecorder(Recorder):
         rec["needle_points_m"].append(plant.model.points(self._shape_s))
         if loop.periods % CUT_PATH_EVERY == 0:
             self.cut_paths.append((t, plant.model.cut_path_points()[1]))
-        stretch = self.guard.stretch(model)
+        stretch = self.guard.stretch(model, loop.stretch_offset_m)  # what the guard bounds
         rec["model_stretch_m"].append(stretch)
         rec["model_stretch_moved_m"].append(stretch if self._moved is None else self._moved)
         self._moved = None

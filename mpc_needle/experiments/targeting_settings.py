@@ -55,7 +55,7 @@ TARGETING_FIELDS: tuple[Field, ...] = (
     Field("model_stiffness_n_per_m2", "float", minimum=0.0, exclusive_minimum=True, maximum=KT_MAX, unit="N/m²",
           doc="K_T of the estimator's model (paper: 3202)"),
     Field("tip_bias_time_s", "float", minimum=0.0, maximum=100.0, unit="s",
-          doc="time constant of the offset-free tip correction; 0 disables it"),
+          doc="time constant of the visual tip correction (with or without the UKF); 0 disables it"),
     Field("time_limit_factor", "float", minimum=1.0, maximum=10.0,
           doc="the run stops after this many times the nominal insertion time"),
     Field("max_stretch_m", "float", minimum=1e-4, maximum=0.1, unit="m",
@@ -96,9 +96,11 @@ class TargetingSettings:
     model_stiffness_n_per_m2 : float
         K_T of the estimator's model, N/m² (paper: 3202).
     tip_bias_time_s : float
-        With the UKF: time constant (s) of the low-pass estimate of the
-        measured-minus-model tip offset, which the controllers remove from the
-        target (offset-free control, :class:`~mpc_needle.control.tip_bias.TipBias`); 0 disables it.
+        Time constant (s) of the low-pass estimate of the measured-minus-model
+        tip offset, which the controllers remove from the target, with or
+        without the UKF: the tip velocity then points from the measured tip
+        (visual feedback, paper eq. 14; :class:`~mpc_needle.control.tip_bias.TipBias`).
+        0 disables it, and the controllers then see the model alone.
     time_limit_factor : float
         The run stops after this many times the nominal insertion time.
     max_stretch_m : float

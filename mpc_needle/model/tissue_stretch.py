@@ -44,14 +44,26 @@ def station_depths(model: NeedleModel, count: int) -> np.ndarray:
     return np.linspace(0.0, 0.95 * L_ins, count)
 
 
-def stretch_vectors(model: NeedleModel, l_m: np.ndarray, state: ShapeState | None = None) -> np.ndarray:
-    """Needle minus rest cut path at depths ``l_m`` (m), world frame, shape (k, 3), m."""
+def stretch_vectors(model: NeedleModel, l_m: np.ndarray, state: ShapeState | None = None,
+                    tissue_offset: np.ndarray | None = None) -> np.ndarray:
+    """Needle minus rest cut path at depths ``l_m`` (m), world frame, shape (k, 3), m.
+
+    ``tissue_offset`` (m, world): evaluate with the model's tissue translated there instead of by its own
+    :attr:`~NeedleModel.tissue_offset` -- the rest path moves with it, and the needle, if ``state`` is not
+    given, is the model's shape there (:meth:`NeedleModel.peek`).  ``state`` must then be a shape at that
+    translation.
+    """
+    if state is None and tissue_offset is not None:
+        state = model.peek(tissue_offset=tissue_offset)
     st = model.state if state is None else state
     l = np.asarray(l_m, float)
     needle = model.basis.evaluate(st.control, st.free_length_m + l, model.needle.length_m)
     if model.cut_path.count == 0:
         return np.zeros((len(l), 3))
-    return needle - model.rest_path_world(l)
+    rest = model.rest_path_world(l)
+    if tissue_offset is not None:  # the estimator's model is translated as a whole by its tissue offset
+        rest = rest + (np.asarray(tissue_offset, float) - model.tissue_offset)
+    return needle - rest
 
 
 def lateral_stretch(model: NeedleModel, l_m: np.ndarray, state: ShapeState | None = None) -> np.ndarray:
@@ -67,23 +79,26 @@ def max_lateral_stretch(model: NeedleModel, count: int = 20) -> float:
     return float(np.max(lateral_stretch(model, station_depths(model, count))))
 
 
-def stretch_jacobian(model: NeedleModel, l_m: np.ndarray, step: float = 1e-7) -> np.ndarray:
+def stretch_jacobian(model: NeedleModel, l_m: np.ndarray, step: float = 1e-7,
+                     tissue_offset: np.ndarray | None = None) -> np.ndarray:
     """d(stretch)/d(base screw · dt) at depths ``l_m`` by forward differences of :meth:`NeedleModel.peek`.
 
     Returns shape (k, 3, 6): the columns are the base translation (m) and the
     base rotation about the base point (rad), world frame, like the tip
-    Jacobian.  Truncation error O(step), relative 1e-7 by default.
+    Jacobian.  Truncation error O(step), relative 1e-7 by default.  ``tissue_offset``: as for
+    :func:`stretch_vectors`.
     """
     p, R = check_pose(model.position, model.rotation)
-    base = stretch_vectors(model, l_m, model.peek(p, R))
+    o = tissue_offset
+    base = stretch_vectors(model, l_m, model.peek(p, R, tissue_offset=o), o)
     out = np.empty((len(l_m), 3, 6))
     for i in range(6):
         e = np.zeros(3)
         if i < 3:
             e[i] = step
-            st = model.peek(p + e, R)
+            st = model.peek(p + e, R, tissue_offset=o)
         else:
             e[i - 3] = step
-            st = model.peek(p, exp_so3(e) @ R)
-        out[:, :, i] = (stretch_vectors(model, l_m, st) - base) / step
+            st = model.peek(p, exp_so3(e) @ R, tissue_offset=o)
+        out[:, :, i] = (stretch_vectors(model, l_m, st, o) - base) / step
     return out

@@ -32,17 +32,19 @@ def test_still_tissue_target_reached_within_half_a_millimetre(controller, tracki
 
 
 def test_reactive_closed_loop_converges_on_a_still_straight_case(tracking_functions):
-    """Reactive law, still tissue, no UKF, target 3 cm deep and 2 mm off the initial axis (SHORT, seed 0)."""
-    r = run_targeting(replace(SHORT, controller="reactive", ukf=False), functions=tracking_functions)
+    """Reactive law, still tissue, no UKF and no visual tip correction (``tip_bias_time_s = 0``: the law on the
+    model alone), target 3 cm deep and 2 mm off the initial axis (SHORT, seed 0)."""
+    r = run_targeting(replace(SHORT, controller="reactive", ukf=False, tip_bias_time_s=0.0),
+                      functions=tracking_functions)
     assert r.end_reason == "target depth reached"
     s = r.series
     after = s["depth_m"] >= 0.01  # after the first centimetre
     e = s["axis_distance_model_m"][after]
     assert e[0] > 1e-3  # the bevel has pulled the tip axis away meanwhile (1.2 mm): something to correct
-    # Without the UKF the model is driven by odometry only: no camera noise reaches what the controller steers,
-    # so the distance from the target to the model tip's axis is a deterministic function of the robot's path,
-    # and the law (tip velocity aimed at the target) shrinks it at every control period: strictly, no
-    # tolerance (the smallest decrease measured is 0.8 µm per period)
+    # Without the UKF and the tip correction the model is driven by odometry only: no camera noise reaches what
+    # the controller steers, so the distance from the target to the model tip's axis is a deterministic
+    # function of the robot's path, and the law (tip velocity aimed at the target) shrinks it at every control
+    # period: strictly, no tolerance (the smallest decrease measured is 0.8 µm per period)
     assert np.all(np.diff(e) < 0)
     # and it converges: at the target depth the axis passes within 10 µm of the target (1 % of the 1 mm reach
     # tolerance; measured 0.2 µm)
@@ -109,3 +111,40 @@ def test_without_the_ukf_the_image_tracker_searches_whole_images_and_reports_no_
     t = run_targeting(s, functions=tracking_functions).summary()
     json.dumps(t, allow_nan=False)
     assert t["tracker"]["roi_area_fraction"] == 1.0 and t["tracker"]["full_frame_ms"] == {"median": None, "p95": None}
+
+
+def test_without_the_ukf_the_tip_velocity_comes_from_visual_feedback(tracking_functions):
+    """Paper eq. 14: v_t points from the *measured* tip to the target, with or without the UKF.
+
+    Manual motion, no UKF, reactive law, 3 cm deep and 2 mm off-axis (SHORT, seed 0).  The model never learns
+    where the tissue went, so aimed by the model alone (``tip_bias_time_s = 0``) the real tip ends 3.9 mm from
+    the target (measured); with the visual tip correction it reaches it (measured 0.03 mm; the reach tolerance
+    is 1 mm).  The threshold of 2 mm for the model alone is half of what it measures: the motion is what
+    separates the two, not the seed's noise."""
+    base = replace(SHORT, motion="manual", controller="reactive", ukf=False)
+    fed = run_targeting(base, functions=tracking_functions)
+    blind = run_targeting(replace(base, tip_bias_time_s=0.0), functions=tracking_functions)
+    assert fed.reached and fed.targeting_error_m < 1e-3
+    assert blind.targeting_error_m > 2e-3
+    # the frames reached the loop: the measured tips are recorded at the imaging rate
+    assert np.isfinite(fed.series["measured_tips_m"]).all(axis=1).sum() > 0.5 * len(fed.series["times_s"])
+
+
+def test_without_the_ukf_the_stretch_checks_place_the_tissue_at_the_measured_tip(tracking_functions):
+    """The safety guard of a model no filter updates bounds the stretch with the model's tissue placed where its
+    tip meets the measured tip (:func:`~mpc_needle.estimation.tip_placement.tissue_offset_for_tip`); with the
+    UKF it bounds the model's own.  Manual motion moves the tissue by millimetres: the placement follows it
+    (more than 0.1 mm, measured 4.3 mm at the end), laterally only."""
+    from mpc_needle.experiments.targeting import build_targeting_loop
+
+    base = replace(SHORT, motion="manual", controller="reactive")
+    loop, _, _ = build_targeting_loop(replace(base, ukf=False), tracking_functions)
+    while not loop.done:
+        loop.step()
+    placed = loop.stretch_offset_m
+    assert placed is not None and np.linalg.norm(placed) > 1e-4
+    assert abs(float(loop.model.surface_normal @ placed)) < 1e-15
+    assert np.array_equal(loop.model.tissue_offset, np.zeros(3))  # the model itself is not updated
+    loop, _, _ = build_targeting_loop(replace(base, ukf=True), tracking_functions)
+    loop.step()
+    assert loop.stretch_offset_m is None

@@ -141,3 +141,20 @@ def test_stretch_jacobian_against_central_differences(make_chiba, tissue_moved):
     # step (1e-7) times the curvature of the stretch in the pose, is 1.3e-7 here: 1e-6 leaves a margin of 7
     np.testing.assert_allclose(J, ref, rtol=0, atol=1e-6)
     assert np.abs(ref[:, :2, :2]).max() > 0.1 and np.abs(ref[:, :2, 3:5]).max() > 1e-2  # columns that matter
+
+
+def test_the_stretch_at_another_tissue_offset_is_that_of_the_model_moved_there(make_chiba):
+    """``tissue_offset=o`` evaluates the stretch (and its Jacobian) of the model as if its tissue were translated
+    by o: the reference is the model itself, its offset set to o and solved again (TOL_M; measured: equal)."""
+    m = make_chiba()
+    run_steps(m, "insert:0.02,shift-y:0.002,insert:0.04")
+    m.refresh()
+    o = np.array([1.2e-3, -0.7e-3, 0.0])
+    l = np.linspace(0.0, 0.05, 7)
+    r, J = stretch_vectors(m, l, None, o), stretch_jacobian(m, l, tissue_offset=o)
+    unmoved = stretch_vectors(m, l)
+    m.tissue_offset = o
+    m.refresh()
+    assert np.max(np.abs(stretch_vectors(m, l) - r)) < TOL_M
+    assert np.max(np.abs(stretch_jacobian(m, l) - J)) < TOL_M
+    assert np.max(np.abs(r - unmoved)) > 1e-4  # and it is not the unmoved model's
