@@ -424,7 +424,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from .experiments.comparison import ComparisonSettings, format_markdown, run_comparison
 
     motions = tuple(m for m in args.motions.split(",") if m)
-    settings = ComparisonSettings(seeds=args.seeds, motions=motions, workers=args.workers, base=_compare_base(args))
+    try:
+        rates = tuple(float(r) for r in args.rates.split(",") if r)
+    except ValueError:
+        raise ParameterError("rates", args.rates, "comma-separated imaging rates, Hz", "compare") from None
+    settings = ComparisonSettings(seeds=args.seeds, first_seed=args.first_seed, motions=motions, rates_hz=rates,
+                                  workers=args.workers, base=_compare_base(args))
     t0 = time.perf_counter()
     result = run_comparison(settings, quiet=args.quiet or args.json)
     if args.out:
@@ -624,7 +629,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="reactive vs predictive, UKF on/off, 30/1 Hz, per motion (the main job)")
     p.add_argument("--seeds", type=int, default=2, help="seeds per configuration [%(default)s]")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="the first seed (seeds first .. first + seeds - 1) [%(default)s]")
     p.add_argument("--motions", default=",".join(PROFILES), help="motion profiles [%(default)s]")
+    p.add_argument("--rates", default="30,1", help="imaging rates, Hz [%(default)s]")
     p.add_argument("--workers", type=int, default=2, help="processes [%(default)s]")
     p.add_argument("--motion-model", choices=MOTION_MODELS, default="random-walk",
                    help="UKF process model [%(default)s]")

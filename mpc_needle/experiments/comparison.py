@@ -28,9 +28,10 @@ from .sweep import TrialRecord, run_trials
 from .sweep_spec import Trial
 from .targeting_settings import CONTROLLERS, TargetingSettings
 
-__all__ = ["ComparisonSettings", "ComparisonResult", "run_comparison", "format_markdown", "FIG5_SERIES"]
+__all__ = ["ComparisonSettings", "ComparisonResult", "run_comparison", "format_markdown", "paired_differences",
+           "FIG5_SERIES"]
 
-#: Series kept from each configuration's first seed, for the Fig. 5 overlay.
+#: Series kept from every trial, for Fig. 5 (one panel per configuration, a curve pair per seed).
 FIG5_SERIES = ("depth_m", "axis_distance_model_m", "axis_distance_measured_m")
 
 
@@ -41,7 +42,9 @@ class ComparisonSettings:
     Attributes
     ----------
     seeds : int
-        Seeds 0 .. seeds-1 per configuration.
+        Seeds per configuration: ``first_seed`` .. ``first_seed + seeds - 1``.
+    first_seed : int
+        The first of them (default 0; report on seeds not used for tuning by starting elsewhere).
     motions, controllers : tuple of str
     ukf : tuple of bool
     rates_hz : tuple of float
@@ -52,6 +55,7 @@ class ComparisonSettings:
     """
 
     seeds: int = 2
+    first_seed: int = 0
     motions: tuple[str, ...] = PROFILES
     controllers: tuple[str, ...] = CONTROLLERS
     ukf: tuple[bool, ...] = (True, False)
@@ -62,6 +66,7 @@ class ComparisonSettings:
     def __post_init__(self) -> None:
         src = "compare"
         check_range("seeds", self.seeds, 1, 10_000, src, integer=True)
+        check_range("first_seed", self.first_seed, 0, 2**31 - 1, src, integer=True)
         check_range("workers", self.workers, 1, 256, src, integer=True)
         for name, values in (("motions", self.motions), ("controllers", self.controllers), ("ukf", self.ukf),
                              ("rates_hz", self.rates_hz)):
@@ -76,14 +81,13 @@ class ComparisonSettings:
         """Every trial's settings, in a fixed order."""
         return [replace(self.base, controller=c, ukf=u, rate_hz=r, motion=m, seed=sd)
                 for m, c, u, r, sd in itertools.product(self.motions, self.controllers, self.ukf, self.rates_hz,
-                                                        range(self.seeds))]
+                                                        range(self.first_seed, self.first_seed + self.seeds))]
 
 
 def _trial(settings: TargetingSettings) -> Trial:
     point = (("motion", settings.motion), ("controller", settings.controller), ("ukf", settings.ukf),
              ("rate_hz", settings.rate_hz))
-    keep = ("controller_ms", *FIG5_SERIES) if settings.seed == 0 else ("controller_ms",)
-    return Trial.of(settings, point, keep)
+    return Trial.of(settings, point, ("controller_ms", *FIG5_SERIES))
 
 
 def _row(rec: TrialRecord) -> dict:
@@ -150,7 +154,7 @@ class ComparisonResult:
         The :class:`ComparisonSettings`, JSON-ready.
     provenance : dict
     series : dict
-        ``(motion, controller, ukf, rate_hz) -> {series}`` of seed 0, for Fig. 5.
+        ``(motion, controller, ukf, rate_hz, seed) -> {series}`` of every finished trial, for Fig. 5.
     """
 
     configurations: list
@@ -175,8 +179,10 @@ class ComparisonResult:
         return groups
 
     def plot(self, ax=None, motion: str | None = None):
-        """Paper Fig. 5 of one motion (default the first), seed 0 of every configuration, or with
-        ``motion="errors"`` a box plot of the targeting errors.  ``ax``: one axes or None; returns the figure."""
+        """Paper Fig. 5 of one motion (default the first) as small multiples, one panel per configuration with
+        every seed (:func:`~mpc_needle.plotting.comparison.plot_fig5`), or with ``motion="errors"`` a box plot
+        of the targeting errors.  ``ax``: the axes (one per configuration; one for the box plot) or None;
+        returns the figure."""
         if motion == "errors":
             from ..plotting.distributions import plot_error_distribution
 
@@ -240,9 +246,23 @@ def run_comparison(settings: ComparisonSettings | None = None, quiet: bool = Fal
         steps_ms = np.concatenate([rec.series["controller_ms"][:-1] for _, rec in pairs])
         n_failed = sum(1 for r in failed if (r["motion"], r["controller"], r["ukf"], r["rate_hz"]) == key)
         configs.append(_configuration(key, [row for row, _ in pairs], steps_ms, n_failed, s.base.robot))
-    series = {(r["motion"], r["controller"], r["ukf"], r["rate_hz"]): {k: rec.series[k] for k in FIG5_SERIES}
+    series = {(r["motion"], r["controller"], r["ukf"], r["rate_hz"], r["seed"]): {k: rec.series[k] for k in FIG5_SERIES}
               for r, rec in zip(rows, records) if rec.status == "ok" and all(k in rec.series for k in FIG5_SERIES)}
     return ComparisonResult(configs, rows, failed, to_jsonable(s), provenance(), series)
+
+
+def paired_differences(trials: list[dict]) -> dict[tuple, np.ndarray]:
+    """Predictive minus reactive targeting error (mm) per (motion, UKF, rate), over the seeds both finished."""
+    errs: dict = {}
+    for t in trials:
+        if "error" not in t:
+            errs[(t["motion"], t["ukf"], t["rate_hz"], t["controller"], t["seed"])] = t["targeting_error_mm"]
+    out: dict = {}
+    for (m, u, r, c, sd), e in errs.items():
+        other = errs.get((m, u, r, "reactive", sd))
+        if c == "predictive" and other is not None:
+            out.setdefault((m, u, r), []).append(e - other)
+    return {k: np.array(v) for k, v in out.items()}
 
 
 def format_markdown(result: ComparisonResult) -> str:
@@ -269,6 +289,14 @@ def format_markdown(result: ComparisonResult) -> str:
                  f"{seeds} seeds per configuration; targeting error = transversal distance true tip – target at "
                  "the target depth; success = depth reached with an error below 1 mm; stretch measured on the "
                  "phantom; peaks are the largest over axes and trials of peak / limit (ruckig output).")
+    paired = paired_differences(result.trials)
+    if paired:
+        lines += ["", "Paired difference predictive − reactive over the same seeds (negative: predictive closer):",
+                  "", "| motion | UKF | imaging | seeds | error difference (mm) mean ± std | predictive better |",
+                  "|---|---|---|---|---|---|"]
+        for (m, u, r), d in paired.items():
+            lines.append(f"| {m} | {'on' if u else 'off'} | {r:g} Hz | {len(d)} | "
+                         f"{np.mean(d):+.2f} ± {np.std(d):.2f} | {int(np.sum(d < 0))} of {len(d)} |")
     if result.failed_trials:
         lines.append(f"{len(result.failed_trials)} trials failed: " +
                      "; ".join(f"{r['controller']} {r['motion']} seed {r['seed']}: {r['error']}"

@@ -5,6 +5,10 @@ Every function takes ``ax=`` and returns its figure; none calls ``plt.show()``. 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import matplotlib
+import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
@@ -14,23 +18,47 @@ from .axes import figure_axes
 __all__ = ["plot_fig5"]
 
 
-def plot_fig5(result: ComparisonResult, motion: str, ax: Axes | None = None) -> Figure:
-    """Paper Fig. 5 per configuration (seed 0): model tip-axis distance to the target versus depth.
+def plot_fig5(result: ComparisonResult, motion: str, ax: Axes | Sequence[Axes] | None = None) -> Figure:
+    """Paper Fig. 5 as small multiples: one panel per configuration of ``motion``, every seed.
 
-    ``ax``: one matplotlib axes or None.  Returns the figure.
+    Each panel draws, against the tip depth, the distance from the target to the tip axis of the model
+    (solid) and as measured (thin, same colour), one colour per seed; its title gives the configuration and
+    its targeting error (mean ± std over the seeds, mm).  The panels share their axes; the vertical range
+    is that of the model curves (the measured axis is noisy near the surface, where a small error of the
+    measured direction moves the axis far at the target's depth: paper Section III-C).
+
+    ``ax``: one axes per configuration (sorted by controller, UKF, rate) or None.  Returns the figure.
     """
-    fig, (ax,) = figure_axes(ax, 1, (8.0, 4.5))
-    for (m, c, u, r), ser in sorted(result.series.items()):
-        if m != motion:
-            continue
-        label = f"{c}, UKF {'on' if u else 'off'}, {r:g} Hz"
-        line, = ax.plot(ser["depth_m"] * 1e3, ser["axis_distance_model_m"] * 1e3, lw=1.2, label=f"{label} (model)")
-        ax.plot(ser["depth_m"] * 1e3, ser["axis_distance_measured_m"] * 1e3, lw=0.4, alpha=0.35,
-                color=line.get_color())
-    ax.set_xlabel("tip depth (mm)")
-    ax.set_ylabel("distance tip axis – target (mm)")
-    ax.set_ylim(0.0, 10.0)
-    ax.set_title(f"transversal distance to the target, {motion} motion, seed 0 (thin: measured)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize="x-small", ncol=2)
+    panels: dict = {}
+    for key, ser in sorted(result.series.items(), key=lambda kv: tuple(map(str, kv[0]))):
+        if key[0] == motion:
+            panels.setdefault(tuple(key[1:4]), []).append((key[4] if len(key) > 4 else 0, ser))
+    if not panels:
+        raise ValueError(f"no Fig. 5 series for motion {motion!r}")
+    errors: dict = {}
+    for t in result.trials:
+        if "error" not in t and t["motion"] == motion:
+            errors.setdefault((t["controller"], t["ukf"], t["rate_hz"]), []).append(t["targeting_error_mm"])
+    keys = sorted(panels, key=lambda k: (k[0], not k[1], -float(k[2])))
+    cols = min(4, len(keys))
+    rows = -(-len(keys) // cols)
+    fig, axes = figure_axes(ax, len(keys), (3.2 * cols, 2.6 * rows + 0.4), shape=(rows, cols))
+    top = max(float(np.max(ser["axis_distance_model_m"])) for k in keys for _, ser in panels[k]) * 1e3
+    colours = matplotlib.colormaps["viridis"]
+    for a, key in zip(axes, keys):
+        curves = panels[key]
+        for i, (_, ser) in enumerate(curves):
+            c = colours(i / max(1, len(curves) - 1) * 0.9)
+            depth = ser["depth_m"] * 1e3
+            a.plot(depth, ser["axis_distance_measured_m"] * 1e3, lw=0.4, alpha=0.45, color=c)
+            a.plot(depth, ser["axis_distance_model_m"] * 1e3, lw=1.1, color=c)
+        e = np.array(errors.get(key, [np.nan]))
+        a.set_title(f"{key[0]}, UKF {'on' if key[1] else 'off'}, {float(key[2]):g} Hz\n"
+                    f"error {np.mean(e):.2f} ± {np.std(e):.2f} mm ({len(curves)} seeds)", fontsize="small")
+        a.set_ylim(0.0, 1.1 * top)
+        a.grid(True, alpha=0.3)
+        a.set_xlabel("tip depth (mm)", fontsize="small")
+        a.set_ylabel("tip axis – target (mm)", fontsize="small")
+    fig.suptitle(f"Fig. 5, {motion} motion: distance from the target to the tip axis (solid: model; thin: "
+                 "measured; one colour per seed)", fontsize="medium")
     return fig

@@ -32,27 +32,28 @@ def test_compare_writes_markdown_and_json(tmp_path, tracking_functions):
     assert "| still | reactive | on | 30 Hz |" in text and "| still | reactive | off | 30 Hz |" in text
     data = json.loads(paths[1].read_text())
     assert data["configurations"][0]["limits_respected"] is True
-    # the saved figure is a PNG of the Fig. 5 figure: 8 x 4.5 in at 110 dpi
-    assert paths[2].name == "fig5_still.png" and mpimg.imread(paths[2]).shape == (495, 880, 4)
+    # the saved figure is a PNG of the Fig. 5 figure: two panels of 3.2 x 2.6 in (+0.4 in for the title) at 110 dpi
+    assert paths[2].name == "fig5_still.png" and mpimg.imread(paths[2]).shape == (330, 704, 4)
     _check_fig5(res, tracking_functions)
 
 
 def _check_fig5(res, tracking_functions):
-    """The Fig. 5 figure of a comparison of the reactive law, UKF on and off, 30 Hz, still tissue (SHORT)."""
+    """The Fig. 5 small multiples of a comparison of the reactive law, UKF on and off, 30 Hz, still tissue
+    (SHORT, one seed): one panel per configuration (UKF on first), the seed's model and measured curves."""
     from mpc_needle.plotting.comparison import plot_fig5
 
     fig = plot_fig5(res, "still")
-    assert res.plot(motion="still").axes[0].get_title() == fig.axes[0].get_title()  # the result's own .plot()
-    (ax,) = fig.axes
-    assert (ax.get_xlabel(), ax.get_ylabel()) == ("tip depth (mm)", "distance tip axis – target (mm)")
-    assert ax.get_ylim() == (0.0, 10.0) and "still motion" in ax.get_title()
-    # per configuration, in key order (UKF off, then on): the model's curve (labelled) and the measured one (thin,
-    # same colour, not in the legend)
-    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["reactive, UKF off, 30 Hz (model)",
-                                                                   "reactive, UKF on, 30 Hz (model)"]
-    assert len(ax.lines) == 4
-    for (model, measured), ukf in zip(zip(ax.lines[::2], ax.lines[1::2]), (False, True)):
-        ser = res.series[("still", "reactive", ukf, 30.0)]
+    assert [a.get_title() for a in res.plot(motion="still").axes] == [a.get_title() for a in fig.axes]
+    assert len(fig.axes) == 2 and "still motion" in fig.get_suptitle()
+    errors = {t["ukf"]: t["targeting_error_mm"] for t in res.trials}
+    top = 1.1e3 * max(float(np.max(ser["axis_distance_model_m"])) for ser in res.series.values())
+    for ax, ukf in zip(fig.axes, (True, False)):
+        assert (ax.get_xlabel(), ax.get_ylabel()) == ("tip depth (mm)", "tip axis – target (mm)")
+        assert ax.get_title() == (f"reactive, UKF {'on' if ukf else 'off'}, 30 Hz\n"
+                                  f"error {errors[ukf]:.2f} ± 0.00 mm (1 seeds)")
+        assert ax.get_ylim() == (0.0, top)
+        measured, model = ax.lines  # the measured curve first (thin), then the model's (same colour)
+        ser = res.series[("still", "reactive", ukf, 30.0, 0)]
         assert measured.get_color() == model.get_color() and measured.get_linewidth() < model.get_linewidth()
         for line, key in ((model, "axis_distance_model_m"), (measured, "axis_distance_measured_m")):
             np.testing.assert_array_equal(line.get_xdata(), ser["depth_m"] * 1e3)  # mm
@@ -63,6 +64,7 @@ def _check_fig5(res, tracking_functions):
     # and the series are those of the trial itself: the same run made here directly gives the same numbers
     # (deterministic: same seed, same settings, same code; bitwise)
     direct = run_targeting(replace(SHORT, controller="reactive", ukf=False), functions=tracking_functions).series
-    for line, key in zip(ax.lines[:2], ("axis_distance_model_m", "axis_distance_measured_m")):
+    measured, model = fig.axes[1].lines
+    for line, key in ((model, "axis_distance_model_m"), (measured, "axis_distance_measured_m")):
         np.testing.assert_array_equal(line.get_xdata(), direct["depth_m"] * 1e3)
         np.testing.assert_array_equal(line.get_ydata(), direct[key] * 1e3)
