@@ -41,6 +41,7 @@ from .sim.tracker import TRACKER_KINDS
 
 DEFAULT_NEEDLE = "chiba-22g"
 DEFAULT_TISSUE = "gelatin-phantom"
+ROBOT = "needle-holder-6dof"
 
 
 def _finite_float(name: str):
@@ -361,8 +362,27 @@ def _compare_base(args: argparse.Namespace):
     """The settings every trial of ``compare`` shares (the grid sets controller, UKF, rate, motion and seed)."""
     from .experiments.targeting_settings import TargetingSettings
 
-    base = TargetingSettings(motion_model=args.motion_model, robot=args.robot, tracker_kind=args.tracker)
-    return dataclasses.replace(base, phantom=_with_plant(base.phantom, args.plant))
+    base = TargetingSettings(motion_model=args.motion_model or "random-walk", robot=args.robot or ROBOT,
+                             tracker_kind=args.tracker or "points")  # the defaults of TargetingSettings
+    return dataclasses.replace(base, phantom=_with_plant(base.phantom, args.plant or "realistic"))
+
+
+def _suite(args: argparse.Namespace) -> tuple:
+    """The scenarios of ``compare --suite DIR`` (every ``*.toml`` there, by name), with the options given on the
+    command line (plant, tracker, motion model, robot) overriding the files."""
+    from .experiments.scenario import load_scenario
+
+    folder = Path(args.suite)
+    files = sorted(folder.glob("*.toml")) if folder.is_dir() else []
+    if not files:
+        raise ParameterError("--suite", args.suite, "a directory holding scenario files (*.toml)")
+    given = {"tracker_kind": args.tracker, "motion_model": args.motion_model, "robot": args.robot}
+    out = []
+    for f in files:
+        sc = load_scenario(f)
+        sc = dataclasses.replace(sc, phantom=_with_plant(sc.phantom, args.plant))
+        out.append(dataclasses.replace(sc, **{k: v for k, v in given.items() if v is not None}))
+    return tuple(out)
 
 
 def target_settings(args: argparse.Namespace):
@@ -428,8 +448,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
         rates = tuple(float(r) for r in args.rates.split(",") if r)
     except ValueError:
         raise ParameterError("rates", args.rates, "comma-separated imaging rates, Hz", "compare") from None
+    suite = _suite(args) if args.suite else ()
     settings = ComparisonSettings(seeds=args.seeds, first_seed=args.first_seed, motions=motions, rates_hz=rates,
-                                  workers=args.workers, base=_compare_base(args))
+                                  workers=args.workers, base=_compare_base(args), suite=suite)
     t0 = time.perf_counter()
     result = run_comparison(settings, quiet=args.quiet or args.json)
     if args.out:
@@ -437,7 +458,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.configurations, allow_nan=False))
         return 0
-    print(f"controller comparison: {len(settings.trials())} trials ({args.seeds} seeds per configuration), "
+    what = f"{len(suite)} scenarios of {args.suite}, " if suite else ""
+    print(f"controller comparison: {what}{len(settings.trials())} trials ({args.seeds} seeds per configuration), "
           f"{time.perf_counter() - t0:.0f} s")
     print(format_markdown(result))
     if args.out:
@@ -634,14 +656,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motions", default=",".join(PROFILES), help="motion profiles [%(default)s]")
     p.add_argument("--rates", default="30,1", help="imaging rates, Hz [%(default)s]")
     p.add_argument("--workers", type=int, default=2, help="processes [%(default)s]")
-    p.add_argument("--motion-model", choices=MOTION_MODELS, default="random-walk",
-                   help="UKF process model [%(default)s]")
-    p.add_argument("--robot", default="needle-holder-6dof", help="robot parameter file [%(default)s]")
-    p.add_argument("--tracker", choices=TRACKER_KINDS, default="points",
-                   help="points, or images (rendered stereo images tracked with OpenCV) [%(default)s]")
-    _add_plant_arg(p, "realistic")
+    p.add_argument("--suite", metavar="DIR",
+                   help="run every scenario file (*.toml) of DIR instead of --motions, each with its own motion, "
+                        "plant, tracker and target (e.g. sims/scenarios)")
+    p.add_argument("--motion-model", choices=MOTION_MODELS, default=None,
+                   help="UKF process model [random-walk, or the scenario's]")
+    p.add_argument("--robot", default=None, help=f"robot parameter file [{ROBOT}, or the scenario's]")
+    p.add_argument("--tracker", choices=TRACKER_KINDS, default=None,
+                   help="points, or images (rendered stereo images tracked with OpenCV) [points, or the scenario's]")
+    _add_plant_arg(p, None, "realistic, or the scenario's")
     p.add_argument("--out", metavar="DIR", default="compare-results",
-                   help="write compare.md, compare.json and Fig. 5 per motion [%(default)s]")
+                   help="write compare.md, compare.json, Fig. 5 per motion or scenario and a summary figure per "
+                        "scenario [%(default)s]")
     p.add_argument("--json", action="store_true", help="print the configurations as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)

@@ -29,7 +29,7 @@ from .sweep_spec import Trial
 from .targeting_settings import CONTROLLERS, TargetingSettings
 
 __all__ = ["ComparisonSettings", "ComparisonResult", "run_comparison", "format_markdown", "paired_differences",
-           "FIG5_SERIES"]
+           "verdict", "config_key", "FIG5_SERIES"]
 
 #: Series kept from every trial, for Fig. 5 (one panel per configuration, a curve pair per seed).
 FIG5_SERIES = ("depth_m", "axis_distance_model_m", "axis_distance_measured_m")
@@ -52,6 +52,10 @@ class ComparisonSettings:
         Processes of the local pool (1 runs in this process).
     base : TargetingSettings
         Everything else; by default in the ``realistic`` plant (:mod:`mpc_needle.sim.plant_settings`).
+    suite : tuple of TargetingSettings
+        A scenario suite (``compare --suite``): each scenario's settings (its motion, plant, tracker, target)
+        replace ``base`` and ``motions``, and the grid of controllers, UKF, rates and seeds runs on each.
+        Empty: one configuration set per motion of ``motions`` on ``base``.
     """
 
     seeds: int = 2
@@ -62,6 +66,7 @@ class ComparisonSettings:
     rates_hz: tuple[float, ...] = (30.0, 1.0)
     workers: int = 2
     base: TargetingSettings = TargetingSettings(phantom=PhantomSettings(plant=PLANT_PRESETS["realistic"]))
+    suite: tuple[TargetingSettings, ...] = ()
 
     def __post_init__(self) -> None:
         src = "compare"
@@ -76,24 +81,35 @@ class ComparisonSettings:
             check_choice("motions", m, PROFILES, src)
         for c in self.controllers:
             check_choice("controllers", c, CONTROLLERS, src)
+        names = [sc.scenario for sc in self.suite]
+        if any(not n for n in names) or len(set(names)) != len(names):
+            raise ParameterError("suite", names, "scenarios with distinct, non-empty names", src)
 
     def trials(self) -> list[TargetingSettings]:
         """Every trial's settings, in a fixed order."""
-        return [replace(self.base, controller=c, ukf=u, rate_hz=r, motion=m, seed=sd)
-                for m, c, u, r, sd in itertools.product(self.motions, self.controllers, self.ukf, self.rates_hz,
+        bases = self.suite or tuple(replace(self.base, motion=m) for m in self.motions)
+        return [replace(b, controller=c, ukf=u, rate_hz=r, seed=sd)
+                for b, c, u, r, sd in itertools.product(bases, self.controllers, self.ukf, self.rates_hz,
                                                         range(self.first_seed, self.first_seed + self.seeds))]
 
 
+def config_key(trial: dict) -> tuple:
+    """(scenario, motion, controller, ukf, rate_hz) of a trial's row: the configuration it belongs to
+    (scenario "" outside a suite)."""
+    return (trial.get("scenario") or "", trial["motion"], trial["controller"], trial["ukf"], trial["rate_hz"])
+
+
 def _trial(settings: TargetingSettings) -> Trial:
-    point = (("motion", settings.motion), ("controller", settings.controller), ("ukf", settings.ukf),
-             ("rate_hz", settings.rate_hz))
+    point = (("scenario", settings.scenario), ("motion", settings.motion), ("controller", settings.controller),
+             ("ukf", settings.ukf), ("rate_hz", settings.rate_hz))
     return Trial.of(settings, point, ("controller_ms", *FIG5_SERIES))
 
 
 def _row(rec: TrialRecord) -> dict:
     """A trial of ``compare.json``: the run's summary, or its grid keys, seed and error."""
     if rec.status != "ok":
-        return {k: rec.keys[k] for k in ("controller", "ukf", "rate_hz", "motion", "seed")} | {"error": rec.error}
+        return {k: rec.keys[k] for k in ("scenario", "controller", "ukf", "rate_hz", "motion", "seed")} | \
+            {"error": rec.error}
     return dict(rec.summary)
 
 
@@ -106,7 +122,8 @@ def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int,
         for k, v in r["qp_status_counts"].items():
             statuses[k] = statuses.get(k, 0) + v
     return {
-        "motion": key[0], "controller": key[1], "ukf": key[2], "rate_hz": key[3], "seeds": len(g),
+        "scenario": key[0], "motion": key[1], "controller": key[2], "ukf": key[3], "rate_hz": key[4],
+        "seeds": len(g),
         "targeting_error_mm": {"mean": float(err.mean()), "std": float(err.std()), "median": float(np.median(err)),
                                "max": float(err.max())},
         "success_rate": float(np.mean([r["reached"] for r in g])),
@@ -144,7 +161,7 @@ class ComparisonResult:
     Attributes
     ----------
     configurations : list of dict
-        Per (motion, controller, UKF, rate): targeting error (mean, std, median, max, mm), success rate,
+        Per (scenario, motion, controller, UKF, rate): targeting error (mean, std, median, max, mm), success rate,
         stretch, base path, peaks, model tip error, controller step time (median, p95 over all steps, ms),
         QP statuses (see :func:`format_markdown`).
     trials : list of dict
@@ -154,7 +171,7 @@ class ComparisonResult:
         The :class:`ComparisonSettings`, JSON-ready.
     provenance : dict
     series : dict
-        ``(motion, controller, ukf, rate_hz, seed) -> {series}`` of every finished trial, for Fig. 5.
+        ``(scenario, motion, controller, ukf, rate_hz, seed) -> {series}`` of every finished trial, for Fig. 5.
     """
 
     configurations: list
@@ -174,26 +191,33 @@ class ComparisonResult:
         for t in self.trials:
             if "error" in t:
                 continue
-            key = f"{t['motion']} {t['controller'][:4]} {'ukf' if t['ukf'] else 'no-ukf'} {t['rate_hz']:g}Hz"
+            key = f"{t.get('scenario') or t['motion']} {t['controller'][:4]} {'ukf' if t['ukf'] else 'no-ukf'} " \
+                  f"{t['rate_hz']:g}Hz"
             groups.setdefault(key, []).append(t["targeting_error_mm"])
         return groups
 
-    def plot(self, ax=None, motion: str | None = None):
-        """Paper Fig. 5 of one motion (default the first) as small multiples, one panel per configuration with
-        every seed (:func:`~mpc_needle.plotting.comparison.plot_fig5`), or with ``motion="errors"`` a box plot
-        of the targeting errors.  ``ax``: the axes (one per configuration; one for the box plot) or None;
-        returns the figure."""
+    def groups(self) -> list[tuple[str, str]]:
+        """The (scenario, motion) pairs of the series, sorted: one Fig. 5 each."""
+        return sorted({key[:2] for key in self.series})
+
+    def plot(self, ax=None, motion: str | None = None, scenario: str | None = None):
+        """Paper Fig. 5 of one motion or scenario (default the first) as small multiples, one panel per
+        configuration with every seed (:func:`~mpc_needle.plotting.comparison.plot_fig5`), or with
+        ``motion="errors"`` a box plot of the targeting errors.  ``ax``: the axes (one per configuration; one
+        for the box plot) or None; returns the figure."""
         if motion == "errors":
             from ..plotting.distributions import plot_error_distribution
 
             return plot_error_distribution(self.errors_by_configuration(), ax=ax)
         from ..plotting.comparison import plot_fig5
 
-        motions = sorted({key[0] for key in self.series})
-        return plot_fig5(self, motion or (motions[0] if motions else "manual"), ax=ax)
+        groups = [g for g in self.groups() if (scenario is None or g[0] == scenario)
+                  and (motion is None or g[1] == motion)] or [(scenario or "", motion or "manual")]
+        return plot_fig5(self, groups[0][1], ax=ax, scenario=groups[0][0])
 
     def save(self, out_dir: str | Path, figures: bool = True) -> list[Path]:
-        """Write ``compare.md``, ``compare.json`` (with the Fig. 5 series) and ``fig5_<motion>.png`` per motion."""
+        """Write ``compare.md``, ``compare.json`` (with the Fig. 5 series), ``fig5_<motion>.png`` per motion or
+        ``fig5_<scenario>.png`` per scenario, and per scenario of a suite ``summary_<scenario>.png``."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         md = out / "compare.md"
@@ -203,8 +227,12 @@ class ComparisonResult:
                "fig5_series": [{"key": list(k), **s} for k, s in sorted(self.series.items())]}
         written = [md, write_json(out / "compare.json", doc)]
         if figures:
-            written += [save_figure(self.plot(motion=motion), out / f"fig5_{motion}.png")
-                        for motion in sorted({key[0] for key in self.series})]
+            from ..plotting.comparison import plot_scenario_summary
+
+            for sc, motion in self.groups():
+                written.append(save_figure(self.plot(motion=motion, scenario=sc), out / f"fig5_{sc or motion}.png"))
+                if sc:
+                    written.append(save_figure(plot_scenario_summary(self, sc), out / f"summary_{sc}.png"))
         return written
 
     @classmethod
@@ -237,41 +265,40 @@ def run_comparison(settings: ComparisonSettings | None = None, quiet: bool = Fal
     rows = [_row(r) for r in records]
     failed = [r for r in rows if "error" in r]
     configs = []
-    for key, group in itertools.groupby(zip(rows, records),
-                                        key=lambda rr: (rr[0]["motion"], rr[0]["controller"], rr[0]["ukf"],
-                                                        rr[0]["rate_hz"])):
+    for key, group in itertools.groupby(zip(rows, records), key=lambda rr: config_key(rr[0])):
         pairs = [(row, rec) for row, rec in group if rec.status == "ok"]
         if not pairs:
             continue
         steps_ms = np.concatenate([rec.series["controller_ms"][:-1] for _, rec in pairs])
-        n_failed = sum(1 for r in failed if (r["motion"], r["controller"], r["ukf"], r["rate_hz"]) == key)
+        n_failed = sum(1 for r in failed if config_key(r) == key)
         configs.append(_configuration(key, [row for row, _ in pairs], steps_ms, n_failed, s.base.robot))
-    series = {(r["motion"], r["controller"], r["ukf"], r["rate_hz"], r["seed"]): {k: rec.series[k] for k in FIG5_SERIES}
+    series = {(*config_key(r), r["seed"]): {k: rec.series[k] for k in FIG5_SERIES}
               for r, rec in zip(rows, records) if rec.status == "ok" and all(k in rec.series for k in FIG5_SERIES)}
     return ComparisonResult(configs, rows, failed, to_jsonable(s), provenance(), series)
 
 
 def paired_differences(trials: list[dict]) -> dict[tuple, np.ndarray]:
-    """Predictive minus reactive targeting error (mm) per (motion, UKF, rate), over the seeds both finished."""
+    """Predictive minus reactive targeting error (mm) per (scenario, motion, UKF, rate), over the seeds both
+    finished, in seed order."""
     errs: dict = {}
     for t in trials:
         if "error" not in t:
-            errs[(t["motion"], t["ukf"], t["rate_hz"], t["controller"], t["seed"])] = t["targeting_error_mm"]
+            sc, m, c, u, r = config_key(t)
+            errs[(sc, m, u, r, c, t["seed"])] = t["targeting_error_mm"]
     out: dict = {}
-    for (m, u, r, c, sd), e in errs.items():
-        other = errs.get((m, u, r, "reactive", sd))
+    for (sc, m, u, r, c, sd), e in sorted(errs.items(), key=lambda kv: tuple(map(str, kv[0]))):
+        other = errs.get((sc, m, u, r, "reactive", sd))
         if c == "predictive" and other is not None:
-            out.setdefault((m, u, r), []).append(e - other)
+            out.setdefault((sc, m, u, r), []).append(e - other)
     return {k: np.array(v) for k, v in out.items()}
 
 
-def format_markdown(result: ComparisonResult) -> str:
-    """The comparison table as Markdown (one row per configuration)."""
+def _table(configs: list[dict]) -> list[str]:
     lines = ["| motion | controller | UKF | imaging | error (mm) mean ± std | median | max | success < 1 mm | "
              "max stretch (mm) | base path (mm) | peak v / a / j (of limit) | model tip error (mm) | "
              "controller ms median / p95 |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for c in result.configurations:
+    for c in configs:
         e = c["targeting_error_mm"]
         lines.append(
             f"| {c['motion']} | {c['controller']} | {'on' if c['ukf'] else 'off'} | {c['rate_hz']:g} Hz | "
@@ -282,23 +309,74 @@ def format_markdown(result: ComparisonResult) -> str:
             f"{c['peak_fraction_of_limit']['acceleration']:.2f} / {c['peak_fraction_of_limit']['jerk']:.2f}"
             f"{'' if c['limits_respected'] else ' EXCEEDED'} | "
             f"{c['model_tip_error_mm']:.2f} | {c['controller_ms']['median']:.2f} / {c['controller_ms']['p95']:.2f} |")
-    seeds = result.configurations[0]["seeds"] if result.configurations else 0
-    lines.append("")
-    plant = result.settings.get("base", {}).get("phantom", {}).get("plant", {}).get("name", "ideal")
-    lines.append(f"Plant: {plant} (docs/plant.md). "
-                 f"{seeds} seeds per configuration; targeting error = transversal distance true tip – target at "
-                 "the target depth; success = depth reached with an error below 1 mm; stretch measured on the "
-                 "phantom; peaks are the largest over axes and trials of peak / limit (ruckig output).")
+    return lines
+
+
+def _paired_table(paired: dict) -> list[str]:
+    lines = ["Paired difference predictive − reactive over the same seeds (negative: predictive closer; SE = std / "
+             "√n):", "", "| motion | UKF | imaging | seeds | difference (mm) mean ± std | SE | predictive better |",
+             "|---|---|---|---|---|---|---|"]
+    for (_, m, u, r), d in paired.items():
+        lines.append(f"| {m} | {'on' if u else 'off'} | {r:g} Hz | {len(d)} | {np.mean(d):+.2f} ± {np.std(d):.2f} | "
+                     f"{np.std(d) / np.sqrt(len(d)):.2f} | {int(np.sum(d < 0))} of {len(d)} |")
+    return lines
+
+
+def verdict(configs: list[dict], paired: dict) -> str:
+    """One paragraph on a group of configurations, written from its numbers: per UKF setting and rate, the two
+    controllers' mean errors and success rates, the paired difference and whether it exceeds two standard
+    errors; and whether every trial reached the target."""
+    by = {(c["controller"], c["ukf"], c["rate_hz"]): c for c in configs}
+    parts = []
+    for (_, _, u, r), d in paired.items():
+        pr, re = by.get(("predictive", u, r)), by.get(("reactive", u, r))
+        if pr is None or re is None:
+            continue
+        se = float(np.std(d) / np.sqrt(len(d)))
+        m = float(np.mean(d))
+        call = ("predictive closer" if m < 0 else "predictive farther") if abs(m) > 2 * se else "no clear difference"
+        parts.append(f"UKF {'on' if u else 'off'} at {r:g} Hz: predictive {pr['targeting_error_mm']['mean']:.2f} mm "
+                     f"({100 * pr['success_rate']:.0f} % < 1 mm) against reactive "
+                     f"{re['targeting_error_mm']['mean']:.2f} mm ({100 * re['success_rate']:.0f} %), "
+                     f"paired {m:+.2f} ± {se:.2f} (SE) mm: {call}")
+    every = all(c["success_rate"] == 1.0 for c in configs)
+    tail = "Every trial reached the target (< 1 mm)." if every else \
+        "Not every trial reached the target (< 1 mm): " + ", ".join(
+            f"{c['controller']} UKF {'on' if c['ukf'] else 'off'} {c['rate_hz']:g} Hz {100 * c['success_rate']:.0f} %"
+            for c in configs if c["success_rate"] < 1.0) + "."
+    return ("; ".join(parts) + ". " if parts else "") + tail
+
+
+def format_markdown(result: ComparisonResult) -> str:
+    """The comparison as Markdown: per scenario (or per motion), the configurations' table, the paired
+    differences and a verdict paragraph written from them."""
     paired = paired_differences(result.trials)
-    if paired:
-        lines += ["", "Paired difference predictive − reactive over the same seeds (negative: predictive closer):",
-                  "", "| motion | UKF | imaging | seeds | error difference (mm) mean ± std | predictive better |",
-                  "|---|---|---|---|---|---|"]
-        for (m, u, r), d in paired.items():
-            lines.append(f"| {m} | {'on' if u else 'off'} | {r:g} Hz | {len(d)} | "
-                         f"{np.mean(d):+.2f} ± {np.std(d):.2f} | {int(np.sum(d < 0))} of {len(d)} |")
+    groups = sorted({(c["scenario"], c["motion"]) for c in result.configurations})
+    lines: list[str] = []
+    for sc, motion in groups:
+        configs = [c for c in result.configurations if (c["scenario"], c["motion"]) == (sc, motion)]
+        mine = {k: v for k, v in paired.items() if k[:2] == (sc, motion)}
+        if sc:
+            lines += [f"### {sc} ({motion} motion)", ""]
+        elif len(groups) > 1:
+            lines += [f"### {motion} motion", ""]
+        lines += _table(configs)
+        if mine:
+            lines += [""] + _paired_table(mine)
+        lines += ["", "Verdict: " + verdict(configs, mine), ""]
+    seeds = result.configurations[0]["seeds"] if result.configurations else 0
+    settings = result.settings
+    scenarios = settings.get("suite") or [settings.get("base", {})]
+    plants = sorted({sc.get("phantom", {}).get("plant", {}).get("name", "ideal") for sc in scenarios})
+    trackers = sorted({sc.get("tracker_kind", "points") for sc in scenarios})
+    first = settings.get("first_seed", 0)
+    lines.append(f"Plant: {', '.join(plants)} (docs/plant.md); tracker: {', '.join(trackers)}. "
+                 f"{seeds} seeds per configuration ({first}–{first + seeds - 1}); targeting error = transversal "
+                 "distance true tip – target at the target depth; success = depth reached with an error below 1 mm; "
+                 "stretch measured on the phantom; peaks are the largest over axes and trials of peak / limit "
+                 "(ruckig output).")
     if result.failed_trials:
         lines.append(f"{len(result.failed_trials)} trials failed: " +
-                     "; ".join(f"{r['controller']} {r['motion']} seed {r['seed']}: {r['error']}"
+                     "; ".join(f"{r.get('scenario') or r['motion']} {r['controller']} seed {r['seed']}: {r['error']}"
                                for r in result.failed_trials))
     return "\n".join(lines)

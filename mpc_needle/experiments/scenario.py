@@ -85,7 +85,8 @@ def scenario_settings(body: dict, source: str) -> TargetingSettings:
 def load_scenario(path: str | Path) -> TargetingSettings:
     """Read and validate a scenario TOML file into TargetingSettings (see the module docstring)."""
     p = toml_file("scenario", path)
-    return scenario_settings(load_toml(p, SCENARIO_SCHEMA)["scenario"], str(p))
+    body = load_toml(p, SCENARIO_SCHEMA)["scenario"]
+    return scenario_settings({"scenario": Path(p).stem} | body, str(p))
 
 
 __all__ = ["PHANTOM_TABLE", "SCENARIO_SCHEMA", "load_scenario", "scenario_settings"]

@@ -138,7 +138,7 @@ def build_targeting_loop(settings: TargetingSettings,
                                  surface_point_m=plant.model.surface_point, surface_normal=plant.model.surface_normal)
     feed = CameraFeed(pipeline or s.tracker, "targeting-camera", s.seed, s.faults,
                       needle_length_m=plant.needle.length_m, surface_point_m=surface_point, surface_normal=normal,
-                      processing_s=1.0 / s.control_rate_hz if pipeline is not None else 0.0)
+                      processing_s=(1.0 / s.control_rate_hz if pipeline is not None else 0.0) + s.image_latency_s)
     reactive = ReactiveController(s.reactive)
     predictive = s.predictive
     if predictive.stretch_bound_m > s.max_stretch_m:  # the MPC plans within the run's safety bound

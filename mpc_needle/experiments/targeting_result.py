@@ -133,6 +133,7 @@ class TargetingResult:
             "controller": self.settings.controller, "ukf": self.settings.ukf, "rate_hz": self.settings.rate_hz,
             "motion": self.settings.motion, "seed": self.settings.seed, "phantom": self.phantom.to_dict(),
             "seconds": round(self.seconds, 3),
+            "scenario": self.settings.scenario or None,
         }
         if self.settings.faults.active:
             out["faults"] = self.estimation

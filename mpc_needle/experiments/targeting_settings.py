@@ -64,6 +64,10 @@ TARGETING_FIELDS: tuple[Field, ...] = (
           doc="the run ends as unreachable once the bound has held the controller back this long"),
     Field("max_delay_s", "float", minimum=0.0, maximum=10.0, unit="s",
           doc="frames arriving later than this after their capture are dropped"),
+    Field("image_latency_s", "float", minimum=0.0, maximum=1.0, unit="s",
+          doc="time from capture until a tracked frame reaches the estimator and the controller, beyond the "
+              "image tracker's own processing (a slow imaging chain)"),
+    Field("scenario", "str", doc="name of the scenario (the file's stem when loaded from a scenario file)"),
 )
 
 
@@ -139,6 +143,11 @@ class TargetingSettings:
         recorded measured tip is the clean one.
     max_delay_s : float
         Frames arriving later than this after their capture are dropped, s.
+    image_latency_s : float
+        Time from capture until a tracked frame arrives, s, beyond the image tracker's own processing (one
+        camera period; none for the point tracker).  At most ``max_delay_s``.
+    scenario : str
+        The scenario's name ("" for none): the stem of the scenario file it was loaded from.
     """
 
     controller: str = "predictive"
@@ -166,6 +175,8 @@ class TargetingSettings:
     max_delay_s: float = 0.5
     tracker_kind: str = "points"
     imaging: ImagingSettings = field(default_factory=ImagingSettings)
+    image_latency_s: float = 0.0
+    scenario: str = ""
 
     def __post_init__(self) -> None:
         src = "target"
@@ -175,6 +186,9 @@ class TargetingSettings:
         if not (ratio >= 1 and abs(ratio - round(ratio)) < 1e-9):
             raise ParameterError("rate_hz", self.rate_hz, f"an imaging rate dividing {self.control_rate_hz:g} Hz",
                                  src)
+        if self.image_latency_s > self.max_delay_s:
+            raise ParameterError("image_latency_s", self.image_latency_s,
+                                 f"at most max_delay_s = {self.max_delay_s:g} s (later frames are dropped)", src)
         length = load_needle(self.phantom.needle).length_m
         if not self.target_depth_m <= 0.9 * length:
             raise ParameterError("target_depth_m", self.target_depth_m, f"0.01 <= depth <= {0.9 * length:.3g} m "

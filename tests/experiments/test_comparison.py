@@ -53,7 +53,7 @@ def _check_fig5(res, tracking_functions):
                                   f"error {errors[ukf]:.2f} ± 0.00 mm (1 seeds)")
         assert ax.get_ylim() == (0.0, top)
         measured, model = ax.lines  # the measured curve first (thin), then the model's (same colour)
-        ser = res.series[("still", "reactive", ukf, 30.0, 0)]
+        ser = res.series[("", "still", "reactive", ukf, 30.0, 0)]
         assert measured.get_color() == model.get_color() and measured.get_linewidth() < model.get_linewidth()
         for line, key in ((model, "axis_distance_model_m"), (measured, "axis_distance_measured_m")):
             np.testing.assert_array_equal(line.get_xdata(), ser["depth_m"] * 1e3)  # mm
@@ -68,3 +68,45 @@ def _check_fig5(res, tracking_functions):
     for line, key in ((model, "axis_distance_model_m"), (measured, "axis_distance_measured_m")):
         np.testing.assert_array_equal(line.get_xdata(), direct["depth_m"] * 1e3)
         np.testing.assert_array_equal(line.get_ydata(), direct[key] * 1e3)
+
+
+def test_a_suite_runs_every_scenario_and_reports_each_with_a_verdict(tmp_path):
+    """``compare --suite``: each scenario file is its own base (motion, target, latency); the grid runs on each;
+    compare.md has one section per scenario with its paired table and verdict, and a summary figure each."""
+    from mpc_needle.cli import main
+
+    suite = tmp_path / "suite"
+    suite.mkdir()
+    common = "target_depth_m = 0.02\ntarget_lateral_m = 0.002\n"
+    (suite / "near.toml").write_text(f'[scenario]\nmotion = "still"\n{common}')
+    (suite / "late.toml").write_text(f'[scenario]\nmotion = "manual"\nimage_latency_s = 0.1\n{common}')
+    out = tmp_path / "out"
+    assert main(["compare", "--suite", str(suite), "--seeds", "1", "--first-seed", "5", "--rates", "30",
+                 "--workers", "1", "--plant", "ideal", "--out", str(out), "--quiet"]) == 0
+    doc = json.loads((out / "compare.json").read_text())
+    keys = {(c["scenario"], c["motion"], c["controller"], c["ukf"]) for c in doc["configurations"]}
+    assert keys == {(sc, m, c, u) for sc, m in (("late", "manual"), ("near", "still"))
+                    for c in ("reactive", "predictive") for u in (True, False)}
+    assert sorted({t["seed"] for t in doc["trials"]}) == [5]
+    assert {t["scenario"] for t in doc["trials"]} == {"late", "near"}
+    text = (out / "compare.md").read_text()
+    assert "### late (manual motion)" in text and "### near (still motion)" in text
+    assert text.count("Verdict: ") == 2 and text.count("Paired difference") == 2
+    for name in ("fig5_late.png", "fig5_near.png", "summary_late.png", "summary_near.png"):
+        assert (out / name).stat().st_size > 0
+    # the latency reached the trial: its frames arrive 0.1 s after capture
+    from mpc_needle.experiments.scenario import load_scenario
+    from mpc_needle.experiments.targeting import build_targeting_loop
+
+    loop, _, _ = build_targeting_loop(load_scenario(suite / "late.toml"))
+    assert loop.feed.processing_s == 0.1
+
+
+def test_a_latency_beyond_the_delay_bound_is_refused():
+    import pytest
+
+    from mpc_needle.errors import ParameterError
+    from mpc_needle.experiments.targeting_settings import TargetingSettings
+
+    with pytest.raises(ParameterError, match="image_latency_s"):
+        TargetingSettings(image_latency_s=0.6, max_delay_s=0.5)

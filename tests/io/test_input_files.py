@@ -7,6 +7,7 @@ its unit.  No simulation runs here.
 import ast
 import os
 import pickle
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -19,6 +20,7 @@ from mpc_needle.experiments.targeting_settings import TargetingSettings
 from mpc_needle.io.schema import MAX_FILE_BYTES, Field, Table, to_markdown, validate
 from mpc_needle.model.params import NEEDLE_SCHEMA, TISSUE_SCHEMA, load_needle, load_tissue, models_dir
 from mpc_needle.model.robot_params import ROBOT_SCHEMA, load_robot
+from mpc_needle.sim.plant_settings import plant_preset
 
 ROOT = Path(__file__).resolve().parents[2]
 SIMS = ROOT / "sims"
@@ -57,7 +59,8 @@ CASES = [
     ("robot", None, "speed = 3\n", "robot.speed", ["[robot] has", "max_jerk"]),
     ("scenario", "", "[extra]\n", "extra", ["the table [scenario]"]),
     ("scenario", 'seed = 0', 'seed = 0\nspeed = 1.0', "scenario.speed", ["[scenario] has", "target_depth_m"]),
-    ("scenario", None, "stiffness = 3000.0\n", "scenario.phantom.stiffness",
+    ("scenario", 'tissue = "gelatin-phantom"', 'tissue = "gelatin-phantom"\nstiffness = 3000.0',
+     "scenario.phantom.stiffness",
      ["[scenario.phantom] has needle, tissue, stiffness_n_per_m2"]),
     ("sweep", "", "[other]\nx = 1\n", "other", ["the tables [sweep], [grid], [fixed]"]),
     ("sweep", "seeds = 2", "seeds = 2\nworkers = 4", "sweep.workers", ["[sweep] has", "first_seed"]),
@@ -214,10 +217,18 @@ def test_shipped_files_validate(kind, path):
         assert repr(LOADERS[kind](path.stem)) == repr(LOADERS[kind](path))  # by name, as shipped
 
 
-def test_paper_scenario_is_the_default_settings():
-    assert load_scenario(SIMS / "scenarios" / "paper-targeting.toml") == TargetingSettings()
+def test_paper_scenario_is_the_default_settings_in_the_suites_world():
+    """paper-targeting.toml writes out every default, in the suite's world: the realistic plant, the image
+    tracker; its name is the file's stem."""
+    default = TargetingSettings()
+    world = replace(default, tracker_kind="images", scenario="paper-targeting",
+                    phantom=replace(default.phantom, plant=plant_preset("realistic")))
+    assert load_scenario(SIMS / "scenarios" / "paper-targeting.toml") == world
     s = load_scenario(SIMS / "scenarios" / "breathing-1hz.toml")
     assert (s.motion, s.rate_hz, s.motion_model, s.phantom.stiffness_n_per_m2) == ("breathing", 1.0, "periodic", 3202.0)
+    assert (s.scenario, s.tracker_kind, s.phantom.plant.name) == ("breathing-1hz", "images", "realistic")
+    s = load_scenario(SIMS / "scenarios" / "latency-1hz.toml")
+    assert (s.motion, s.rate_hz, s.image_latency_s) == ("manual", 1.0, 0.3)
 
 
 # ---------------------------------------------------------------------------
