@@ -148,13 +148,21 @@ class ClosedLoop:
     prediction : callable, optional
         ``t -> (points, covariances)`` of the predicted needle, or None: where an image tracker searches
         (:func:`~mpc_needle.experiments.image_guidance.predicted_needle`).
+    target_truth : callable, optional
+        ``t -> true target (m)`` of a target that moves with the tissue, or None for one fixed at ``target_m``.
+        The controllers then aim at its measurement: at each arrived frame, the true target at the frame's
+        capture plus ``target_rng``'s noise (``target_noise_m`` per coordinate), held until the next.
+    target_rng : numpy.random.Generator, optional
+    target_noise_m : float
+        Standard deviation of the target's measurement per coordinate, m.
     """
 
     def __init__(self, base, plant: Phantom, feed: CameraFeed, updater: ModelUpdater, *, period_s: float,
                  image_every: int = 1, controller: Controller | None = None, guard: StretchGuard | None = None,
                  target_m: np.ndarray | None = None, tip_bias: TipBias | None = None,
                  recorder: Recorder | None = None, supervisor: Supervisor | None = None,
-                 plans_at_bound: bool = False, prediction=None) -> None:
+                 plans_at_bound: bool = False, prediction=None, target_truth=None, target_rng=None,
+                 target_noise_m: float = 0.0) -> None:
         if controller is not None and target_m is None:
             raise ValueError("a controlled loop needs a target")
         self.base, self.plant, self.feed, self.updater = base, plant, feed, updater
@@ -166,6 +174,10 @@ class ClosedLoop:
         self.supervisor = supervisor or Supervisor()
         self.plans_at_bound = bool(plans_at_bound)
         self.prediction = prediction
+        self.target_truth, self.target_rng, self.target_noise_m = target_truth, target_rng, float(target_noise_m)
+        self._target_capture_s = -np.inf
+        if target_truth is not None and target_rng is None:
+            raise ValueError("a moving target needs the generator of its measurement noise")
         self.periods = 0
         self.done = False
         self.last_update: ModelUpdate | None = None
@@ -188,6 +200,20 @@ class ClosedLoop:
         if self.updater.estimator is not None or self.tip_bias is None:
             return None
         return self.model.tissue_offset if self._stretch_offset is None else self._stretch_offset
+
+    def true_target_m(self, t_s: float | None = None) -> np.ndarray | None:
+        """The true target at time ``t_s`` (default now), m (world): ``target_m`` if it is fixed in space."""
+        if self.target_truth is None:
+            return self.target_m
+        return np.asarray(self.target_truth(self.time_s if t_s is None else t_s), float)
+
+    def _measure_target(self, frames) -> None:
+        """A moving target's measurement from the newest arrived frame (by capture time)."""
+        for frame in frames:
+            if frame.capture_s > self._target_capture_s:
+                self._target_capture_s = frame.capture_s
+                noise = self.target_rng.normal(0.0, self.target_noise_m, 3) if self.target_noise_m > 0 else 0.0
+                self.target_m = self.true_target_m(frame.capture_s) + noise
 
     @property
     def time_s(self) -> float:
@@ -212,6 +238,8 @@ class ClosedLoop:
                                    before_frames=self.recorder.before_frames)
         if self.tip_bias is not None:
             self._update_bias(feed.arrived)
+        if self.target_truth is not None:
+            self._measure_target(feed.arrived)
         self.last_feed, self.last_update = feed, update
         self.recorder.record_state(self, feed, update)
         if self.controller is None:

@@ -34,6 +34,7 @@ from ..model.robot_params import load_robot
 from ..sim.camera_feed import CameraFeed
 from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom
+from ..sim.random_streams import stream
 from ..sim.robot import Robot
 from .closed_loop import ClosedLoop, ControlStep, Supervisor
 from .functions import load_experiment_functions
@@ -153,7 +154,10 @@ def build_targeting_loop(settings: TargetingSettings,
                       controller=controller, guard=guard, target_m=target, tip_bias=tip_bias, recorder=recorder,
                       supervisor=supervisor,
                       plans_at_bound=s.controller == "predictive" and predictive.stretch_bound_m >= s.max_stretch_m,
-                      prediction=(lambda t: predicted_needle(updater, t)) if pipeline is not None else None)
+                      prediction=(lambda t: predicted_needle(updater, t)) if pipeline is not None else None,
+                      target_truth=(lambda t: plant.displace(target, t)) if s.target_moves else None,
+                      target_rng=stream("target-camera", s.seed) if s.target_moves else None,
+                      target_noise_m=s.tracker.noise_std_m)
     return loop, supervisor, recorder
 
 
@@ -178,7 +182,7 @@ def run_targeting(settings: TargetingSettings | None = None,
         loop.step()
     series = recorder.arrays()
     normal = loop.plant.surface_normal
-    target = loop.target_m
+    target = loop.true_target_m(float(series["times_s"][-1]))  # where the target is at the end
     true_tip = series["true_tips_m"][-1]
     r = true_tip - target
     err = float(np.linalg.norm(r - (r @ normal) * normal))

@@ -91,9 +91,10 @@ class TargetingRecorder(Recorder):
         rec["measured_tips_m"].append(pts[0].copy())
         rec["true_offsets_m"].append(plant.offset)
         rec["estimated_offsets_m"].append(model.tissue_offset)
+        target = loop.true_target_m()  # this recorder's target_m, unless the target moves with the tissue
         rec["axis_distance_measured_m"].append(axis_distance(pts[0], measured_direction(pts, loop.base.rotation[:, 2]),
-                                                             self.target_m))
-        rec["axis_distance_model_m"].append(axis_distance(mst.tip, mst.tip_direction, self.target_m))
+                                                             target))
+        rec["axis_distance_model_m"].append(axis_distance(mst.tip, mst.tip_direction, target))
         rec["depth_m"].append(self.depth(model))
         rec["stretch_m"].append(max_lateral_stretch(plant.model))
         rec["needle_points_m"].append(plant.model.points(self._shape_s))

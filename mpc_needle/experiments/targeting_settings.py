@@ -68,6 +68,9 @@ TARGETING_FIELDS: tuple[Field, ...] = (
           doc="time from capture until a tracked frame reaches the estimator and the controller, beyond the "
               "image tracker's own processing (a slow imaging chain)"),
     Field("scenario", "str", doc="name of the scenario (the file's stem when loaded from a scenario file)"),
+    Field("target_moves", "bool",
+          doc="the target is a point of the tissue and moves with the plant's displacement field (a lesion moving "
+              "with the organ), measured at each image frame; false: fixed in space"),
 )
 
 
@@ -148,6 +151,11 @@ class TargetingSettings:
         camera period; none for the point tracker).  At most ``max_delay_s``.
     scenario : str
         The scenario's name ("" for none): the stem of the scenario file it was loaded from.
+    target_moves : bool
+        The target is a point of the tissue: it moves with the plant's displacement field at its depth (a lesion
+        moving with the organ).  The controllers see it as the tracker would: measured at each image frame (with
+        the point tracker's noise, arriving with the frame), held between frames, and at its rest position
+        before the first frame.  The targeting error is taken against its true position at the end.
     """
 
     controller: str = "predictive"
@@ -177,6 +185,7 @@ class TargetingSettings:
     imaging: ImagingSettings = field(default_factory=ImagingSettings)
     image_latency_s: float = 0.0
     scenario: str = ""
+    target_moves: bool = False
 
     def __post_init__(self) -> None:
         src = "target"

@@ -241,6 +241,14 @@ class Phantom:
         dR = Rotation.from_rotvec(rng.normal(0.0, pd.odometry_rotation_std_rad, 3)).as_matrix()
         return p, dR @ np.asarray(rotation, float)
 
+    def displace(self, rest_m: np.ndarray, t_s: float) -> np.ndarray:
+        """Where tissue points at rest (..., 3), m (world), are at time ``t_s`` (s): the plant's displacement field
+        (the profile's translation for the ideal plant).  E.g. a target that moves with the tissue."""
+        rest = np.asarray(rest_m, float)
+        if self.field is None:
+            return rest + self.profile.at(t_s)
+        return self.field.displace(rest, t_s)
+
     @property
     def tip(self) -> np.ndarray:
         """True tip position, m."""

@@ -32,6 +32,7 @@ STREAMS: dict[str, int] = {
     "plant-layers": 0x9D4,       # plant effects: layer count, boundaries and stiffnesses
     "plant-errors": 0x9D5,       # plant effects: needle parameter and registration errors
     "odometry": 0x0D0,           # odometry noise on the reported base pose
+    "target-camera": 0x7A6,      # the measured position of a target that moves with the tissue
 }
 
 

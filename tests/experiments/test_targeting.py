@@ -148,3 +148,28 @@ def test_without_the_ukf_the_stretch_checks_place_the_tissue_at_the_measured_tip
     loop, _, _ = build_targeting_loop(replace(base, ukf=True), tracking_functions)
     loop.step()
     assert loop.stretch_offset_m is None
+
+
+def test_a_target_in_the_tissue_moves_with_it_and_the_error_is_taken_where_it_is(tracking_functions):
+    """``target_moves``: the target is a tissue point (breathing motion, SHORT, seed 0).  The loop aims at its
+    measurement (the true target at the frame's capture plus the tracker's noise), the error is taken against
+    its true position at the end, which is the phantom's displacement of the rest target; both reference values
+    come from the phantom itself."""
+    from mpc_needle.experiments.targeting import build_targeting_loop
+
+    s = replace(SHORT, motion="breathing", controller="reactive", target_moves=True)
+    loop, _, _ = build_targeting_loop(s, tracking_functions)
+    rest = loop.target_m.copy()
+    while not loop.done:
+        loop.step()
+    t_end = loop.recorder.series["times_s"][-1]
+    truth = loop.plant.displace(rest, t_end)
+    assert np.linalg.norm(truth - rest) > 1e-4  # breathing moved it (measured 0.97 mm at the end)
+    # the aim is a measurement of a recent true position: within 5 sigma of the noise (0.25 mm) plus the
+    # motion over one image period and the frame's age (breathing at < 10 mm/s: < 0.7 mm)
+    assert np.linalg.norm(loop.target_m - truth) < 5 * s.tracker.noise_std_m + 0.7e-3
+    r = run_targeting(s, functions=tracking_functions)
+    tip = r.series["true_tips_m"][-1]
+    n = loop.plant.surface_normal
+    d = tip - truth
+    assert abs(r.targeting_error_m - np.linalg.norm(d - (d @ n) * n)) < 1e-15  # the same run, deterministic
