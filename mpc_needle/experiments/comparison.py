@@ -141,7 +141,19 @@ def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int,
         "ruckig_errors": int(sum(r["ruckig_errors"] for r in g)),
         "peak_fraction_of_limit": _peak_fractions(g, robot),
         "qp_status_counts": statuses,
+        **_clearance(g),
     }
+
+
+def _clearance(rows: list[dict]) -> dict:
+    """Obstacle figures of a configuration: the trials with a clearance violation, the periods in violation and
+    the smallest clearance (mm); empty without an obstacle."""
+    steps = [r.get("clearance_violation_steps") for r in rows]
+    if any(v is None for v in steps):
+        return {}
+    return {"clearance_violation_trials": int(sum(v > 0 for v in steps)),
+            "clearance_violation_steps": int(sum(steps)),
+            "min_obstacle_clearance_mm": float(min(r["min_obstacle_clearance_mm"] for r in rows))}
 
 
 def _peak_fractions(rows: list[dict], robot: str) -> dict:
@@ -339,6 +351,12 @@ def verdict(configs: list[dict], paired: dict) -> str:
                      f"({100 * pr['success_rate']:.0f} % < 1 mm) against reactive "
                      f"{re['targeting_error_mm']['mean']:.2f} mm ({100 * re['success_rate']:.0f} %), "
                      f"paired {m:+.2f} ± {se:.2f} (SE) mm: {call}")
+    hit = [c for c in configs if "clearance_violation_trials" in c]
+    if hit:
+        parts.append("obstacle clearance violated in " + ", ".join(
+            f"{c['clearance_violation_trials']} of {c['seeds']} {c['controller']} trials (UKF "
+            f"{'on' if c['ukf'] else 'off'}, {c['rate_hz']:g} Hz; closest {c['min_obstacle_clearance_mm']:.2f} mm)"
+            for c in hit))
     every = all(c["success_rate"] == 1.0 for c in configs)
     tail = "Every trial reached the target (< 1 mm)." if every else \
         "Not every trial reached the target (< 1 mm): " + ", ".join(

@@ -147,7 +147,9 @@ def build_targeting_loop(settings: TargetingSettings,
     controller = PredictiveController(robot_params, predictive, fallback=reactive) \
         if s.controller == "predictive" else reactive
     guard = StretchGuard(s.max_stretch_m, 1.0 / s.control_rate_hz)
-    recorder = TargetingRecorder(guard, target, surface_point, normal)
+    centre = s.obstacle_centre(surface_point, normal)
+    recorder = TargetingRecorder(guard, target, surface_point, normal,
+                                 (centre, s.obstacle_radius_m) if centre is not None else None)
     supervisor = TargetingSupervisor(s, recorder)
     tip_bias = TipBias(s.tip_bias_time_s, 1.0 / s.rate_hz)  # visual feedback, with or without the UKF
     loop = ClosedLoop(robot, plant, feed, updater, period_s=1.0 / s.control_rate_hz, image_every=s.image_every,

@@ -22,7 +22,10 @@ SERIES = ("times_s", "base_positions_m", "base_velocity", "command", "true_tips_
           "measured_tips_m", "true_offsets_m", "estimated_offsets_m", "axis_distance_measured_m",
           "axis_distance_model_m", "depth_m", "stretch_m", "model_stretch_m", "model_stretch_moved_m",
           "stretch_lookahead_m", "stretch_limited", "stretch_bound_active", "controller_ms", "qp_iterations",
-          "qp_solve_ms", "needle_points_m")
+          "qp_solve_ms", "needle_points_m", "obstacle_clearance_m")
+
+#: Spacing of the needle points whose distance to the obstacle is measured, m.
+CLEARANCE_STEP_M = 5e-4
 
 
 def axis_distance(tip: np.ndarray, direction: np.ndarray, target: np.ndarray) -> float:
@@ -54,10 +57,15 @@ class TargetingRecorder(Recorder):
         The target, m.
     surface_point, surface_normal : ndarray, shape (3,)
         The tissue surface at rest; depths are measured from it along the normal, m.
+    obstacle : (ndarray, float), optional
+        Centre at rest (m, world; it moves with the plant's tissue) and radius (m) of a spherical obstacle.  Each
+        period records the clearance of the plant's needle from it (``obstacle_clearance_m``): the smallest
+        distance from its surface to the needle's surface over the inserted length, sampled every
+        :data:`CLEARANCE_STEP_M` and at the tip; +inf without an obstacle or before insertion.
     """
 
     def __init__(self, guard: StretchGuard, target_m: np.ndarray, surface_point: np.ndarray,
-                 surface_normal: np.ndarray) -> None:
+                 surface_normal: np.ndarray, obstacle: tuple[np.ndarray, float] | None = None) -> None:
         self.guard = guard
         self.target_m = np.asarray(target_m, float)
         self.surface_point = np.asarray(surface_point, float)
@@ -67,6 +75,7 @@ class TargetingRecorder(Recorder):
         self.cut_paths: list = []
         self._moved: float | None = None
         self._shape_s: np.ndarray | None = None
+        self.obstacle = obstacle
 
     def depth(self, model: NeedleModel) -> float:
         """Depth of the model tip below the surface at rest, m."""
@@ -98,12 +107,27 @@ class TargetingRecorder(Recorder):
         rec["depth_m"].append(self.depth(model))
         rec["stretch_m"].append(max_lateral_stretch(plant.model))
         rec["needle_points_m"].append(plant.model.points(self._shape_s))
+        rec["obstacle_clearance_m"].append(self._clearance(loop, t))
         if loop.periods % CUT_PATH_EVERY == 0:
             self.cut_paths.append((t, plant.model.cut_path_points()[1]))
         stretch = self.guard.stretch(model, loop.stretch_offset_m)  # what the guard bounds
         rec["model_stretch_m"].append(stretch)
         rec["model_stretch_moved_m"].append(stretch if self._moved is None else self._moved)
         self._moved = None
+
+    def _clearance(self, loop: ClosedLoop, t: float) -> float:
+        """Clearance of the plant's inserted needle from the obstacle at time ``t`` (s), m (see the class)."""
+        if self.obstacle is None:
+            return float("inf")
+        plant = loop.plant
+        st = plant.model.state
+        L = plant.needle.length_m
+        if st.inserted_length_m <= 0.0:
+            return float("inf")
+        s = np.append(np.arange(st.free_length_m, L, CLEARANCE_STEP_M), L)
+        centre = plant.displace(self.obstacle[0], t)
+        d = np.linalg.norm(plant.model.points(s) - centre, axis=1)
+        return float(d.min() - self.obstacle[1] - 0.5 * plant.true_needle.outer_diameter_m)
 
     def record_stop(self, loop: ClosedLoop) -> None:
         rec = self.series

@@ -99,6 +99,16 @@ class TargetingResult:
         """File stem of the run (see :func:`run_name`)."""
         return run_name(self.settings)
 
+    def _obstacle(self) -> dict:
+        """``min_obstacle_clearance_mm`` and ``clearance_violation_steps`` (control periods below the required
+        clearance); both null without an obstacle."""
+        s = self.settings
+        c = np.asarray(self.series.get("obstacle_clearance_m", []), float)
+        if s.obstacle_radius_m <= 0.0 or not len(c):
+            return {"min_obstacle_clearance_mm": None, "clearance_violation_steps": None}
+        return {"min_obstacle_clearance_mm": round(float(c.min()) * 1e3, 4),
+                "clearance_violation_steps": int(np.sum(c < s.obstacle_clearance_m))}
+
     def summary(self) -> dict:
         """The ``--json`` object of ``mpc-needle target``."""
         s = self.series
@@ -134,6 +144,7 @@ class TargetingResult:
             "motion": self.settings.motion, "seed": self.settings.seed, "phantom": self.phantom.to_dict(),
             "seconds": round(self.seconds, 3),
             "scenario": self.settings.scenario or None,
+            **self._obstacle(),
         }
         if self.settings.faults.active:
             out["faults"] = self.estimation

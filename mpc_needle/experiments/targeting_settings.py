@@ -68,6 +68,14 @@ TARGETING_FIELDS: tuple[Field, ...] = (
           doc="time from capture until a tracked frame reaches the estimator and the controller, beyond the "
               "image tracker's own processing (a slow imaging chain)"),
     Field("scenario", "str", doc="name of the scenario (the file's stem when loaded from a scenario file)"),
+    Field("obstacle_radius_m", "float", minimum=0.0, maximum=0.02, unit="m",
+          doc="radius of a spherical obstacle (a vessel) the needle must not come near; 0: none"),
+    Field("obstacle_depth_m", "float", minimum=0.0, maximum=0.2, unit="m",
+          doc="depth of the obstacle's centre below the surface (at rest; it moves with the tissue)"),
+    Field("obstacle_lateral_m", "float", minimum=0.0, maximum=0.03, unit="m",
+          doc="distance of the obstacle's centre from the initial needle axis, toward the target's azimuth"),
+    Field("obstacle_clearance_m", "float", minimum=0.0, maximum=0.01, unit="m",
+          doc="clearance the whole inserted needle must keep from the obstacle's surface"),
     Field("target_moves", "bool",
           doc="the target is a point of the tissue and moves with the plant's displacement field (a lesion moving "
               "with the organ), measured at each image frame; false: fixed in space"),
@@ -151,6 +159,12 @@ class TargetingSettings:
         camera period; none for the point tracker).  At most ``max_delay_s``.
     scenario : str
         The scenario's name ("" for none): the stem of the scenario file it was loaded from.
+    obstacle_radius_m, obstacle_depth_m, obstacle_lateral_m : float
+        A spherical obstacle (a vessel), m: radius (0: none), depth of its centre below the surface and distance
+        from the initial needle axis toward ``target_azimuth_deg``, at rest; it moves with the tissue.
+    obstacle_clearance_m : float
+        Clearance from the obstacle's surface that the needle's surface must keep along its whole inserted
+        length, m (0.5 mm); every control period below it counts as a violation.
     target_moves : bool
         The target is a point of the tissue: it moves with the plant's displacement field at its depth (a lesion
         moving with the organ).  The controllers see it as the tracker would: measured at each image frame (with
@@ -185,6 +199,10 @@ class TargetingSettings:
     imaging: ImagingSettings = field(default_factory=ImagingSettings)
     image_latency_s: float = 0.0
     scenario: str = ""
+    obstacle_radius_m: float = 0.0
+    obstacle_depth_m: float = 0.04
+    obstacle_lateral_m: float = 0.002
+    obstacle_clearance_m: float = 5e-4
     target_moves: bool = False
 
     def __post_init__(self) -> None:
@@ -213,15 +231,26 @@ class TargetingSettings:
         """Control periods per image frame."""
         return int(round(self.control_rate_hz / self.rate_hz))
 
+    def obstacle_centre(self, surface_point: np.ndarray, surface_normal: np.ndarray) -> np.ndarray | None:
+        """Centre of the obstacle at rest (m, world), placed like the target (see :meth:`target_position`) at
+        ``obstacle_depth_m`` and ``obstacle_lateral_m``, or None without one."""
+        if self.obstacle_radius_m <= 0.0:
+            return None
+        return self._placed(self.obstacle_depth_m, self.obstacle_lateral_m, surface_point, surface_normal)
+
     def target_position(self, surface_point: np.ndarray, surface_normal: np.ndarray) -> np.ndarray:
         """Target position (m, world): ``target_depth_m`` along the normal below the surface point and
         ``target_lateral_m`` toward ``target_azimuth_deg`` in the surface plane (0° = world +x for a
         z-normal surface)."""
+        return self._placed(self.target_depth_m, self.target_lateral_m, surface_point, surface_normal)
+
+    def _placed(self, depth_m: float, lateral_m: float, surface_point: np.ndarray,
+                surface_normal: np.ndarray) -> np.ndarray:
         a = math.radians(self.target_azimuth_deg)
         n = np.asarray(surface_normal, float) / np.linalg.norm(surface_normal)
         e1, e2 = lateral_basis(n)
-        return (np.asarray(surface_point, float) + self.target_depth_m * n
-                + self.target_lateral_m * (math.cos(a) * e1 + math.sin(a) * e2))
+        return (np.asarray(surface_point, float) + depth_m * n
+                + lateral_m * (math.cos(a) * e1 + math.sin(a) * e2))
 
     def to_dict(self) -> dict:
         """JSON-ready dictionary."""

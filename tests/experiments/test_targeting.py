@@ -173,3 +173,21 @@ def test_a_target_in_the_tissue_moves_with_it_and_the_error_is_taken_where_it_is
     n = loop.plant.surface_normal
     d = tip - truth
     assert abs(r.targeting_error_m - np.linalg.norm(d - (d @ n) * n)) < 1e-15  # the same run, deterministic
+
+
+def test_obstacle_clearance_is_counted_along_the_inserted_needle(tracking_functions):
+    """A sphere on the reactive law's path (SHORT: 3 cm deep, 2 mm off-axis; the tip passes about 1 mm off-axis
+    at 1.5 cm) is crossed: negative clearance, violations counted.  One 15 mm off-axis is never approached: its
+    clearance is its distance from a needle that stays within 2.5 mm of the axis, minus the two radii.  Without
+    an obstacle both figures are null."""
+    base = replace(SHORT, controller="reactive")
+    hit = run_targeting(replace(base, obstacle_radius_m=5e-4, obstacle_depth_m=0.015, obstacle_lateral_m=1e-3),
+                        functions=tracking_functions).summary()
+    assert hit["min_obstacle_clearance_mm"] < 0 and hit["clearance_violation_steps"] > 0
+    far = run_targeting(replace(base, obstacle_radius_m=5e-4, obstacle_depth_m=0.015, obstacle_lateral_m=0.015),
+                        functions=tracking_functions).summary()
+    od = 0.5 * 0.70  # the needle's radius, mm (chiba-22g; SHORT is the ideal plant: no diameter error)
+    assert 15.0 - 2.5 - 0.5 - od - 0.05 < far["min_obstacle_clearance_mm"] < 15.0 - 0.5 - od + 0.05
+    assert far["clearance_violation_steps"] == 0
+    none = run_targeting(base, functions=tracking_functions).summary()
+    assert none["min_obstacle_clearance_mm"] is None and none["clearance_violation_steps"] is None
