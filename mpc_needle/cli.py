@@ -609,7 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Options given override the --scenario file; the others take its values "
                                    "(or the defaults in brackets).")
     p.add_argument("--scenario", metavar="FILE.toml",
-                   help="targeting scenario file, e.g. sims/scenarios/breathing-1hz.toml [defaults]")
+                   help="targeting scenario file, e.g. sims/breathing-1hz.toml [defaults]")
     p.add_argument("--controller", choices=("reactive", "predictive"), help="controller [predictive]")
     p.add_argument("--ukf", action=argparse.BooleanOptionalAction,
                    help="update the model's tissue motion with the UKF [on]")

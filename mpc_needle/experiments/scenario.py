@@ -1,6 +1,6 @@
 """Targeting scenario files: one ``[scenario]`` table of targeting settings, validated, into TargetingSettings.
 
-Example (``sims/scenarios/breathing-1hz.toml``)::
+Example (``sims/breathing-1hz.toml``)::
 
     [scenario]
     description = "Predictive control with the UKF, 1 Hz images, breathing tissue"

@@ -201,7 +201,7 @@ def test_an_invalid_file_named_by_a_scenario_is_reported_against_that_file(tmp_p
 SHIPPED = ([("needle", p) for p in sorted((MODELS / "needles").glob("*.toml"))]
            + [("tissue", p) for p in sorted((MODELS / "tissues").glob("*.toml"))]
            + [("robot", p) for p in sorted((MODELS / "robots").glob("*.toml"))]
-           + [("scenario", p) for p in sorted((SIMS / "scenarios").glob("*.toml"))]
+           + [("scenario", p) for p in [*sorted((SIMS / "scenarios").glob("*.toml")), SIMS / "breathing-1hz.toml"]]
            + [("sweep", p) for p in sorted(SIMS.glob("sweep-*.toml"))])
 
 
@@ -224,9 +224,9 @@ def test_paper_scenario_is_the_default_settings_in_the_suites_world():
     world = replace(default, tracker_kind="images", scenario="paper-targeting",
                     phantom=replace(default.phantom, plant=plant_preset("realistic")))
     assert load_scenario(SIMS / "scenarios" / "paper-targeting.toml") == world
-    s = load_scenario(SIMS / "scenarios" / "breathing-1hz.toml")
+    s = load_scenario(SIMS / "breathing-1hz.toml")
     assert (s.motion, s.rate_hz, s.motion_model, s.phantom.stiffness_n_per_m2) == ("breathing", 1.0, "periodic", 3202.0)
-    assert (s.scenario, s.tracker_kind, s.phantom.plant.name) == ("breathing-1hz", "images", "realistic")
+    assert (s.scenario, s.tracker_kind, s.phantom.plant.name) == ("breathing-1hz", "points", "ideal")
     s = load_scenario(SIMS / "scenarios" / "latency-1hz.toml")
     assert (s.motion, s.rate_hz, s.image_latency_s) == ("manual", 1.0, 0.3)
 
@@ -385,7 +385,7 @@ def target_settings(argv):
 
 
 def test_target_scenario_and_command_line_overrides():
-    breathing = str(SIMS / "scenarios" / "breathing-1hz.toml")
+    breathing = str(SIMS / "breathing-1hz.toml")
     assert target_settings([]) == TargetingSettings()
     s = target_settings(["--scenario", breathing])
     assert s == load_scenario(breathing)
