@@ -16,7 +16,7 @@ from mpc_needle.experiments.targeting_settings import TargetingSettings
 from mpc_needle.sim.plant_settings import PLANT_PRESETS, plant_preset
 
 
-@pytest.mark.parametrize("command, default", [("track", "ideal"), ("target", None), ("compare", "realistic"),
+@pytest.mark.parametrize("command, default", [("track", "ideal"), ("target", None), ("compare", None),
                                               ("sweep", None), ("soak", "ideal")])
 def test_every_simulating_command_takes_plant(command, default):
     extra = ["spec.toml"] if command == "sweep" else []
@@ -29,7 +29,11 @@ def test_every_simulating_command_takes_plant(command, default):
 
 
 def test_the_comparison_runs_in_the_realistic_plant():
+    from mpc_needle.cli import _compare_base
+
     assert ComparisonSettings().base.phantom.plant == PLANT_PRESETS["realistic"]
+    # compare's --plant defaults to none given: realistic, or in a suite each scenario's own
+    assert _compare_base(build_parser().parse_args(["compare"])).phantom.plant == PLANT_PRESETS["realistic"]
     assert TargetingSettings().phantom.plant.is_ideal  # a single run keeps the ideal plant unless asked
 
 
