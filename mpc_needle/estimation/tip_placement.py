@@ -55,10 +55,12 @@ def tissue_offset_for_tip(model: NeedleModel, tip_shift_m: np.ndarray) -> np.nda
     if model.state.inserted_length_m <= 0.0 or model.cut_path.count < 2:
         return offset
     B = lateral_basis(model.surface_normal)  # (2, 3)
-    tip = model.state.tip
+    tip = model.state.tip  # the solve the controller steers (a peek re-solves the open piece: 6 nm off here)
     S = np.column_stack([(model.peek(tissue_offset=offset + PLACEMENT_STEP_M * b).tip - tip) / PLACEMENT_STEP_M
                          for b in B])  # (3, 2): tip per unit lateral translation
     SB = B @ S  # lateral tip per lateral translation
-    if not np.all(np.isfinite(SB)) or abs(np.linalg.det(SB)) < 1e-6:
+    # the tip follows a lateral translation by 0.64 of it 2 mm deep and 0.97-1.19 from 1 cm on (chiba-22g in
+    # gelatin); a tip that barely follows (det < 0.01: under 0.1 per direction) would amplify the shift
+    if not np.all(np.isfinite(SB)) or abs(np.linalg.det(SB)) < 1e-2:
         return offset
     return offset + B.T @ np.linalg.solve(SB, B @ shift)

@@ -231,7 +231,9 @@ class ClosedLoop:
         self.plant.step(t, p, R)
         image = self.periods % self.image_every == 0
         predicted = self.prediction(t) if self.prediction is not None else None
-        sees = self.updater.active or self.tip_bias is not None  # someone uses the frames
+        # someone uses the frames: the estimator, the tip correction, or a moving target's measurement
+        sees = self.updater.active or (self.tip_bias is not None and self.tip_bias.time_constant_s > 0) \
+            or self.target_truth is not None
         feed = self.feed.step(t, self.plant, image=image and sees, prediction=predicted)
         p_odo, R_odo = self.plant.odometry(p, R)  # what the robot reports (the true pose without odometry noise)
         update = self.updater.step(t, p_odo, R_odo, feed.arrived, capture=image,
@@ -265,12 +267,14 @@ class ClosedLoop:
         length = model.needle.length_m
         bias = self.tip_bias
         moved = False
+        # a tip farther than TIP_GATE_M from where it is expected is a false detection (as for the cut-end
+        # correction): from the model tip where a filter keeps the model on the measurements, and from the model
+        # tip plus the correction where none does (that model drifts from the measured tip with the tissue)
+        updated = self.updater.estimator is not None
         for frame in frames:
             tip, then = frame.tip(length), self.updater.tip_at(frame.capture_s)
-            # a tip whose offset is farther than TIP_GATE_M from the correction is a false detection (as for the
-            # cut-end correction); against the correction, not the model tip, so that a model no filter
-            # updates, which drifts from the measured tip by the tissue's motion, keeps its feedback
-            if tip is not None and then is not None and np.linalg.norm(tip - then - bias.bias_m) < TIP_GATE_M:
+            expected = then if updated or then is None else then + bias.bias_m
+            if tip is not None and then is not None and np.linalg.norm(tip - expected) < TIP_GATE_M:
                 before = bias.bias_m.copy()
                 bias.step(tip, then, model.state.inserted_length_m)
                 moved = moved or not np.array_equal(before, bias.bias_m)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ParameterError, check_choice, check_range
-from ..io.archive import from_dict, read_json, save_figure, write_json
+from ..io.archive import from_dict, load_arrays, read_json, save_arrays, save_figure, write_json
 from ..io.provenance import provenance, to_jsonable
 from ..model.robot_params import load_robot
 from ..sim.motion_profiles import PROFILES
@@ -84,6 +84,10 @@ class ComparisonSettings:
         names = [sc.scenario for sc in self.suite]
         if any(not n for n in names) or len(set(names)) != len(names):
             raise ParameterError("suite", names, "scenarios with distinct, non-empty names", src)
+        for name, values in (("motions", self.motions), ("controllers", self.controllers), ("ukf", self.ukf),
+                             ("rates_hz", self.rates_hz)):
+            if len(set(values)) != len(values):
+                raise ParameterError(name, list(values), "values without repeats", src)
 
     def trials(self) -> list[TargetingSettings]:
         """Every trial's settings, in a fixed order."""
@@ -228,16 +232,21 @@ class ComparisonResult:
         return plot_fig5(self, groups[0][1], ax=ax, scenario=groups[0][0])
 
     def save(self, out_dir: str | Path, figures: bool = True) -> list[Path]:
-        """Write ``compare.md``, ``compare.json`` (with the Fig. 5 series), ``fig5_<motion>.png`` per motion or
-        ``fig5_<scenario>.png`` per scenario, and per scenario of a suite ``summary_<scenario>.png``."""
+        """Write ``compare.md``, ``compare.json``, the Fig. 5 series of every trial (``compare_series.npz``,
+        their keys in ``compare.json``), ``fig5_<motion>.png`` per motion or ``fig5_<scenario>.png`` per
+        scenario, and per scenario of a suite ``summary_<scenario>.png``."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         md = out / "compare.md"
         md.write_text(format_markdown(self) + "\n")
+        keys = sorted(self.series, key=lambda k: tuple(map(str, k)))
         doc = {"configurations": self.configurations, "trials": self.trials, "failed_trials": self.failed_trials,
                "settings": self.settings, "provenance": self.provenance,
-               "fig5_series": [{"key": list(k), **s} for k, s in sorted(self.series.items())]}
-        written = [md, write_json(out / "compare.json", doc)]
+               "fig5_series_keys": [list(k) for k in keys]}
+        written = [md, write_json(out / "compare.json", doc),
+                   save_arrays(out / "compare_series.npz",
+                               {f"{i}/{name}": np.asarray(v) for i, k in enumerate(keys)
+                                for name, v in self.series[k].items()})]
         if figures:
             from ..plotting.comparison import plot_scenario_summary
 
@@ -250,11 +259,20 @@ class ComparisonResult:
     @classmethod
     def load(cls, directory: str | Path) -> "ComparisonResult":
         """Read ``compare.json`` written by :meth:`save`."""
-        doc = read_json(Path(directory) / "compare.json")
-        series = {tuple(s["key"]): {k: np.asarray(v) for k, v in s.items() if k != "key"}
-                  for s in doc.get("fig5_series", [])}
-        return cls(doc["configurations"], doc["trials"], doc["failed_trials"], doc["settings"], doc["provenance"],
-                   series)
+        directory = Path(directory)
+        doc = read_json(directory / "compare.json")
+        if "fig5_series_keys" in doc:
+            arrays = load_arrays(directory / "compare_series.npz")
+            series = {tuple(k): {name: arrays[f"{i}/{name}"] for name in FIG5_SERIES if f"{i}/{name}" in arrays}
+                      for i, k in enumerate(doc["fig5_series_keys"])}
+        else:  # files of earlier versions: the series inline, keyed without the scenario (and seed 0 only)
+            series = {}
+            for s in doc.get("fig5_series", []):
+                k = tuple(s["key"])
+                k = ("", *k, 0) if len(k) == 4 else ("", *k) if len(k) == 5 else k
+                series[k] = {n: np.asarray(v) for n, v in s.items() if n != "key"}
+        configs = [{"scenario": "", **c} for c in doc["configurations"]]
+        return cls(configs, doc["trials"], doc["failed_trials"], doc["settings"], doc["provenance"], series)
 
     def comparison_settings(self) -> ComparisonSettings:
         """The settings the comparison ran with."""
@@ -283,7 +301,8 @@ def run_comparison(settings: ComparisonSettings | None = None, quiet: bool = Fal
             continue
         steps_ms = np.concatenate([rec.series["controller_ms"][:-1] for _, rec in pairs])
         n_failed = sum(1 for r in failed if config_key(r) == key)
-        configs.append(_configuration(key, [row for row, _ in pairs], steps_ms, n_failed, s.base.robot))
+        robot = next((sc.robot for sc in s.suite if sc.scenario == key[0]), s.base.robot)
+        configs.append(_configuration(key, [row for row, _ in pairs], steps_ms, n_failed, robot))
     series = {(*config_key(r), r["seed"]): {k: rec.series[k] for k in FIG5_SERIES}
               for r, rec in zip(rows, records) if rec.status == "ok" and all(k in rec.series for k in FIG5_SERIES)}
     return ComparisonResult(configs, rows, failed, to_jsonable(s), provenance(), series)
@@ -298,7 +317,7 @@ def paired_differences(trials: list[dict]) -> dict[tuple, np.ndarray]:
             sc, m, c, u, r = config_key(t)
             errs[(sc, m, u, r, c, t["seed"])] = t["targeting_error_mm"]
     out: dict = {}
-    for (sc, m, u, r, c, sd), e in sorted(errs.items(), key=lambda kv: tuple(map(str, kv[0]))):
+    for (sc, m, u, r, c, sd), e in sorted(errs.items(), key=lambda kv: (*map(str, kv[0][:5]), kv[0][5])):
         other = errs.get((sc, m, u, r, "reactive", sd))
         if c == "predictive" and other is not None:
             out.setdefault((sc, m, u, r), []).append(e - other)
@@ -326,11 +345,14 @@ def _table(configs: list[dict]) -> list[str]:
 
 def _paired_table(paired: dict) -> list[str]:
     lines = ["Paired difference predictive − reactive over the same seeds (negative: predictive closer; SE = std / "
-             "√n):", "", "| motion | UKF | imaging | seeds | difference (mm) mean ± std | SE | predictive better |",
+             "√n, std with n − 1):", "",
+             "| motion | UKF | imaging | seeds | difference (mm) mean ± std | SE | predictive better |",
              "|---|---|---|---|---|---|---|"]
     for (_, m, u, r), d in paired.items():
-        lines.append(f"| {m} | {'on' if u else 'off'} | {r:g} Hz | {len(d)} | {np.mean(d):+.2f} ± {np.std(d):.2f} | "
-                     f"{np.std(d) / np.sqrt(len(d)):.2f} | {int(np.sum(d < 0))} of {len(d)} |")
+        sd, se = (f"{np.std(d, ddof=1):.2f}", f"{np.std(d, ddof=1) / np.sqrt(len(d)):.2f}") if len(d) > 1 \
+            else ("–", "–")  # one seed: no spread
+        lines.append(f"| {m} | {'on' if u else 'off'} | {r:g} Hz | {len(d)} | {np.mean(d):+.2f} ± {sd} | {se} | "
+                     f"{int(np.sum(d < 0))} of {len(d)} |")
     return lines
 
 
@@ -344,24 +366,28 @@ def verdict(configs: list[dict], paired: dict) -> str:
         pr, re = by.get(("predictive", u, r)), by.get(("reactive", u, r))
         if pr is None or re is None:
             continue
-        se = float(np.std(d) / np.sqrt(len(d)))
+        head = (f"UKF {'on' if u else 'off'} at {r:g} Hz: predictive {pr['targeting_error_mm']['mean']:.2f} mm "
+                f"({100 * pr['success_rate']:.0f} % < 1 mm) against reactive "
+                f"{re['targeting_error_mm']['mean']:.2f} mm ({100 * re['success_rate']:.0f} %)")
+        if len(d) < 2:  # one seed: no spread, no verdict
+            parts.append(f"{head}, one seed: no verdict")
+            continue
+        se = float(np.std(d, ddof=1) / np.sqrt(len(d)))
         m = float(np.mean(d))
         call = ("predictive closer" if m < 0 else "predictive farther") if abs(m) > 2 * se else "no clear difference"
-        parts.append(f"UKF {'on' if u else 'off'} at {r:g} Hz: predictive {pr['targeting_error_mm']['mean']:.2f} mm "
-                     f"({100 * pr['success_rate']:.0f} % < 1 mm) against reactive "
-                     f"{re['targeting_error_mm']['mean']:.2f} mm ({100 * re['success_rate']:.0f} %), "
-                     f"paired {m:+.2f} ± {se:.2f} (SE) mm: {call}")
+        parts.append(f"{head}, paired {m:+.2f} ± {se:.2f} (SE) mm: {call}")
     hit = [c for c in configs if "clearance_violation_trials" in c]
     if hit:
         parts.append("obstacle clearance violated in " + ", ".join(
             f"{c['clearance_violation_trials']} of {c['seeds']} {c['controller']} trials (UKF "
             f"{'on' if c['ukf'] else 'off'}, {c['rate_hz']:g} Hz; closest {c['min_obstacle_clearance_mm']:.2f} mm)"
             for c in hit))
-    every = all(c["success_rate"] == 1.0 for c in configs)
+    failed = sum(c.get("failed_trials", 0) for c in configs)
+    every = all(c["success_rate"] == 1.0 for c in configs) and not failed
     tail = "Every trial reached the target (< 1 mm)." if every else \
         "Not every trial reached the target (< 1 mm): " + ", ".join(
             f"{c['controller']} UKF {'on' if c['ukf'] else 'off'} {c['rate_hz']:g} Hz {100 * c['success_rate']:.0f} %"
-            for c in configs if c["success_rate"] < 1.0) + "."
+            for c in configs if c["success_rate"] < 1.0) + (f"; {failed} trials failed" if failed else "") + "."
     return ("; ".join(parts) + ". " if parts else "") + tail
 
 
@@ -369,10 +395,10 @@ def format_markdown(result: ComparisonResult) -> str:
     """The comparison as Markdown: per scenario (or per motion), the configurations' table, the paired
     differences and a verdict paragraph written from them."""
     paired = paired_differences(result.trials)
-    groups = sorted({(c["scenario"], c["motion"]) for c in result.configurations})
+    groups = sorted({(c.get("scenario", ""), c["motion"]) for c in result.configurations})
     lines: list[str] = []
     for sc, motion in groups:
-        configs = [c for c in result.configurations if (c["scenario"], c["motion"]) == (sc, motion)]
+        configs = [c for c in result.configurations if (c.get("scenario", ""), c["motion"]) == (sc, motion)]
         mine = {k: v for k, v in paired.items() if k[:2] == (sc, motion)}
         if sc:
             lines += [f"### {sc} ({motion} motion)", ""]

@@ -84,10 +84,12 @@ class TargetingSupervisor(Supervisor):
     def stops(self, loop: ClosedLoop) -> bool:
         s, t = self.settings, loop.time_s
         depth = self.recorder.depth(loop.model)
+        # a target in the tissue is reached at its measured depth; one fixed in space at the set depth
+        goal = self.recorder.depth_of(loop.target_m) if loop.target_truth is not None else s.target_depth_m
         if not self.stopping and self.held >= self.held_needed:  # held back for too long: stop
             self.stopping, self.end_reason, self.t_stop = True, unreachable_reason(s.max_stretch_m), t
-        if self.stopping or depth >= s.target_depth_m or t >= self.t_end:
-            if not self.stopping and depth >= s.target_depth_m:
+        if self.stopping or depth >= goal or t >= self.t_end:
+            if not self.stopping and depth >= goal:
                 self.end_reason = "target depth reached"
             return True
         return False

@@ -79,7 +79,11 @@ class TargetingRecorder(Recorder):
 
     def depth(self, model: NeedleModel) -> float:
         """Depth of the model tip below the surface at rest, m."""
-        return float(self.normal @ (model.state.tip - self.surface_point))
+        return self.depth_of(model.state.tip)
+
+    def depth_of(self, point_m: np.ndarray) -> float:
+        """Depth of a point below the surface at rest, m."""
+        return float(self.normal @ (np.asarray(point_m, float) - self.surface_point))
 
     def before_frames(self, model: NeedleModel) -> None:
         """The model's stretch after the robot's motion, before the estimator moves its tissue."""

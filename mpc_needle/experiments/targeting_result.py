@@ -19,9 +19,11 @@ REACH_TOLERANCE_M = 1e-3
 
 
 def run_name(settings: TargetingSettings) -> str:
-    """File stem of a run: ``target-<controller>-<ukf|noukf>-<rate>hz-<motion>-seed<S>``."""
+    """File stem of a run: ``target-<controller>-<ukf|noukf>-<rate>hz-<motion>-seed<S>``, with ``-<scenario>``
+    before the seed for a run of a named scenario."""
     s = settings
-    return f"target-{s.controller}-{'ukf' if s.ukf else 'noukf'}-{s.rate_hz:g}hz-{s.motion}-seed{s.seed}"
+    scenario = f"-{s.scenario}" if s.scenario else ""
+    return f"target-{s.controller}-{'ukf' if s.ukf else 'noukf'}-{s.rate_hz:g}hz-{s.motion}{scenario}-seed{s.seed}"
 
 
 @dataclass(frozen=True)
@@ -104,7 +106,7 @@ class TargetingResult:
         clearance); both null without an obstacle."""
         s = self.settings
         c = np.asarray(self.series.get("obstacle_clearance_m", []), float)
-        if s.obstacle_radius_m <= 0.0 or not len(c):
+        if s.obstacle_radius_m <= 0.0 or not np.any(np.isfinite(c)):  # none, or the needle never went in
             return {"min_obstacle_clearance_mm": None, "clearance_violation_steps": None}
         return {"min_obstacle_clearance_mm": round(float(c.min()) * 1e3, 4),
                 "clearance_violation_steps": int(np.sum(c < s.obstacle_clearance_m))}

@@ -213,9 +213,11 @@ class TargetingSettings:
         if not (ratio >= 1 and abs(ratio - round(ratio)) < 1e-9):
             raise ParameterError("rate_hz", self.rate_hz, f"an imaging rate dividing {self.control_rate_hz:g} Hz",
                                  src)
-        if self.image_latency_s > self.max_delay_s:
+        processing = 1.0 / self.control_rate_hz if self.tracker_kind == "images" else 0.0
+        if self.image_latency_s + processing > self.max_delay_s:
             raise ParameterError("image_latency_s", self.image_latency_s,
-                                 f"at most max_delay_s = {self.max_delay_s:g} s (later frames are dropped)", src)
+                                 f"at most max_delay_s - {processing:.3g} s (the tracker's own processing) = "
+                                 f"{self.max_delay_s - processing:.3g} s: later frames are dropped", src)
         length = load_needle(self.phantom.needle).length_m
         if not self.target_depth_m <= 0.9 * length:
             raise ParameterError("target_depth_m", self.target_depth_m, f"0.01 <= depth <= {0.9 * length:.3g} m "

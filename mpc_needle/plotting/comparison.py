@@ -44,7 +44,8 @@ def plot_fig5(result: ComparisonResult, motion: str, ax: Axes | Sequence[Axes] |
     keys = sorted(panels, key=lambda k: (k[0], not k[1], -float(k[2])))
     cols = min(4, len(keys))
     rows = -(-len(keys) // cols)
-    fig, axes = figure_axes(ax, len(keys), (3.2 * cols, 2.6 * rows + 0.4), shape=(rows, cols))
+    fig, axes = figure_axes(ax, len(keys) if ax is not None else rows * cols, (3.2 * cols, 2.6 * rows + 0.4),
+                            shape=(rows, cols))
     top = max(float(np.max(ser["axis_distance_model_m"])) for k in keys for _, ser in panels[k]) * 1e3
     colours = matplotlib.colormaps["viridis"]
     for a, key in zip(axes, keys):
@@ -62,6 +63,9 @@ def plot_fig5(result: ComparisonResult, motion: str, ax: Axes | Sequence[Axes] |
         a.set_xlabel("tip depth (mm)", fontsize="small")
         a.set_ylabel("tip axis – target (mm)", fontsize="small")
     name = f"{scenario}, " if scenario else ""
+    if ax is None:
+        for a in axes[len(keys):]:  # the grid's unused panels
+            a.set_visible(False)
     fig.suptitle(f"Fig. 5, {name}{motion} motion: distance from the target to the tip axis (solid: model; thin: "
                  "measured; one colour per seed)", fontsize="medium")
     return fig
@@ -74,7 +78,7 @@ def plot_scenario_summary(result: ComparisonResult, scenario: str,
 
     ``ax``: two axes (error, success) or None.  Returns the figure.
     """
-    configs = [c for c in result.configurations if c["scenario"] == scenario]
+    configs = [c for c in result.configurations if c.get("scenario", "") == scenario]
     if not configs:
         raise ValueError(f"no configurations of scenario {scenario!r}")
     fig, (a_err, a_ok) = figure_axes(ax, 2, (10.0, 3.6))

@@ -33,7 +33,8 @@ def test_compare_writes_markdown_and_json(tmp_path, tracking_functions):
     data = json.loads(paths[1].read_text())
     assert data["configurations"][0]["limits_respected"] is True
     # the saved figure is a PNG of the Fig. 5 figure: two panels of 3.2 x 2.6 in (+0.4 in for the title) at 110 dpi
-    assert paths[2].name == "fig5_still.png" and mpimg.imread(paths[2]).shape == (330, 704, 4)
+    assert [p.name for p in paths] == ["compare.md", "compare.json", "compare_series.npz", "fig5_still.png"]
+    assert mpimg.imread(paths[3]).shape == (330, 704, 4)
     _check_fig5(res, tracking_functions)
 
 
@@ -94,6 +95,13 @@ def test_a_suite_runs_every_scenario_and_reports_each_with_a_verdict(tmp_path):
     assert text.count("Verdict: ") == 2 and text.count("Paired difference") == 2
     for name in ("fig5_late.png", "fig5_near.png", "summary_late.png", "summary_near.png"):
         assert (out / name).stat().st_size > 0
+    # the saved comparison loads back with every seed's Fig. 5 series (the arrays of compare_series.npz)
+    from mpc_needle.experiments.comparison import ComparisonResult
+
+    back = ComparisonResult.load(out)
+    assert sorted(back.series) == sorted((sc, m, c, u, 30.0, 5) for sc, m in (("late", "manual"), ("near", "still"))
+                                         for c in ("reactive", "predictive") for u in (True, False))
+    assert back.configurations == doc["configurations"]
     # the latency reached the trial: its frames arrive 0.1 s after capture
     from mpc_needle.experiments.scenario import load_scenario
     from mpc_needle.experiments.targeting import build_targeting_loop
@@ -110,3 +118,7 @@ def test_a_latency_beyond_the_delay_bound_is_refused():
 
     with pytest.raises(ParameterError, match="image_latency_s"):
         TargetingSettings(image_latency_s=0.6, max_delay_s=0.5)
+    # the image tracker's own processing (one 1/30 s control period) counts toward the delay
+    TargetingSettings(image_latency_s=0.49, max_delay_s=0.5)
+    with pytest.raises(ParameterError, match="the tracker's own processing"):
+        TargetingSettings(image_latency_s=0.49, max_delay_s=0.5, tracker_kind="images")
