@@ -120,7 +120,7 @@ def _row(rec: TrialRecord) -> dict:
 def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int, robot: str) -> dict:
     err = np.array([r["targeting_error_mm"] for r in g])
     stretch = np.array([r["max_tissue_stretch_mm"] for r in g])
-    tip_err = np.array([r["model_tip_error_mm"][0] for r in g])
+    tip_err = [r["model_tip_error_mm"][0] for r in g if r["model_tip_error_mm"][0] is not None]  # None: no frame
     statuses: dict = {}
     for r in g:
         for k, v in r["qp_status_counts"].items():
@@ -139,7 +139,7 @@ def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int,
         "peak_acceleration": np.max([r["peak_acceleration"] for r in g], axis=0).tolist(),
         "peak_jerk": np.max([r["peak_jerk"] for r in g], axis=0).tolist(),
         "limits_respected": bool(all(r["limits_respected"] for r in g)),
-        "model_tip_error_mm": float(tip_err.mean()),
+        "model_tip_error_mm": float(np.mean(tip_err)) if tip_err else None,
         "controller_ms": {"median": float(np.median(steps_ms)), "p95": float(np.percentile(steps_ms, 95))},
         "clipped_commands": int(sum(r["clipped_commands"] for r in g)),
         "ruckig_errors": int(sum(r["ruckig_errors"] for r in g)),
@@ -339,7 +339,8 @@ def _table(configs: list[dict]) -> list[str]:
             f"{c['base_path_length_mm']:.1f} | {c['peak_fraction_of_limit']['velocity']:.2f} / "
             f"{c['peak_fraction_of_limit']['acceleration']:.2f} / {c['peak_fraction_of_limit']['jerk']:.2f}"
             f"{'' if c['limits_respected'] else ' EXCEEDED'} | "
-            f"{c['model_tip_error_mm']:.2f} | {c['controller_ms']['median']:.2f} / {c['controller_ms']['p95']:.2f} |")
+            f"{'–' if c['model_tip_error_mm'] is None else format(c['model_tip_error_mm'], '.2f')} | "
+            f"{c['controller_ms']['median']:.2f} / {c['controller_ms']['p95']:.2f} |")
     return lines
 
 

@@ -101,12 +101,15 @@ class TargetingRecorder(Recorder):
         rec["base_velocity"].append(loop.base.velocity)
         rec["true_tips_m"].append(pst.tip.copy())
         rec["model_tips_m"].append(mst.tip.copy())
-        rec["measured_tips_m"].append(pts[0].copy())
+        if len(pts):
+            rec["measured_tips_m"].append(pts[0].copy())
+        else:  # the tracker lost the needle in this frame: no measurement (NaN, left out of the summaries)
+            rec["measured_tips_m"].append(np.full(3, np.nan))
         rec["true_offsets_m"].append(plant.offset)
         rec["estimated_offsets_m"].append(model.tissue_offset)
         target = loop.true_target_m()  # this recorder's target_m, unless the target moves with the tissue
-        rec["axis_distance_measured_m"].append(axis_distance(pts[0], measured_direction(pts, loop.base.rotation[:, 2]),
-                                                             target))
+        rec["axis_distance_measured_m"].append(
+            axis_distance(pts[0], measured_direction(pts, loop.base.rotation[:, 2]), target) if len(pts) else np.nan)
         rec["axis_distance_model_m"].append(axis_distance(mst.tip, mst.tip_direction, target))
         rec["depth_m"].append(self.depth(model))
         rec["stretch_m"].append(max_lateral_stretch(plant.model))

@@ -119,6 +119,7 @@ class TargetingResult:
         for st in self.qp_status:
             counts[st] = counts.get(st, 0) + 1
         err_model = np.linalg.norm(s["model_tips_m"] - s["measured_tips_m"], axis=1)
+        err_model = err_model[np.isfinite(err_model)]  # frames where the tracker lost the needle have no tip
         out = {
             "targeting_error_mm": round(self.targeting_error_m * 1e3, 4),
             "reached": bool(self.reached),
@@ -140,7 +141,8 @@ class TargetingResult:
             "peak_velocity": [round(x, 6) for x in self.motion["peak_velocity"]],
             "peak_acceleration": [round(x, 6) for x in self.motion["peak_acceleration"]],
             "peak_jerk": [round(x, 5) for x in self.motion["peak_jerk"]],
-            "model_tip_error_mm": [round(float(np.mean(err_model)) * 1e3, 4), round(float(np.std(err_model)) * 1e3, 4)],
+            "model_tip_error_mm": [round(float(np.mean(err_model)) * 1e3, 4), round(float(np.std(err_model)) * 1e3, 4)]
+            if len(err_model) else [None, None],
             "duration_s": round(float(s["times_s"][-1]), 3),
             "controller": self.settings.controller, "ukf": self.settings.ukf, "rate_hz": self.settings.rate_hz,
             "motion": self.settings.motion, "seed": self.settings.seed, "phantom": self.phantom.to_dict(),

@@ -64,7 +64,10 @@ class TrackedNeedle:
 
 def _epipolar_match(E: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For normalised points ``a`` (n, 2) of the first view, where their epipolar lines (E x_a) cross the
-    polyline ``b`` (m, 2) of the second: (matched points (n, 2), found mask (n,))."""
+    polyline ``b`` (m, 2) of the second: (matched points (n, 2), found mask (n,)).  A polyline of fewer than two
+    points has no segment to cross: nothing is found."""
+    if len(b) < 2:
+        return np.zeros((len(a), 2)), np.zeros(len(a), bool)
     xa = np.column_stack([a, np.ones(len(a))])
     xb = np.column_stack([b, np.ones(len(b))])
     g = (xa @ E.T) @ xb.T  # (n, m): signed distance (up to scale) of each polyline vertex from each line

@@ -95,3 +95,17 @@ def test_band_errors_name_the_field():
         SearchBand([1.0], [1.0], [1.0])
     with pytest.raises(ParameterError, match="prediction"):
         search_band(RIG.front, np.zeros((1, 3)), np.zeros((1, 3, 3)))
+
+
+def test_an_epipolar_match_against_a_single_point_finds_nothing():
+    """A centreline of fewer than two points (a needle barely in view) has no segment an epipolar line can cross:
+    nothing is matched, and the frame is rejected, not a crash (found in the scenario suite, lateral-8mm seed 218)."""
+    from mpc_needle.vision.stereo_needle import _epipolar_match
+
+    E = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    a = np.array([[0.1, 0.2], [0.3, 0.1]])
+    for b in (np.zeros((0, 2)), np.array([[0.2, 0.2]])):
+        pts, found = _epipolar_match(E, a, b)
+        assert pts.shape == (2, 2) and not found.any()
+    pts, found = _epipolar_match(E, a, np.array([[-1.0, -1.0], [1.0, 1.0]]))  # a segment: both lines cross it
+    assert found.all()
