@@ -191,3 +191,20 @@ def test_obstacle_clearance_is_counted_along_the_inserted_needle(tracking_functi
     assert far["clearance_violation_steps"] == 0
     none = run_targeting(base, functions=tracking_functions).summary()
     assert none["min_obstacle_clearance_mm"] is None and none["clearance_violation_steps"] is None
+
+
+def test_a_frame_without_points_records_no_measured_tip(tracking_functions):
+    """A frame where the image tracker lost the needle (no points) is recorded as no measurement: NaN measured
+    tip and tip-axis distance, not a crash (found in the suite: lateral-8mm, seed 218)."""
+    from mpc_needle.estimation.model_updater import ModelUpdate
+    from mpc_needle.experiments.targeting import build_targeting_loop
+    from mpc_needle.sim.camera_feed import FeedStep
+    from mpc_needle.sim.frames import Frame
+
+    loop, _, recorder = build_targeting_loop(SHORT, tracking_functions)
+    loop.step()
+    lost = Frame(loop.time_s, loop.time_s, np.zeros((0, 3)), np.zeros(0))
+    recorder.record_state(loop, FeedStep(lost, None, ()), ModelUpdate((), ()))
+    assert np.isnan(recorder.series["measured_tips_m"][-1]).all()
+    assert np.isnan(recorder.series["axis_distance_measured_m"][-1])
+    assert np.isfinite(recorder.series["model_tips_m"][-1]).all()
