@@ -449,8 +449,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     except ValueError:
         raise ParameterError("rates", args.rates, "comma-separated imaging rates, Hz", "compare") from None
     suite = _suite(args) if args.suite else ()
+    ukf = {"both": (True, False), "on": (True,), "off": (False,)}[args.ukf]
     settings = ComparisonSettings(seeds=args.seeds, first_seed=args.first_seed, motions=motions, rates_hz=rates,
-                                  workers=args.workers, base=_compare_base(args), suite=suite)
+                                  workers=args.workers, base=_compare_base(args), suite=suite, ukf=ukf)
     t0 = time.perf_counter()
     result = run_comparison(settings, quiet=args.quiet or args.json)
     if args.out:
@@ -656,6 +657,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motions", default=",".join(PROFILES), help="motion profiles [%(default)s]")
     p.add_argument("--rates", default="30,1", help="imaging rates, Hz [%(default)s]")
     p.add_argument("--workers", type=int, default=2, help="processes [%(default)s]")
+    p.add_argument("--ukf", choices=("both", "on", "off"), default="both",
+                   help="configurations with the UKF update on, off, or both [%(default)s]")
     p.add_argument("--suite", metavar="DIR",
                    help="run every scenario file (*.toml) of DIR instead of --motions, each with its own motion, "
                         "plant, tracker and target (e.g. sims/scenarios)")

@@ -1,31 +1,39 @@
-"""Model-predictive targeting control: a sparse QP over the base velocity screw, solved by OSQP.
+"""Model-predictive targeting control: a sparse QP over blocked base screws, solved by OSQP.
 
 Each control period (real-time-iteration style):
 
-1. the estimator's needle model is rolled out along the previous plan (N steps
-   of ``dt_h`` covering ``horizon_insertion_m`` of insertion), with the tissue
-   translation its motion model predicts, giving the nominal tip t̄_k, tip
-   direction d̄_k and the exact tip Jacobians J_k from the generated code;
-2. tip and tip direction are linearised along that rollout, the deviations
-   propagating step by step: δd_{k+1} = δd_k − [d̄_k]× J_k^ω δu_k dt_h and
-   δt_{k+1} = δt_k + J_k^v δu_k dt_h + v_k dt_h δd_k (v_k: nominal insertion
-   speed, so a change of direction moves the later tip).  The bevel's
-   orientation is not a state of this linearisation: a roll acts through the
-   instantaneous Jacobians and the roll cost only (it is measured to be off by
-   ~70 % over the horizon, so the roll follows the reactive law's);
-3. the QP in u = (V_0 … V_{N−1}) is updated in place (fixed sparsity) and
-   solved warm-started.
+1. the estimator's needle model is rolled out along the previous plan over a
+   horizon of N steps (``horizon_s``, 5.2 s by default: longer than a breathing
+   cycle), the screw held constant over blocks of steps (move blocking: six
+   screws by default), with the tissue translation the motion model forecasts
+   for each step (periodic or constant-velocity; none for a random walk);
+2. tip, tip direction and the bevel's roll are linearised along that rollout
+   (:mod:`mpc_needle.control.horizon`): the bevel orientation is a state, so
+   the plan steers with the bevel as well as with the base;
+3. the QP in z = (V_0 … V_{B−1}) (and an obstacle slack) is updated in place
+   (fixed sparsity) and solved warm-started.
 
 Cost: the transversal distance from the tip axis to the target (the paper's
-Fig. 5 quantity) at every step, its value where the axis crosses the target
-depth at the end of the horizon, the deviation from nominal insertion, the
-change of the command (smoothness, from the robot's current velocity) and the
-bevel orientation (the roll rate of the reactive law).  Constraints: velocity
-and acceleration limits per axis (the acceleration over a horizon step; ruckig
-enforces the robot's real limits), insertion speed bounds (no withdrawal), and
-the lateral tissue stretch at stations from the surface to the tip, kept
-inside an octagon inscribed in the bound's circle (or, where it already
-exceeds it, not increased), linearised.
+Fig. 5 quantity) at every step until the target depth, and, with a terminal
+weight, the lateral error where the tip axis crosses the target depth.  The
+arrival time is free: that crossing is taken from the last step above the
+target depth, wherever it falls, and the insertion speed costs only
+``insertion_weight``; with a target that moves with the tissue the target is
+the forecast one at the crossing time, which moves with the plan
+(d target/dt × d arrival/dz).  Further terms: the deviation from nominal
+insertion (effort), the change of the command (smoothness, from the robot's
+velocity), the roll rate toward the reactive law's (weakly).
+
+Constraints: velocity and acceleration limits per axis (acceleration between
+blocks; ruckig enforces the robot's real limits), insertion speed bounds (no
+withdrawal), the lateral tissue stretch at stations from the surface to the
+tip after every block, kept inside an octagon inscribed in the bound's circle
+(or, where it already exceeds it, not increased), and the obstacle's
+clearance (:mod:`mpc_needle.control.obstacle`), all linearised.
+
+The target and the obstacle are in the estimator's frame: ``target_m`` is the
+target minus the visual tip correction (what the model tip must reach), and
+the obstacle is shifted by the same correction (``correction_m``).
 """
 
 from __future__ import annotations
@@ -40,15 +48,22 @@ import osqp
 import scipy.sparse as sps
 
 from ..errors import ParameterError, check_finite, check_positive, check_range
-from ..model.geometry import skew
 from ..model.needle_model import NeedleModel
 from ..model.robot_params import RobotParams
 from ..model.tissue_stretch import lateral_basis, station_depths, stretch_jacobian, stretch_vectors
+from .horizon import BlockedHorizon, Linearisation, RollSensitivity, linearise, roll_sensitivity, rollout
+from .obstacle import Obstacle, choose_side, required_lateral
 from .protocol import StepRecord
 from .reactive import ReactiveController
 
 #: A stretch row of the QP within this distance (m) of its bound is active: 2 × the default OSQP eps_abs.
 STRETCH_ACTIVE_M = 2e-5
+
+#: Scale of the obstacle slack variable in the scaled QP, m.
+SLACK_SCALE_M = 1e-4
+
+#: Time step of the finite difference of the target forecast (its velocity at the crossing), s.
+FORECAST_DIFF_S = 0.05
 
 #: Unit directions 0°, 45°, 90°, 135° in the lateral plane (rows, in lateral-basis coordinates).
 _OCTAGON = np.array([[1.0, 0.0], [math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0], [-math.sqrt(0.5), math.sqrt(0.5)]])
@@ -60,32 +75,57 @@ class PredictiveSettings:
 
     Attributes
     ----------
-    horizon_steps : int
-        N, number of steps of the horizon.
-    horizon_insertion_m : float
-        Insertion covered by the horizon at the nominal speed, m (sets dt_h).
-        Once the nominal rollout reaches the target depth within the horizon,
-        the terminal cost is the lateral tip error at that step (the
-        targeting error) and later steps carry no tracking cost.
+    horizon_s : float
+        Length of the horizon, s (default 5.2 s: a breathing cycle of the phantom lasts 3.3–5 s on average; its
+        steps of 0.4 s advance the tip 0.8 mm at the nominal speed, within one cut-path segment, so the
+        rollout needs no sub-steps).
+    blocks : tuple of int
+        Move blocking: the horizon's steps per block (one screw per block); N = their sum.
     insertion_speed_m_s : float
-        Nominal insertion speed along the shaft, m/s.
+        Nominal insertion speed along the shaft, m/s (the effort's reference and the first rollout's plan).
     min_insertion_speed_m_s, max_insertion_speed_m_s : float
-        Bounds on the insertion speed, m/s (a negative minimum allows withdrawal).
+        Bounds on the insertion speed, m/s (a negative minimum allows withdrawal); within them the
+        arrival time at the target depth is free.
+    max_lateral_speed_m_s, max_tilt_rate_rad_s, max_roll_rate_rad_s : float
+        Bounds on the base's speed across its shaft (m/s), its tilt rate and its roll rate (rad/s) in the plan
+        (base frame; the robot's own per-axis limits apply as well).  The reactive law's peaks are 0.8 mm/s,
+        0.035 rad/s and 1 rad/s (its roll limit).  Beyond 0.05 rad/s of tilt the run's stretch guard was
+        measured to let the model's stretch past its bound (0.14 mm with a 3 mm bound).
+    trust_speed_m_s, trust_rate_rad_s, trust_roll_rad_s : float
+        Trust region: each control period the plan's lateral speeds, tilt and roll rates move at most this
+        far from the plan the linearisation is taken along (the rollout is linear only near it).
     stretch_bound_m : float
         Largest lateral tissue stretch allowed, m.
+    stretch_margin_m : float
+        The plan keeps the stretch this far inside the bound, m (the stretch is not linear over a 0.4 s block:
+        planned right at it, the run's guard has to correct the first command, and its corrections let the
+        stretch past the bound by 0.13 mm in the tests' far-target run).
     stretch_stations : int
-        Depths along the inserted needle where the stretch is constrained.
+        Depths along the inserted needle where the stretch is constrained (after every block).
     stretch_jacobian_every : int
         Recompute the stretch Jacobian (6 extra solves) every this many steps;
         in between the last one is reused (it changes slowly with depth).
-    axis_error_scale_m, terminal_weight : float
-        Scale of the transversal distance in the cost (m) and the weight of its
-        value at the target depth relative to one horizon step.
+    bevel_state : bool
+        Linearise the bevel's roll as a state (one extra rollout every ``roll_sensitivity_every`` steps);
+        False: a roll acts through the instantaneous Jacobians only.
+    roll_sensitivity_every : int
+        Recompute the bevel's effect along the horizon every this many steps.
+    axis_error_scale_m, stage_weight, terminal_weight : float
+        Scale of the transversal distance in the cost (m), the weight of its value at each horizon step, and
+        the weight of the lateral error where the tip axis crosses the target depth.
     speed_scale_m_s, rate_scale_rad_s : float
         Scales of translation and rotation velocities in the effort and
         smoothness terms.
-    effort_weight, smoothness_weight, roll_weight : float
-        Relative weights of those terms.
+    effort_weight, insertion_weight, smoothness_weight, roll_weight : float
+        Relative weights: the deviation from nominal insertion (lateral
+        translation and rotation), the insertion speed's deviation from
+        nominal, the change of the command, and the roll rate's deviation
+        from the reactive law's.
+    obstacle_margin_m : float
+        Added to the required clearance of an obstacle in the plan, m (the model's tip error and the
+        linearisation).
+    obstacle_weight : float
+        Weight of the squared obstacle slack relative to the stage cost's.
     eps_abs, eps_rel : float
         OSQP tolerances (the variables are the velocities divided by the
         speed and rate scales; the constraint rows are not scaled).
@@ -93,34 +133,53 @@ class PredictiveSettings:
         OSQP iteration limit.
     """
 
-    horizon_steps: int = 10
-    horizon_insertion_m: float = 5e-3
+    horizon_s: float = 5.2
+    blocks: tuple[int, ...] = (1, 1, 2, 2, 3, 4)
     insertion_speed_m_s: float = 2e-3
     min_insertion_speed_m_s: float = 1e-3
     max_insertion_speed_m_s: float = 4e-3
+    max_lateral_speed_m_s: float = 3e-3
+    max_tilt_rate_rad_s: float = 0.05
+    max_roll_rate_rad_s: float = 1.0
+    trust_speed_m_s: float = 1e-3
+    trust_rate_rad_s: float = 0.01
+    trust_roll_rad_s: float = 0.3
     stretch_bound_m: float = 3e-3
-    stretch_stations: int = 5
-    stretch_jacobian_every: int = 5
+    stretch_margin_m: float = 1e-4
+    stretch_stations: int = 4
+    stretch_jacobian_every: int = 10
+    bevel_state: bool = True
+    roll_sensitivity_every: int = 10
     axis_error_scale_m: float = 1e-3
+    stage_weight: float = 1.0
     terminal_weight: float = 20.0
     speed_scale_m_s: float = 2e-3
     rate_scale_rad_s: float = 0.1
     effort_weight: float = 0.05
+    insertion_weight: float = 0.5
     smoothness_weight: float = 0.05
-    roll_weight: float = 1.0
+    roll_weight: float = 0.2
+    obstacle_margin_m: float = 2e-4
+    obstacle_weight: float = 1e4
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
     max_iter: int = 4000
 
     def __post_init__(self) -> None:
         src = "predictive controller"
-        for name, high in (("horizon_steps", 100), ("stretch_jacobian_every", 1000), ("stretch_stations", 50),
-                           ("max_iter", 10 ** 6)):
+        for name, high in (("stretch_jacobian_every", 1000), ("roll_sensitivity_every", 1000),
+                           ("stretch_stations", 50), ("max_iter", 10 ** 6)):
             check_range(name, getattr(self, name), 1, high, src, integer=True)
-        for name in ("horizon_insertion_m", "insertion_speed_m_s", "max_insertion_speed_m_s", "stretch_bound_m",
-                     "axis_error_scale_m", "speed_scale_m_s", "rate_scale_rad_s", "eps_abs", "eps_rel"):
+        if not self.blocks or len(self.blocks) > 20 or any(int(b) != b or not 1 <= b <= 50 for b in self.blocks):
+            raise ParameterError("blocks", self.blocks, "1 to 20 integers in [1, 50]", src)
+        check_range("horizon_s", self.horizon_s, 0.1, 60.0, src, unit="s")
+        for name in ("max_lateral_speed_m_s", "max_tilt_rate_rad_s", "max_roll_rate_rad_s", "trust_speed_m_s",
+                     "trust_rate_rad_s", "trust_roll_rad_s",
+                     "max_insertion_speed_m_s", "insertion_speed_m_s", "stretch_bound_m", "axis_error_scale_m",
+                     "speed_scale_m_s", "rate_scale_rad_s", "eps_abs", "eps_rel"):
             check_positive(name, getattr(self, name), src)
-        for name in ("terminal_weight", "effort_weight", "smoothness_weight", "roll_weight"):
+        for name in ("stretch_margin_m", "stage_weight", "terminal_weight", "effort_weight", "insertion_weight",
+                     "smoothness_weight", "roll_weight", "obstacle_weight", "obstacle_margin_m"):
             check_range(name, getattr(self, name), 0.0, None, src)
         check_finite("min_insertion_speed_m_s", self.min_insertion_speed_m_s, src)
         if not self.min_insertion_speed_m_s <= self.insertion_speed_m_s <= self.max_insertion_speed_m_s:
@@ -128,14 +187,22 @@ class PredictiveSettings:
                                  "min_insertion_speed_m_s <= speed <= max_insertion_speed_m_s", src)
 
     @property
+    def horizon(self) -> BlockedHorizon:
+        """The blocked horizon: N = sum(blocks) steps of horizon_s / N."""
+        return BlockedHorizon(self.horizon_s / sum(self.blocks), tuple(int(b) for b in self.blocks))
+
+    @property
     def step_s(self) -> float:
         """dt_h, duration of one horizon step, s."""
-        return self.horizon_insertion_m / (self.horizon_steps * self.insertion_speed_m_s)
+        return self.horizon.step_s
 
 
 @dataclass(frozen=True)
 class QPData:
-    """One linearised QP, ½ uᵀPu + qᵀu subject to l <= Au <= u (dense copies, for checks)."""
+    """One linearised QP, ½ xᵀPx + qᵀx subject to l <= Ax <= u (dense copies, for checks).
+
+    x = (z, s): the blocked screws (6 B, m/s and rad/s) and, with an obstacle, its slack (m).
+    """
 
     P: np.ndarray
     q: np.ndarray
@@ -154,17 +221,26 @@ class PredictiveController:
     settings : PredictiveSettings
     fallback : ReactiveController, optional
         Used when the QP is not solved (default: a reactive controller).
+    obstacle : Obstacle, optional
+        An obstacle to keep clear of (its centre moves with the tissue translation).
+    target_moves : bool
+        The target is a point of the tissue: the rollout moves it with the forecast tissue translation.
     """
 
     def __init__(self, robot: RobotParams, settings: PredictiveSettings | None = None,
-                 fallback: ReactiveController | None = None) -> None:
+                 fallback: ReactiveController | None = None, obstacle: Obstacle | None = None,
+                 target_moves: bool = False) -> None:
         self.settings = s = settings or PredictiveSettings()
         self.robot = robot
         self.fallback = fallback or ReactiveController()
-        N = s.horizon_steps
-        self._n = 6 * N
-        #: The last solved plan u = (V_0 … V_{N-1}), m/s and rad/s (None: the next step starts from nominal
-        #: insertion).
+        self.obstacle = obstacle
+        self.target_moves = bool(target_moves)
+        self.horizon = h = s.horizon
+        B = len(h.blocks)
+        self._n = n = h.variables
+        self._nx = n + (1 if obstacle is not None else 0)
+        #: The last solved blocked plan z = (V_0 … V_{B-1}), m/s and rad/s (None: the next step starts from
+        #: nominal insertion).
         self.plan: np.ndarray | None = None
         #: The OSQP solver, set up on the first step and updated in place (None: set up afresh next step).
         self.solver: osqp.OSQP | None = None
@@ -172,198 +248,337 @@ class PredictiveController:
         self._amax = np.array(robot.max_acceleration)
         scale = np.r_[[s.speed_scale_m_s] * 3, [s.rate_scale_rad_s] * 3]
         self._w_u = 1.0 / scale ** 2
-        self._S = np.tile(scale, N)
-        self._build_patterns()
-        # the parts of the QP that are the same at every step
-        n, dt = self._n, s.step_s
-        self._W = np.tile(self._w_u, N)
+        self._S = np.r_[np.tile(scale, B), [SLACK_SCALE_M] * (self._nx - n)]
+        lengths = np.asarray(h.blocks, float)
+        self._lengths6 = np.repeat(lengths, 6)
         self._Dm = np.eye(n) - np.eye(n, k=-6)
-        self._P_effort = s.effort_weight * np.diag(self._W)
-        self._P_smooth = s.smoothness_weight * self._Dm.T @ np.diag(self._W) @ self._Dm
-        self._A0 = np.zeros((self._rows, n))
-        self._A0[:n] = np.eye(n)
-        self._A0[n: 2 * n] = self._Dm
-        self._v_lo, self._v_hi = -np.tile(self._vmax, N), np.tile(self._vmax, N)
-        self._da = np.tile(self._amax * dt, N)
+        self._P_smooth = s.smoothness_weight * self._Dm.T @ np.diag(np.tile(self._w_u, B)) @ self._Dm
+        self._L = h.steps_before()
+        gaps = np.r_[1.0, 0.5 * (lengths[1:] + lengths[:-1])] * h.step_s  # time between blocks, s
+        self._da = np.repeat(gaps, 6) * np.tile(self._amax, B)
+        self._build_patterns()
+        self._lengths = lengths
+        self._trust = np.tile([s.trust_speed_m_s] * 2 + [s.trust_rate_rad_s] * 2 + [s.trust_roll_rad_s], B)
+        self._rate_bound = np.tile([s.max_lateral_speed_m_s] * 2 + [s.max_tilt_rate_rad_s] * 2
+                                   + [s.max_roll_rate_rad_s], B)
+        self._w_tiled = np.tile(self._w_u, B)
+        self._inf = osqp.constant("OSQP_INFTY")
+        bd = np.arange(n).reshape(B, 6)
+        self._bd_rows = np.repeat(bd[:, :, None], 6, axis=2)  # (B, 6, 6) row and column indices of the blocks
+        self._bd_cols = np.repeat(bd[:, None, :], 6, axis=1)
+        # the constraint rows that do not change: velocity bounds (and the slack's), the block differences,
+        # the insertion-speed bounds
+        self._A0 = np.zeros((self._rows, self._nx))
+        self._A0[: self._nx, : self._nx] = np.eye(self._nx)
+        self._A0[self._nx: self._nx + n, :n] = self._Dm
+        self._lo0, self._hi0 = np.full(self._rows, -np.inf), np.full(self._rows, np.inf)
+        self._lo0[:n], self._hi0[:n] = -np.tile(self._vmax, B), np.tile(self._vmax, B)
+        self._lo0[self._r_ins: self._r_ins + B] = s.min_insertion_speed_m_s
+        self._hi0[self._r_ins: self._r_ins + B] = s.max_insertion_speed_m_s
+        if obstacle is not None:
+            self._A0[self._r_ob:, n] = 1.0
+            self._lo0[n] = 0.0
         self.last_qp: QPData | None = None
-        self._Js: np.ndarray | None = None
+        self._Js: np.ndarray | None = None  # stretch Jacobian (k, 3, 6), and the obstacle station's last
         self._Js_age = 0
+        self._roll: RollSensitivity | None = None
+        self._roll_age = 0
+        self._side: np.ndarray | None = None
 
     # ------------------------------------------------------------ structure
     def _build_patterns(self) -> None:
-        s = self.settings
-        N, n = s.horizon_steps, self._n
+        s, h = self.settings, self.horizon
+        n, nx, B, N = self._n, self._nx, len(h.blocks), h.steps
         m_st = 4 * s.stretch_stations
-        rows = n + n + N + m_st * N
-        mask = np.zeros((rows, n), bool)
-        mask[:n] = np.eye(n, dtype=bool)
-        for k in range(N):  # differences u_k - u_{k-1}
-            mask[n + 6 * k: n + 6 * k + 6, 6 * k: 6 * k + 6] |= np.eye(6, dtype=bool)
-            if k:
-                mask[n + 6 * k: n + 6 * k + 6, 6 * (k - 1): 6 * k] |= np.eye(6, dtype=bool)
-            mask[2 * n + k, 6 * k: 6 * k + 3] = True  # insertion speed d_b · v_k
-            r0 = 2 * n + N + m_st * k
-            mask[r0: r0 + m_st, : 6 * k] = True  # stretch at step k+1... depends on u_0..u_{k-1}
-            mask[r0: r0 + m_st, 6 * k: 6 * k + 6] = True
+        self._r_acc = nx
+        self._r_ins = nx + n
+        self._r_tr = self._r_ins + B  # lateral speed, tilt and roll rates in the base frame: 5 per block
+        self._r_st = self._r_tr + 5 * B
+        self._r_ob = self._r_st + m_st * B
+        rows = self._r_ob + ((N + 1 + B) if self.obstacle is not None else 0)
+        mask = np.zeros((rows, nx), bool)
+        mask[:nx, :nx] = np.eye(nx, dtype=bool)
+        mask[self._r_acc: self._r_acc + n, :n] = self._Dm != 0
+        for b in range(B):
+            mask[self._r_ins + b, 6 * b: 6 * b + 3] = True
+            mask[self._r_tr + 5 * b: self._r_tr + 5 * b + 2, 6 * b: 6 * b + 3] = True
+            mask[self._r_tr + 5 * b + 2: self._r_tr + 5 * b + 5, 6 * b + 3: 6 * b + 6] = True
+            mask[self._r_st + m_st * b: self._r_st + m_st * (b + 1), : 6 * (b + 1)] = True
+        if self.obstacle is not None:
+            blocks = h.block_of_step
+            for k in range(N):  # the tip after step k+1 depends on the blocks up to that step's
+                mask[self._r_ob + k, : 6 * (blocks[k] + 1)] = True
+            mask[self._r_ob + N, :n] = True
+            for b in range(B):
+                mask[self._r_ob + N + 1 + b, : 6 * (b + 1)] = True
+            mask[self._r_ob:, n] = True
+        self._rows = rows
         self._A_pattern = sps.csc_matrix(mask.astype(float))
         self._A_idx = self._pattern_index(self._A_pattern)
-        P_mask = np.triu(np.ones((n, n), bool))
-        self._P_pattern = sps.csc_matrix(P_mask.astype(float))
+        self._P_pattern = sps.csc_matrix(np.triu(np.ones((nx, nx))))
         self._P_idx = self._pattern_index(self._P_pattern)
-        self._rows = rows
+
+    def _block_diagonal(self, M: np.ndarray) -> np.ndarray:
+        """The (6 B, 6 B) block-diagonal matrix of M (6, 6) times each block's length."""
+        out = np.zeros((self._n, self._n))
+        out[self._bd_rows, self._bd_cols] = self._lengths[:, None, None] * M
+        return out
 
     @staticmethod
     def _pattern_index(pattern: sps.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
         cols = np.repeat(np.arange(pattern.shape[1]), np.diff(pattern.indptr))
         return pattern.indices.copy(), cols
 
-    # ------------------------------------------------------------- rollout
-    def _rollout(self, model: NeedleModel, plan: np.ndarray, offset_at: Callable[[float], np.ndarray] | None):
-        """The model driven along the plan (:meth:`NeedleModel.rollout`), with the tissue translation the
-        motion model forecasts for each step."""
-        s = self.settings
-        dt, N = s.step_s, s.horizon_steps
-        offsets = None if offset_at is None else np.array([offset_at((k + 1) * dt) for k in range(N)])
-        return model.rollout(plan, dt, offsets)
-
-    def linearise(self, model: NeedleModel, plan: np.ndarray,
-                  offset_at: Callable[[float], np.ndarray] | None = None):
-        """Roll the model out along ``plan`` and return the nominal tips and tip directions (N+1, 3)
-        and the sensitivities T, D (3N × 6N) of the tip and its direction at steps 1..N to the plan."""
-        s = self.settings
-        N, n, dt = s.horizon_steps, self._n, s.step_s
+    def nominal(self, model: NeedleModel) -> np.ndarray:
+        """The blocked plan of nominal insertion along the shaft, m/s."""
         d_b = model.rotation[:, 2]
-        tips, dirs, jacs = self._rollout(model, plan, offset_at)
+        return np.tile(np.r_[self.settings.insertion_speed_m_s * d_b, 0.0, 0.0, 0.0], len(self.horizon.blocks))
 
-        # sensitivities of tip position and direction at steps 1..N to u (3N x 6N each), propagated
-        # along the rollout: δd_{k+1} = δd_k - [d_k]× J_k^ω δu_k dt and
-        # δt_{k+1} = δt_k + J_k^v δu_k dt + v_k dt δd_k (the insertion carries the tip along its new direction)
-        T = np.zeros((3 * N, n))
-        D = np.zeros((3 * N, n))
-        t_prev, d_prev = np.zeros((3, n)), np.zeros((3, n))
-        for k in range(N):
-            speed = float(d_b @ plan[6 * k: 6 * k + 3])
-            t_new = t_prev + speed * dt * d_prev
-            d_new = d_prev.copy()
-            t_new[:, 6 * k: 6 * k + 6] += jacs[k][:3] * dt
-            d_new[:, 6 * k: 6 * k + 6] += -skew(dirs[k]) @ jacs[k][3:] * dt
-            T[3 * k: 3 * k + 3], D[3 * k: 3 * k + 3] = t_new, d_new
-            t_prev, d_prev = t_new, d_new
-        return tips, dirs, T, D
+    # ------------------------------------------------------------- rollout
+    def linearise(self, model: NeedleModel, plan: np.ndarray,
+                  offset_at: Callable[[float], np.ndarray] | None = None) -> Linearisation:
+        """Roll the model out along the blocked ``plan`` and linearise (:func:`~mpc_needle.control.horizon.linearise`),
+        with the bevel's effect refreshed every ``roll_sensitivity_every`` calls."""
+        s = self.settings
+        nominal = rollout(model, self.horizon, plan, offset_at)
+        roll = None
+        if s.bevel_state:
+            if self._roll is None or self._roll_age >= s.roll_sensitivity_every:
+                self._roll = roll_sensitivity(model, self.horizon, plan, offset_at, nominal)
+                self._roll_age = 0
+            self._roll_age += 1
+            roll = self._roll
+        return linearise(model, self.horizon, plan, offset_at, roll, nominal)
 
     # ------------------------------------------------------------------ QP
     def build_qp(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
                  offset_at: Callable[[float], np.ndarray] | None = None,
-                 stretch_offset_m: np.ndarray | None = None) -> tuple[QPData, float]:
+                 stretch_offset_m: np.ndarray | None = None, correction_m: np.ndarray | None = None,
+                 obstacle_m: np.ndarray | None = None) -> tuple[QPData, float]:
         """Linearise along the rollout and assemble the QP (dense); also returns the predicted end error, m
-        (``stretch_offset_m``: as for :meth:`step`)."""
-        s = self.settings
-        N, n, dt = s.horizon_steps, self._n, s.step_s
-        g = np.asarray(target_m, float)
+        (the arguments: as for :meth:`step`)."""
+        s, h = self.settings, self.horizon
+        N, n, nx, dt, B = h.steps, self._n, self._nx, h.step_s, len(h.blocks)
         normal = model.surface_normal
+        Bl = lateral_basis(normal)
         d_b = model.rotation[:, 2]
-        nominal = np.tile(np.r_[s.insertion_speed_m_s * d_b, 0.0, 0.0, 0.0], N)
-        plan = nominal.copy() if self.plan is None else self.plan
-        tips, dirs, T, D = self.linearise(model, plan, offset_at)
-
-        # transversal distance e_k = (I - d dᵀ)(g - t): e ≈ ē + E_t δt + E_d δd, stacked over k
-        Me = np.empty((3 * N, n))
-        ce = np.empty(3 * N)
-        for k in range(1, N + 1):
-            t, d = tips[k], dirs[k]
-            r = g - t
-            Pk = np.eye(3) - np.outer(d, d)
-            Ed = -(d @ r) * np.eye(3) - np.outer(d, r)
-            rows = slice(3 * (k - 1), 3 * k)
-            Me[rows] = -Pk @ T[rows] + Ed @ D[rows]
-            ce[rows] = Pk @ r
-        ce -= Me @ plan
-        # the step at which the nominal tip reaches the target depth, if within the horizon
-        depth = (tips - model.surface_point) @ normal
-        g_depth = float(normal @ (g - model.surface_point))
-        reach = np.nonzero(depth[1:] >= g_depth)[0]
-        k_end = int(reach[0]) + 1 if len(reach) else N
-        B = lateral_basis(normal)
-        rows_end = slice(3 * (k_end - 1), 3 * k_end)
-        t, d = tips[k_end], dirs[k_end]
-        nd = float(normal @ d)
-        if len(reach) or nd < 0.1:
-            # the run ends there (or the tip axis is nearly parallel to the surface):
-            # the lateral tip error itself is the targeting error
-            hit = g - t
-            M_hit = B @ (-T[rows_end])
+        nominal = self.nominal(model)
+        z0 = nominal.copy() if self.plan is None else self.plan
+        lin = self.linearise(model, z0, offset_at)
+        tips, dirs, T, D = lin.tips, lin.dirs, lin.T, lin.D
+        times = dt * np.arange(N + 1)
+        # the tissue translation along the horizon (forecast, or held) and what moves with it
+        o_ref = np.asarray(stretch_offset_m if stretch_offset_m is not None else model.tissue_offset, float)
+        if offset_at is not None:
+            o_now = np.asarray(offset_at(0.0), float)
+            shifts = np.array([offset_at(t) for t in times]) - o_now
         else:
-            # where the tip axis crosses the target depth after the horizon (lateral components)
-            lam = float(normal @ (g - t)) / nd
-            Q = np.eye(3) - np.outer(d, normal) / nd
-            hit = g - (t + lam * d)
-            M_hit = B @ (-Q @ T[rows_end] - lam * Q @ D[rows_end])
-        c_hit = B @ hit - M_hit @ plan
+            shifts = np.zeros((N + 1, 3))
+        g0 = np.asarray(target_m, float)
+        goals = g0 + shifts if self.target_moves else np.broadcast_to(g0, (N + 1, 3))
+
+        # transversal distance e_k = (I - d dᵀ)(g - t): e ≈ ē + Me δz, steps 1..N
+        d, r = dirs[1:], goals[1:] - tips[1:]
+        Pk = np.eye(3) - d[:, :, None] * d[:, None, :]
+        Ed = -np.einsum("ki,ki->k", d, r)[:, None, None] * np.eye(3) - d[:, :, None] * r[:, None, :]
+        Me = -np.einsum("kij,kjn->kin", Pk, T) + np.einsum("kij,kjn->kin", Ed, D)
+        ce = np.einsum("kij,kj->ki", Pk, r) - Me @ z0
+        # free arrival: the tip axis's crossing of the target depth from the last step above it
+        depth = (tips - model.surface_point) @ normal
+        g_depth = (goals - model.surface_point) @ normal
+        below = np.nonzero(depth[1:] >= g_depth[1:])[0]
+        k_c = int(below[0]) if len(below) else N  # the last step above the target depth (0 .. N)
+        stage = np.arange(1, N + 1) <= max(k_c, 1)  # no tracking cost once past the target depth
+        hit, M_hit = self._crossing(k_c, lin, goals, normal, Bl, offset_at, dt)
+        c_hit = Bl @ hit - M_hit @ z0
 
         w_e = 1.0 / s.axis_error_scale_m ** 2
-        stage = np.repeat(np.arange(1, N + 1) <= k_end, 3)  # no tracking cost once past the target depth
-        P = w_e * Me[stage].T @ Me[stage]
-        q = w_e * Me[stage].T @ ce[stage]
-        P += s.terminal_weight * w_e * M_hit.T @ M_hit
-        q += s.terminal_weight * w_e * M_hit.T @ c_hit
-        # effort (deviation from nominal insertion) and smoothness (from the robot's velocity)
-        W, Dm = self._W, self._Dm
-        P += self._P_effort
-        q -= s.effort_weight * W * nominal
-        P += self._P_smooth
+        # each step's transversal distance weighs in proportion to the depth it advances (a cost per unit of
+        # insertion, not per unit of time: summed over the steps before the crossing, a cost per unit of time
+        # would pay the plan for arriving early)
+        w_k = np.sqrt(np.clip(lin.speeds, 0.0, None) / s.insertion_speed_m_s)[stage]
+        Me_s, ce_s = (Me[stage] * w_k[:, None, None]).reshape(-1, n), (ce[stage] * w_k[:, None]).ravel()
+        P = np.zeros((nx, nx))
+        q = np.zeros(nx)
+        w_s = s.stage_weight
+        P[:n, :n] = w_e * (w_s * Me_s.T @ Me_s + s.terminal_weight * M_hit.T @ M_hit)
+        q[:n] = w_e * (w_s * Me_s.T @ ce_s + s.terminal_weight * M_hit.T @ c_hit)
+        # effort: deviation from nominal insertion (the insertion speed itself weighs insertion_weight),
+        # per block in proportion to its length; and the roll rate about the shaft, weakly toward the
+        # reactive law's
+        ddT = np.outer(d_b, d_b)
+        Wb = np.zeros((6, 6))
+        Wb[:3, :3] = self._w_u[0] * (s.effort_weight * (np.eye(3) - ddT) + s.insertion_weight * ddT)
+        Wb[3:, 3:] = self._w_u[3] * (s.effort_weight * np.eye(3) + s.roll_weight * ddT)
+        P_eff = self._block_diagonal(Wb)
+        P[:n, :n] += P_eff + self._P_smooth
         u_prev = np.zeros(n)
         u_prev[:6] = robot_velocity
-        q -= s.smoothness_weight * Dm.T @ (W * u_prev)
-        # bevel orientation: roll rate about the shaft toward the reactive law's
-        roll_des = self.fallback.roll_rate(model, g)
-        sel = np.zeros((N, n))
-        for k in range(N):
-            sel[k, 6 * k + 3: 6 * k + 6] = d_b
-        w_r = s.roll_weight / s.rate_scale_rad_s ** 2
-        P += w_r * sel.T @ sel
-        q -= w_r * sel.T @ np.full(N, roll_des)
+        roll_des = self.fallback.roll_rate(model, g0) if s.roll_weight > 0 else 0.0
+        ref = nominal.reshape(-1, 6)
+        q_eff = (self._lengths[:, None] * (ref @ Wb)).ravel()
+        q_eff.reshape(-1, 6)[:, 3:] += self._lengths[:, None] * (self._w_u[3] * s.roll_weight * roll_des * d_b)
+        q[:n] += -q_eff - s.smoothness_weight * self._Dm.T @ (self._w_tiled * u_prev)
 
-        # constraints (the velocity and acceleration rows are the same every step)
-        A = self._A0.copy()
-        lo = np.zeros(self._rows)
-        hi = np.zeros(self._rows)
-        lo[:n], hi[:n] = self._v_lo, self._v_hi
-        da = self._da
-        lo[n: 2 * n], hi[n: 2 * n] = -da + u_prev, da + u_prev
-        for k in range(N):
-            A[2 * n + k, 6 * k: 6 * k + 3] = d_b
-        lo[2 * n: 2 * n + N], hi[2 * n: 2 * n + N] = s.min_insertion_speed_m_s, s.max_insertion_speed_m_s
-        r0 = 2 * n + N
-        if model.state.inserted_length_m > 1e-4 and model.cut_path.count > 1:
+        # constraints
+        A, lo, hi = self._A0.copy(), self._lo0.copy(), self._hi0.copy()
+        r = self._r_acc
+        lo[r: r + n], hi[r: r + n] = u_prev - self._da, u_prev + self._da
+        A[self._r_ins + np.arange(B)[:, None], 6 * np.arange(B)[:, None] + np.arange(3)] = d_b
+        # lateral speed, tilt and roll rates (base frame): within the settings' bounds and a trust region around
+        # the plan the linearisation is taken along
+        Rt = model.rotation.T  # rows: the base's x, y, z axes (world)
+        r = self._r_tr
+        for b in range(B):
+            A[r + 5 * b: r + 5 * b + 2, 6 * b: 6 * b + 3] = Rt[:2]
+            A[r + 5 * b + 2: r + 5 * b + 5, 6 * b + 3: 6 * b + 6] = Rt
+        zb = z0.reshape(B, 2, 3)
+        ref = np.concatenate([zb[:, 0] @ Rt[:2].T, zb[:, 1] @ Rt.T], axis=1).ravel()  # the rows' order
+        lo[r: r + 5 * B] = np.maximum(ref - self._trust, -self._rate_bound)
+        hi[r: r + 5 * B] = np.minimum(ref + self._trust, self._rate_bound)
+        inserted = model.state.inserted_length_m > 1e-4 and model.cut_path.count > 1
+        obs_depth = self._obstacle_depth(model, o_ref, correction_m, obstacle_m)
+        if inserted:
             depths = station_depths(model, s.stretch_stations)
-            O = _OCTAGON @ B  # four directions in the lateral plane, 45° apart
-            o = stretch_offset_m
-            now = (stretch_vectors(model, depths, None, o) @ O.T).ravel()  # (4k,)
-            if self._Js is None or self._Js_age >= s.stretch_jacobian_every:
-                self._Js = np.einsum("ij,kjl->kil", O, stretch_jacobian(model, depths, tissue_offset=o)
-                                     ).reshape(-1, 6)  # (4k, 6)
-                self._Js_age = 0
-            self._Js_age += 1
-            Js = self._Js
-            # |o·r| <= b cos(22.5°) in four directions: an octagon inside the circle of radius b;
-            # where the stretch is already beyond it, it may not grow
-            bound = np.maximum(s.stretch_bound_m * math.cos(math.pi / 8), np.abs(now))
-            m_st = len(now)
-            for j in range(N):  # stretch after step k depends on u_0 .. u_k
-                A[r0 + m_st * j: r0 + m_st * N, 6 * j: 6 * j + 6] = np.tile(Js * dt, (N - j, 1))
-            lo[r0:], hi[r0:] = np.tile(-bound - now, N), np.tile(bound - now, N)
-        else:
-            lo[r0:], hi[r0:] = -np.inf, np.inf
-        predicted = float(np.linalg.norm(hit))
+            obs_station = obs_depth is not None and model.state.inserted_length_m > obs_depth[1] + 1e-4
+            all_depths = np.r_[depths, obs_depth[1]] if obs_station else depths
+            self._stretch_rows(model, A, lo, hi, all_depths, len(depths), stretch_offset_m, Bl, dt)
+        if self.obstacle is not None:
+            P[n, n] = s.obstacle_weight * w_e
+            self._obstacle_rows(model, lin, A, lo, z0, goals, shifts, obs_depth, Bl,
+                                inserted and obs_depth is not None
+                                and model.state.inserted_length_m > obs_depth[1] + 1e-4, stretch_offset_m, dt)
+        predicted = float(np.linalg.norm(Bl @ hit))
         return QPData(0.5 * (P + P.T), q, A, lo, hi), predicted
+
+    def _crossing(self, k_c: int, lin: Linearisation, goals: np.ndarray, normal: np.ndarray, Bl: np.ndarray,
+                  offset_at, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The lateral error where the tip axis from step ``k_c`` crosses the target depth, and its Jacobian
+        (2, 6 B) in z (the forecast target's motion over the shifted arrival time included)."""
+        n = self._n
+        t, d = lin.tips[k_c], lin.dirs[k_c]
+        Tk = lin.T[k_c - 1] if k_c else np.zeros((3, n))
+        Dk = lin.D[k_c - 1] if k_c else np.zeros((3, n))
+        nd = float(normal @ d)
+        g = goals[k_c]
+        if k_c == 0 or nd < 0.1:
+            # within one step of the target depth (or the axis is nearly parallel to the surface): the lateral
+            # tip error after the first step is the targeting error
+            k = max(k_c, 1)
+            return goals[k] - lin.tips[k], Bl @ (-lin.T[k - 1])
+        lam = float(normal @ (g - t)) / nd
+        Q = np.eye(3) - np.outer(d, normal) / nd
+        hit = g - (t + lam * d)
+        M = -Q @ Tk - lam * Q @ Dk
+        if self.target_moves and offset_at is not None:
+            speed = max(abs(float(lin.speeds[min(k_c, len(lin.speeds) - 1)])), 1e-6)
+            t_cross = k_c * dt + lam / speed
+            g_rate = (np.asarray(offset_at(t_cross + FORECAST_DIFF_S), float)
+                      - np.asarray(offset_at(t_cross - FORECAST_DIFF_S), float)) / (2 * FORECAST_DIFF_S)
+            dlam = -(normal @ Tk) / nd - lam * (normal @ Dk) / nd  # d(crossing distance)/dz
+            hit = hit + Q @ g_rate * (t_cross - k_c * dt)  # the target where it is at the crossing
+            M = M + np.outer(Q @ g_rate, dlam / speed)
+        return hit, Bl @ M
+
+    def _stretch_rows(self, model, A, lo, hi, depths, k_stretch: int, stretch_offset_m, Bl, dt) -> None:
+        """The stretch rows after every block (octagon), and the stretch Jacobian at ``depths`` (the stations,
+        then the obstacle's depth if the tip is past it) kept for the obstacle's shaft rows."""
+        s, h = self.settings, self.horizon
+        o = stretch_offset_m
+        O = _OCTAGON @ Bl  # four directions in the lateral plane, 45° apart
+        self._now = stretch_vectors(model, depths, None, o)
+        if self._Js is None or self._Js_age >= s.stretch_jacobian_every or len(self._Js) != len(depths):
+            self._Js = stretch_jacobian(model, depths, tissue_offset=o)
+            self._Js_age = 0
+        self._Js_age += 1
+        now = (self._now[:k_stretch] @ O.T).ravel()  # (4k,)
+        Js = np.einsum("ij,kjl->kil", O, self._Js[:k_stretch]).reshape(-1, 6)  # (4k, 6)
+        # |o·r| <= b cos(22.5°) in four directions: an octagon inside the circle of radius b;
+        # where the stretch is already beyond it, it may not grow
+        bound = np.maximum((s.stretch_bound_m - s.stretch_margin_m) * math.cos(math.pi / 8), np.abs(now))
+        m_st = len(now)
+        r = self._r_st
+        B = len(h.blocks)
+        A[r: r + m_st * B, : self._n] = ((self._L * dt)[:, None, :, None] * Js[None, :, None, :]).reshape(m_st * B, -1)
+        lo[r: r + m_st * len(h.blocks)] = np.tile(-bound - now, len(h.blocks))
+        hi[r: r + m_st * len(h.blocks)] = np.tile(bound - now, len(h.blocks))
+
+    def _obstacle_depth(self, model, o_ref, correction_m, obstacle_m) -> tuple[np.ndarray, float] | None:
+        """The obstacle's centre now in the model's frame (m, world) and its depth below the surface, m: as measured
+        (``obstacle_m``), or else its centre at rest moved by the tissue translation ``o_ref``; minus the tip
+        correction."""
+        if self.obstacle is None:
+            return None
+        c = np.asarray(obstacle_m, float) if obstacle_m is not None else np.asarray(self.obstacle.centre_m) + o_ref
+        if correction_m is not None:
+            c = c - np.asarray(correction_m, float)
+        return c, float(model.surface_normal @ (c - (model.surface_point)))
+
+    def _obstacle_rows(self, model, lin: Linearisation, A, lo, z0, goals, shifts, obs_depth, Bl,
+                       shaft: bool, stretch_offset_m, dt) -> None:
+        """The obstacle's rows (:mod:`mpc_needle.control.obstacle`), each ``a·z + slack >= b``."""
+        s, h = self.settings, self.horizon
+        N, n = h.steps, self._n
+        normal = model.surface_normal
+        c0, c_depth = obs_depth
+        R = self.obstacle.keep_out_m(0.5 * model.needle.outer_diameter_m, s.obstacle_margin_m)
+        centres = c0 + shifts  # the obstacle moves with the forecast tissue translation
+        tips = lin.tips
+        depth = (tips - model.surface_point) @ normal
+        margin = 0.5 * np.abs(lin.speeds) * dt  # the nominal depth of a step is uncertain by this much
+        gap = depth[1:] - (centres[1:] - model.surface_point) @ normal
+        near = np.abs(gap) < R + margin
+        # the axis at the horizon's end, continued to the obstacle's depth while the tip is above it
+        t, d = tips[N], lin.dirs[N]
+        nd = float(normal @ d)
+        ahead = bool(gap[-1] < -R) and nd > 0.1
+        if ahead:
+            lam = float(normal @ (centres[N] - t)) / nd
+            Q = np.eye(3) - np.outer(d, normal) / nd
+            p_axis = t + lam * d
+            M_axis = Q @ lin.T[N - 1] + lam * Q @ lin.D[N - 1]
+        if self._side is None and (near.any() or ahead or shaft):
+            if near.any():  # the nominal tip where its depth is closest to the obstacle's
+                k = int(np.argmin(np.abs(gap)))
+                closest = tips[k + 1] - centres[k + 1]
+            elif ahead:
+                closest = p_axis - centres[N]
+            else:
+                closest = tips[0] - c0
+            self._side = choose_side(Bl.T @ (Bl @ closest), Bl.T @ (Bl @ (goals[0] - c0)), R, Bl[0])
+        if self._side is None:
+            return
+        a_side = self._side @ Bl.T @ Bl  # the side, in the lateral plane (world)
+        r = self._r_ob
+        need = required_lateral(R, np.maximum(np.abs(gap) - margin, 0.0))
+        for k in np.nonzero(near)[0]:
+            a = a_side @ lin.T[k]
+            A[r + k, :n] = a
+            lo[r + k] = need[k] - a_side @ (tips[k + 1] - centres[k + 1]) + a @ z0
+        if ahead:
+            a = a_side @ M_axis
+            A[r + N, :n] = a
+            lo[r + N] = R - a_side @ (p_axis - centres[N]) + a @ z0
+        if shaft:  # the needle at the obstacle's depth, after every block (the stretch Jacobian's last station)
+            point = model.rest_path_world(np.array([c_depth]))[0] + self._now[-1]
+            if stretch_offset_m is not None:
+                point = point + (np.asarray(stretch_offset_m, float) - model.tissue_offset)
+            a = a_side @ self._Js[-1]  # (6,)
+            rows = slice(r + N + 1, r + N + 1 + len(h.blocks))
+            A[rows, :n] = ((self._L * dt)[:, :, None] * a).reshape(len(h.blocks), -1)
+            lo[rows] = R - a_side @ (point - c0)
 
     def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
              offset_at: Callable[[float], np.ndarray] | None = None,
-             stretch_offset_m: np.ndarray | None = None) -> StepRecord:
+             stretch_offset_m: np.ndarray | None = None,
+             correction_m: np.ndarray | None = None, obstacle_m: np.ndarray | None = None) -> StepRecord:
         """Plan and return the first command; falls back to the reactive law if the QP is not solved.
 
         ``stretch_offset_m`` (m, world): the tissue translation at which the stretch rows are evaluated
         (the :class:`~mpc_needle.control.protocol.Controller` protocol); None: the model's own.
+        ``correction_m`` (m, world): the visual tip correction already subtracted from ``target_m``; the
+        obstacle is shifted by it too (None: none).  ``obstacle_m`` (m, world): the obstacle's centre as last
+        measured (None: its centre at rest moved by the tissue translation).
 
         Only OSQP's "solved" is accepted.  Every other status falls back to the
         reactive command (a stop if that fails too), recorded as
@@ -374,27 +589,28 @@ class PredictiveController:
         only within OSQP's relaxed tolerances) is not accepted either: its
         acceleration and stretch rows may be violated by more than the
         tolerance the plan relies on, while the reactive command, behind the
-        run's stretch guard, is a known safe step (it happens in 2 of ~1270
-        steps of the default run).  The record's ``stretch_limited`` tells
-        whether a stretch constraint is active in the plan.
+        run's stretch guard, is a known safe step.  The record's
+        ``stretch_limited`` tells whether a stretch constraint is active in the plan.
         """
         t0 = time.perf_counter()
         s = self.settings
         try:
-            qp, predicted = self.build_qp(model, target_m, robot_velocity, offset_at, stretch_offset_m)
+            qp, predicted = self.build_qp(model, target_m, robot_velocity, offset_at, stretch_offset_m, correction_m,
+                                          obstacle_m)
         except (FloatingPointError, ValueError, ZeroDivisionError, RuntimeError, np.linalg.LinAlgError) as exc:
             self.plan = None
             return self._fallback(model, target_m, f"fallback: linearisation failed ({exc})", 0, 0.0, t0, math.nan)
         self.last_qp = qp
-        # solve in scaled variables z = u / S (S: the speed and rate scales), so that z is O(1)
+        # solve in scaled variables x / S (S: the speed and rate scales, the slack's), so that they are O(1)
         S = self._S
         Px = (qp.P * np.outer(S, S))[self._P_idx]
         Ax = (qp.A * S)[self._A_idx]
         qz = qp.q * S
         if not (np.all(np.isfinite(Px)) and np.all(np.isfinite(Ax)) and np.all(np.isfinite(qz))):
             return self._fallback(model, target_m, "fallback: non-finite QP data", 0, 0.0, t0, predicted)
-        lo = np.where(np.isfinite(qp.lower), qp.lower, -osqp.constant("OSQP_INFTY"))
-        hi = np.where(np.isfinite(qp.upper), qp.upper, osqp.constant("OSQP_INFTY"))
+        inf = self._inf
+        lo = np.where(np.isfinite(qp.lower), qp.lower, -inf)
+        hi = np.where(np.isfinite(qp.upper), qp.upper, inf)
         try:
             if self.solver is None:
                 solver = osqp.OSQP()
@@ -403,13 +619,20 @@ class PredictiveController:
                 A0 = self._A_pattern.copy()
                 A0.data = Ax
                 solver.setup(P=P0, q=qz, A=A0, l=lo, u=hi, verbose=False, eps_abs=s.eps_abs, eps_rel=s.eps_rel,
-                             max_iter=s.max_iter, warm_starting=True, polishing=False)
+                             max_iter=s.max_iter, warm_starting=True, polishing=False, eps_prim_inf=1e-7)
                 self.solver = solver
             else:
                 self.solver.update(Px=Px, Ax=Ax, q=qz, l=lo, u=hi)
                 if self.plan is not None:
-                    self.solver.warm_start(x=self.plan / S)
+                    self.solver.warm_start(x=np.r_[self.plan, np.zeros(self._nx - self._n)] / S)
             res = self.solver.solve(raise_error=False)  # the status is checked below
+            if str(res.info.status).startswith("primal infeasible"):
+                # the trust region can conflict with the stretch rows (a forced insertion growing the stretch that
+                # the lateral motion the region allows cannot relieve): solve once more without it
+                r, m = self._r_tr, 5 * len(self.horizon.blocks)
+                lo[r: r + m], hi[r: r + m] = -self._rate_bound, self._rate_bound
+                self.solver.update(l=lo, u=hi)
+                res = self.solver.solve(raise_error=False)
         except (ValueError, RuntimeError) as exc:
             self.solver, self.plan = None, None  # set up afresh next time
             return self._fallback(model, target_m, f"fallback: OSQP error ({exc})", 0, 0.0, t0, predicted)
@@ -419,22 +642,22 @@ class PredictiveController:
         if status != "solved" or res.x is None or not np.all(np.isfinite(res.x)):
             self.plan = None
             return self._fallback(model, target_m, f"fallback: {status}", iters, solve_ms, t0, predicted)
-        self.plan = np.array(res.x) * S
+        x = np.array(res.x) * S
+        self.plan = x[: self._n]
         return StepRecord(self.plan[:6].copy(), status, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted,
-                          self._stretch_active(qp, self.plan))
+                          self._stretch_active(qp, x))
 
-    def _stretch_active(self, qp: QPData, plan: np.ndarray) -> bool:
-        """Whether a tissue-stretch row of the QP is at its bound in ``plan``.
+    def _stretch_active(self, qp: QPData, x: np.ndarray) -> bool:
+        """Whether a tissue-stretch row of the QP is at its bound in the solution ``x``.
 
         A row counts as active within :data:`STRETCH_ACTIVE_M` of a bound: twice
         OSQP's absolute tolerance (the stretch rows are in metres, not scaled,
         and OSQP meets each row to about eps_abs = 1e-5 m).
         """
-        s = self.settings
-        r0 = 2 * self._n + s.horizon_steps
-        lo, hi = qp.lower[r0:], qp.upper[r0:]
-        Au = qp.A[r0:] @ plan
-        gap = np.minimum(np.where(np.isfinite(hi), hi - Au, np.inf), np.where(np.isfinite(lo), Au - lo, np.inf))
+        rows = slice(self._r_st, self._r_ob)
+        lo, hi = qp.lower[rows], qp.upper[rows]
+        Ax = qp.A[rows] @ x
+        gap = np.minimum(np.where(np.isfinite(hi), hi - Ax, np.inf), np.where(np.isfinite(lo), Ax - lo, np.inf))
         return bool(np.any(gap < STRETCH_ACTIVE_M))
 
     def _fallback(self, model, target_m, why, iters, solve_ms, t0, predicted) -> StepRecord:
@@ -445,6 +668,9 @@ class PredictiveController:
         return StepRecord(cmd, why, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted)
 
     def reset(self) -> None:
-        """Forget the plan (the next step starts from nominal insertion) and the cached stretch Jacobian."""
+        """Forget the plan (the next step starts from nominal insertion), the cached stretch Jacobian and
+        bevel effect, and the obstacle's chosen side."""
         self.plan = None
         self._Js = None
+        self._roll = None
+        self._side = None

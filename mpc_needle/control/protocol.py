@@ -55,7 +55,8 @@ class Controller(Protocol):
 
     def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
              offset_at: Callable[[float], np.ndarray] | None = None,
-             stretch_offset_m: np.ndarray | None = None) -> StepRecord:
+             stretch_offset_m: np.ndarray | None = None,
+             correction_m: np.ndarray | None = None, obstacle_m: np.ndarray | None = None) -> StepRecord:
         """One control period.
 
         Parameters
@@ -73,6 +74,11 @@ class Controller(Protocol):
         stretch_offset_m : ndarray, shape (3,), optional
             The tissue translation (m, world) at which a controller with stretch constraints evaluates the
             stretch, or None for the model's own (see :mod:`mpc_needle.estimation.tip_placement`).
+        correction_m : ndarray, shape (3,), optional
+            The visual tip correction (measured minus model tip, m, world) already subtracted from
+            ``target_m``; a controller that plans around an obstacle shifts it by the same amount.
+        obstacle_m : ndarray, shape (3,), optional
+            The obstacle's centre as last measured (m, world), or None (none, or not measured yet).
 
         Returns
         -------

@@ -128,10 +128,11 @@ class ReactiveController:
             return np.zeros(6), True
 
     def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray | None = None,
-             offset_at=None, stretch_offset_m: np.ndarray | None = None) -> StepRecord:
+             offset_at=None, stretch_offset_m: np.ndarray | None = None,
+             correction_m: np.ndarray | None = None, obstacle_m: np.ndarray | None = None) -> StepRecord:
         """One control step (the :class:`~mpc_needle.control.protocol.Controller` call; the robot velocity, the
-        tissue forecast and the stretch reference are unused): a failed command becomes a stop, status
-        "reactive failed: stop"."""
+        tissue forecast, the stretch reference, the tip correction and the obstacle are unused): a failed command
+        becomes a stop, status "reactive failed: stop"."""
         t0 = time.perf_counter()
         V, failed = self.safe_command(model, target_m)
         return StepRecord(V, "reactive failed: stop" if failed else "reactive", 0, 0.0,

@@ -80,7 +80,7 @@ ROWS = [
     ("  the same with 30 Hz and 1 Hz images", "track_experiment_two_rates_s", "s"),
     ("reactive controller step, in a 10 cm run", "reactive_step_ms", "ms"),
     ("  p95", "reactive_step_p95_ms", "ms"),
-    ("predictive step (rollout + QP, N = 10), in a run", "predictive_step_ms", "ms"),
+    ("predictive step (rollout + QP, 13 steps in 6 blocks), in a run", "predictive_step_ms", "ms"),
     ("  p95", "predictive_step_p95_ms", "ms"),
     ("targeting run, 10 cm, MPC + UKF at 1 Hz, 1 kHz ruckig", "target_run_s", "s"),
     ("  the same with reactive control", "reactive_run_s", "s"),

@@ -154,7 +154,13 @@ class ClosedLoop:
         capture plus ``target_rng``'s noise (``target_noise_m`` per coordinate), held until the next.
     target_rng : numpy.random.Generator, optional
     target_noise_m : float
-        Standard deviation of the target's measurement per coordinate, m.
+        Standard deviation of the target's (and the obstacle's) measurement per coordinate, m.
+    obstacle_truth : callable, optional
+        ``t -> true centre (m)`` of an obstacle in the tissue, or None.  It is measured like a moving target
+        (``obstacle_rng``'s noise), and the controller gets the last measurement (:attr:`obstacle_m`).  The
+        UKF's translation is no estimate of it: in a plant that is not the model the filter's translation also
+        absorbs the model's error (2.3 mm in still tissue in the obstacle scenario, seed 0).
+    obstacle_rng : numpy.random.Generator, optional
     """
 
     def __init__(self, base, plant: Phantom, feed: CameraFeed, updater: ModelUpdater, *, period_s: float,
@@ -162,7 +168,7 @@ class ClosedLoop:
                  target_m: np.ndarray | None = None, tip_bias: TipBias | None = None,
                  recorder: Recorder | None = None, supervisor: Supervisor | None = None,
                  plans_at_bound: bool = False, prediction=None, target_truth=None, target_rng=None,
-                 target_noise_m: float = 0.0) -> None:
+                 target_noise_m: float = 0.0, obstacle_truth=None, obstacle_rng=None) -> None:
         if controller is not None and target_m is None:
             raise ValueError("a controlled loop needs a target")
         self.base, self.plant, self.feed, self.updater = base, plant, feed, updater
@@ -178,6 +184,12 @@ class ClosedLoop:
         self._target_capture_s = -np.inf
         if target_truth is not None and target_rng is None:
             raise ValueError("a moving target needs the generator of its measurement noise")
+        if obstacle_truth is not None and obstacle_rng is None:
+            raise ValueError("an obstacle needs the generator of its measurement noise")
+        self.obstacle_truth, self.obstacle_rng = obstacle_truth, obstacle_rng
+        #: The obstacle's centre as last measured, m (world; None before the first frame or without one).
+        self.obstacle_m: np.ndarray | None = None
+        self._obstacle_capture_s = -np.inf
         self.periods = 0
         self.done = False
         self.last_update: ModelUpdate | None = None
@@ -215,6 +227,14 @@ class ClosedLoop:
                 noise = self.target_rng.normal(0.0, self.target_noise_m, 3) if self.target_noise_m > 0 else 0.0
                 self.target_m = self.true_target_m(frame.capture_s) + noise
 
+    def _measure_obstacle(self, frames) -> None:
+        """The obstacle's measurement from the newest arrived frame (by capture time)."""
+        for frame in frames:
+            if frame.capture_s > self._obstacle_capture_s:
+                self._obstacle_capture_s = frame.capture_s
+                noise = self.obstacle_rng.normal(0.0, self.target_noise_m, 3) if self.target_noise_m > 0 else 0.0
+                self.obstacle_m = np.asarray(self.obstacle_truth(frame.capture_s), float) + noise
+
     @property
     def time_s(self) -> float:
         """Time of the current (or next) period, s."""
@@ -233,7 +253,7 @@ class ClosedLoop:
         predicted = self.prediction(t) if self.prediction is not None else None
         # someone uses the frames: the estimator, the tip correction, or a moving target's measurement
         sees = self.updater.active or (self.tip_bias is not None and self.tip_bias.time_constant_s > 0) \
-            or self.target_truth is not None
+            or self.target_truth is not None or self.obstacle_truth is not None
         feed = self.feed.step(t, self.plant, image=image and sees, prediction=predicted)
         p_odo, R_odo = self.plant.odometry(p, R)  # what the robot reports (the true pose without odometry noise)
         update = self.updater.step(t, p_odo, R_odo, feed.arrived, capture=image,
@@ -242,6 +262,8 @@ class ClosedLoop:
             self._update_bias(feed.arrived)
         if self.target_truth is not None:
             self._measure_target(feed.arrived)
+        if self.obstacle_truth is not None:
+            self._measure_obstacle(feed.arrived)
         self.last_feed, self.last_update = feed, update
         self.recorder.record_state(self, feed, update)
         if self.controller is None:
@@ -283,11 +305,12 @@ class ClosedLoop:
 
     def _control(self, t: float) -> ControlStep:
         model = self.model
-        aim = self.target_m - (self.tip_bias.bias_m if self.tip_bias is not None else 0.0)
+        correction = self.tip_bias.bias_m.copy() if self.tip_bias is not None else None
+        aim = self.target_m - (correction if correction is not None else 0.0)
         offset_at = self.updater.offset_forecast(t)
         placed = self.stretch_offset_m
         t0 = time.perf_counter()
-        record = self.controller.step(model, aim, self.base.velocity, offset_at, placed)
+        record = self.controller.step(model, aim, self.base.velocity, offset_at, placed, correction, self.obstacle_m)
         ms = 1e3 * (time.perf_counter() - t0)
         limit = self.guard.step(model, record.command, self.base, placed) if self.guard is not None else None
         command = limit.command if limit is not None else record.command

@@ -24,6 +24,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from ..control.obstacle import Obstacle
 from ..control.predictive import PredictiveController
 from ..control.reactive import ReactiveController
 from ..control.safety_guard import StretchGuard
@@ -146,10 +147,11 @@ def build_targeting_loop(settings: TargetingSettings,
     predictive = s.predictive
     if predictive.stretch_bound_m > s.max_stretch_m:  # the MPC plans within the run's safety bound
         predictive = replace(predictive, stretch_bound_m=s.max_stretch_m)
-    controller = PredictiveController(robot_params, predictive, fallback=reactive) \
-        if s.controller == "predictive" else reactive
+    centre = s.obstacle_centre(surface_point, normal)  # known in the model's frame, like the target
+    obstacle = Obstacle(tuple(centre), s.obstacle_radius_m, s.obstacle_clearance_m) if centre is not None else None
+    controller = PredictiveController(robot_params, predictive, fallback=reactive, obstacle=obstacle,
+                                      target_moves=s.target_moves) if s.controller == "predictive" else reactive
     guard = StretchGuard(s.max_stretch_m, 1.0 / s.control_rate_hz)
-    centre = s.obstacle_centre(surface_point, normal)
     recorder = TargetingRecorder(guard, target, surface_point, normal,
                                  (centre, s.obstacle_radius_m) if centre is not None else None)
     supervisor = TargetingSupervisor(s, recorder)
@@ -161,7 +163,9 @@ def build_targeting_loop(settings: TargetingSettings,
                       prediction=(lambda t: predicted_needle(updater, t)) if pipeline is not None else None,
                       target_truth=(lambda t: plant.displace(target, t)) if s.target_moves else None,
                       target_rng=stream("target-camera", s.seed) if s.target_moves else None,
-                      target_noise_m=s.tracker.noise_std_m)
+                      target_noise_m=s.tracker.noise_std_m,
+                      obstacle_truth=(lambda t: plant.displace(centre, t)) if centre is not None else None,
+                      obstacle_rng=stream("obstacle-camera", s.seed) if centre is not None else None)
     return loop, supervisor, recorder
 
 

@@ -774,7 +774,7 @@ class NeedleModel:
             raise FloatingPointError("tip Jacobian has non-finite values")
         return self._jac.reshape(6, 6).copy()
 
-    def rollout(self, plan: np.ndarray, dt_s: float, offsets_m: np.ndarray | None = None
+    def rollout(self, plan: np.ndarray, dt_s: float | np.ndarray, offsets_m: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Drive the model along a plan of base screws and return the tip, its direction and its Jacobian
         at every step; the model is left as it was.
@@ -783,8 +783,8 @@ class NeedleModel:
         ----------
         plan : array_like, shape (N, 6) or (6 N,)
             Base velocity screws (v, ω) held for ``dt_s`` each, m/s and rad/s (world frame, ω about the base).
-        dt_s : float
-            Duration of a step, s.
+        dt_s : float or array_like, shape (N,)
+            Duration of each step (one for all, or one per step), s.
         offsets_m : array_like, shape (N, 3), optional
             The tissue translation after each step, m (None: unchanged).
 
@@ -798,17 +798,26 @@ class NeedleModel:
         Notes
         -----
         The pose after step k is p + v dt and exp([ω dt]×) R; each step is an :meth:`update` (it cuts).
-        With the compiled kernel the updates and Jacobians are one call.
+        With the compiled kernel the updates and Jacobians are one call (:meth:`rollout_poses`).
         """
         u = np.asarray(plan, dtype=float).reshape(-1, 6)
         N = len(u)
-        offs = None if offsets_m is None else np.ascontiguousarray(offsets_m, dtype=float).reshape(N, 3)
+        dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (N,))
         poses = np.empty((N, 12))
         p, R = self.position, self.rotation
         for k in range(N):
-            p = p + u[k, :3] * dt_s
-            R = exp_so3(u[k, 3:] * dt_s) @ R
+            p = p + u[k, :3] * dt[k]
+            R = exp_so3(u[k, 3:] * dt[k]) @ R
             poses[k, :3], poses[k, 3:] = p, R.reshape(9)
+        return self.rollout_poses(poses, offsets_m)
+
+    def rollout_poses(self, poses: np.ndarray, offsets_m: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`rollout` through given base poses: row k is the position (m) and the row-major rotation
+        after step k, shape (N, 12); the model is left as it was.  Returns as :meth:`rollout`."""
+        poses = np.ascontiguousarray(poses, dtype=float)
+        N = len(poses)
+        offs = None if offsets_m is None else np.ascontiguousarray(offsets_m, dtype=float).reshape(N, 3)
         tips, dirs, jacs = np.empty((N + 1, 3)), np.empty((N + 1, 3)), np.empty((N, 6, 6))
         snap = self.snapshot()
         try:

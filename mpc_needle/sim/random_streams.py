@@ -33,6 +33,7 @@ STREAMS: dict[str, int] = {
     "plant-errors": 0x9D5,       # plant effects: needle parameter and registration errors
     "odometry": 0x0D0,           # odometry noise on the reported base pose
     "target-camera": 0x7A6,      # the measured position of a target that moves with the tissue
+    "obstacle-camera": 0x7A7,    # the measured centre of an obstacle in the tissue
 }
 
 

@@ -1,10 +1,12 @@
 """The MPC: its QP against an independent KKT solve, safe fallback from an infeasible QP, the linearised
-tip against a perturbed rollout, and the constraint matrix's fixed sparsity pattern."""
+tip (bevel roll included) against a perturbed rollout, and the constraint matrix's fixed sparsity pattern."""
 
 import numpy as np
 import osqp
+import pytest
 import scipy.sparse as sps
 
+from mpc_needle.control.horizon import rollout
 from mpc_needle.control.predictive import PredictiveController, PredictiveSettings
 from mpc_needle.control.reactive import ReactiveController
 from mpc_needle.model.robot_params import RobotParams, load_robot
@@ -72,28 +74,47 @@ def test_infeasible_qp_falls_back_safely(inserted):
     np.testing.assert_allclose(step.command, ReactiveController().command(inserted, TARGET), atol=1e-15)
 
 
-def test_linearised_tip_matches_a_perturbed_rollout(inserted):
-    """T, D against central differences of the rollout itself (the model solved along plan ± ε δu)."""
-    ctrl = PredictiveController(load_robot("needle-holder-6dof"))
-    N = ctrl.settings.horizon_steps
-    d_b = inserted.rotation[:, 2]
-    plan = np.tile(np.r_[2e-3 * d_b, 0.0, 0.0, 0.0], N)
-    rng = np.random.default_rng(0)
-    # translations and tilts; a roll of the bevel is not captured by the linearisation (documented:
-    # off by ~70 % over the horizon), the MPC steers the roll with the reactive law's rate
-    du = rng.normal(size=6 * N) * np.tile([2e-4, 2e-4, 2e-4, 0.02, 0.02, 0.0], N)
-    tips, dirs, T, D = ctrl.linearise(inserted, plan)
-    # a large step: the rollout freezes cut nodes at discrete depths, which makes tiny
-    # differences noisy; ε = 0.1 (0.02 mm/s, 2 mrad/s) stays in the linear range
-    eps = 0.1
-    tp, dp, _, _ = ctrl.linearise(inserted, plan + eps * du)
-    tm, dm, _, _ = ctrl.linearise(inserted, plan - eps * du)
+def _relative_errors(ctrl, model, du, eps=0.1):
+    """Relative error of the linearised tip and direction response to the blocked plan change ``du``, against
+    central differences of the rollout itself (the model solved along z ± ε du)."""
+    z = ctrl.nominal(model)
+    lin = ctrl.linearise(model, z)
+    T, D = np.concatenate(lin.T), np.concatenate(lin.D)
+    tp, dp, _ = rollout(model, ctrl.horizon, z + eps * du)
+    tm, dm, _ = rollout(model, ctrl.horizon, z - eps * du)
     fd_t = ((tp - tm)[1:] / (2 * eps)).ravel()
     fd_d = ((dp - dm)[1:] / (2 * eps)).ravel()
-    # what is left is the propagation's own approximation (the tissue's reaction to a changed
-    # direction is not in it): measured 3 % and 1 %; within 5 % of the response
-    assert np.linalg.norm(T @ du - fd_t) < 0.05 * np.linalg.norm(fd_t)
-    assert np.linalg.norm(D @ du - fd_d) < 0.05 * np.linalg.norm(fd_d)
+    return (np.linalg.norm(T @ du - fd_t) / np.linalg.norm(fd_t),
+            np.linalg.norm(D @ du - fd_d) / np.linalg.norm(fd_d))
+
+
+@pytest.mark.parametrize("scales", [(2e-4, 2e-4, 2e-4, 0.02, 0.02, 0.0), (0.0, 0.0, 0.0, 0.0, 0.0, 0.1),
+                                    (2e-4, 2e-4, 2e-4, 0.02, 0.02, 0.1)], ids=["translate-tilt", "roll", "all"])
+def test_linearised_tip_matches_a_perturbed_rollout(inserted, scales):
+    """T, D against the rollout, for translations and tilts, for a roll of the bevel, and for both.
+
+    ε = 0.1 (0.02 mm/s, 2 mrad/s, 10 mrad/s of roll): the rollout freezes cut nodes at discrete depths, which makes
+    tiny differences noisy; ε = 0.3 gives the same errors to 1e-3, so this is the linear range.  What is left is the
+    propagation's own approximation (the tissue's reaction to a changed direction and to a rolled bevel is not in
+    it): measured over draws 0-3, tip and direction, 2.4-6.5 % and 0.6-2.5 % (translate-tilt), 4.4-8.4 % and
+    4.2-8.4 % (roll), 2.3-6.5 % and 0.6-2.5 % (all); this draw (0) within 10 % of the response.
+    """
+    ctrl = PredictiveController(load_robot("needle-holder-6dof"))
+    B = len(ctrl.horizon.blocks)
+    du = np.random.default_rng(0).normal(size=6 * B) * np.tile(scales, B)  # the base's shaft is world z here
+    err_t, err_d = _relative_errors(ctrl, inserted, du)
+    assert err_t < 0.10 and err_d < 0.10
+
+
+def test_the_bevel_state_is_what_captures_a_roll(inserted):
+    """Without the bevel's roll as a state, a roll acts through the instantaneous Jacobians only: measured 79-101 %
+    off over the horizon in draws 0-3 (the bevel's effect accumulates with insertion); with it 4-8 % (previous
+    test).  Asserted: more than 50 % off."""
+    ctrl = PredictiveController(load_robot("needle-holder-6dof"), PredictiveSettings(bevel_state=False))
+    B = len(ctrl.horizon.blocks)
+    du = np.random.default_rng(0).normal(size=6 * B) * np.tile([0.0, 0.0, 0.0, 0.0, 0.0, 0.1], B)
+    err_t, err_d = _relative_errors(ctrl, inserted, du)
+    assert err_t > 0.5 and err_d > 0.5
 
 
 def test_constraint_matrix_fits_the_fixed_sparsity_pattern(inserted):

@@ -2,6 +2,7 @@
 falls back to the reactive command, and a failing reactive fallback stops."""
 
 import math
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -45,10 +46,10 @@ def test_nan_in_the_linearisation_falls_back(inserted, monkeypatch):
     real = ctrl.linearise
 
     def poisoned(*args, **kw):
-        tips, dirs, T, D = real(*args, **kw)
-        T = T.copy()
-        T[4, 7] = math.nan  # one sensitivity of the tip to the plan
-        return tips, dirs, T, D
+        lin = real(*args, **kw)
+        T = lin.T.copy()
+        T[4, 1, 7] = math.nan  # one sensitivity of the tip to the plan
+        return replace(lin, T=T)
 
     monkeypatch.setattr(ctrl, "linearise", poisoned)
     _assert_reactive(ctrl.step(inserted, TARGET, V0), inserted, "fallback: non-finite QP data")
@@ -72,13 +73,13 @@ def test_nonfinite_jacobian_stops_when_the_reactive_fallback_fails_too(inserted,
     # a Jacobian with a NaN that slips past the model's own check: the QP data is non-finite, and the
     # reactive law's least squares fails on it too
     monkeypatch.setattr(inserted, "tip_jacobian", lambda: np.full((6, 6), math.nan))
-    real_rollout = inserted.rollout
+    real_rollout = inserted.rollout_poses
 
     def nan_rollout(*args, **kw):  # the rollout's Jacobians (one kernel call with the compiled model) too
         tips, dirs, jacs = real_rollout(*args, **kw)
         return tips, dirs, np.full_like(jacs, math.nan)
 
-    monkeypatch.setattr(inserted, "rollout", nan_rollout)
+    monkeypatch.setattr(inserted, "rollout_poses", nan_rollout)
     step = ctrl.step(inserted, TARGET, V0)
     assert step.status == "fallback: non-finite QP data; reactive failed: stop"
     np.testing.assert_array_equal(step.command, np.zeros(6))
@@ -89,7 +90,7 @@ def test_nonfinite_jacobian_stops_when_the_reactive_fallback_fails_too(inserted,
         raise FloatingPointError("tip Jacobian has non-finite values")  # the model's own check
 
     monkeypatch.setattr(inserted, "tip_jacobian", raising)
-    monkeypatch.setattr(inserted, "rollout", lambda *args, **kw: raising())  # its Jacobians are checked too
+    monkeypatch.setattr(inserted, "rollout_poses", lambda *args, **kw: raising())  # its Jacobians are checked too
     step = ctrl.step(inserted, TARGET, V0)
     assert step.status == ("fallback: linearisation failed (tip Jacobian has non-finite values); "
                            "reactive failed: stop")

@@ -1,6 +1,7 @@
 """Closed-loop targeting in still tissue (the paper's scenario, both controllers) and the ``target`` command line."""
 
 import json
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -191,6 +192,28 @@ def test_obstacle_clearance_is_counted_along_the_inserted_needle(tracking_functi
     assert far["clearance_violation_steps"] == 0
     none = run_targeting(base, functions=tracking_functions).summary()
     assert none["min_obstacle_clearance_mm"] is None and none["clearance_violation_steps"] is None
+
+
+def test_the_predictive_controller_plans_around_the_obstacle_the_reactive_law_crosses(tracking_functions):
+    """The obstacle of the previous test, on the reactive law's path (the reactive law crosses it: closest -0.75 mm,
+    248 periods inside the required 0.5 mm): the MPC, told of it, keeps the needle out along its whole inserted
+    length.  Measured: closest 0.497 mm (3 periods 3 µm inside the required clearance); asserted: at least 0.45 mm
+    (the plan keeps 0.2 mm more than required, less the model's tip error) and no more than a twentieth of the
+    reactive law's violations.  It then misses this short run's target (1.4 mm, not asserted): passing on the
+    target's side puts the tip 2.55 mm off-axis at 1.5 cm, beyond the 2 mm target 1.5 cm further.  The loop
+    measures the obstacle's centre in each frame like a moving target: within 5 σ of the tracker's noise of the
+    truth (still tissue: the centre at rest)."""
+    from mpc_needle.experiments.targeting import build_targeting_loop
+
+    s = replace(SHORT, controller="predictive", obstacle_radius_m=5e-4, obstacle_depth_m=0.015,
+                obstacle_lateral_m=1e-3)
+    r = run_targeting(s, functions=tracking_functions).summary()
+    assert r["min_obstacle_clearance_mm"] >= 0.45 and r["clearance_violation_steps"] <= 248 // 20
+    loop, _, _ = build_targeting_loop(s, tracking_functions)
+    for _ in range(3):
+        loop.step()
+    centre = s.obstacle_centre(loop.plant.surface_point, loop.plant.surface_normal)
+    assert np.linalg.norm(loop.obstacle_m - centre) < 5 * math.sqrt(3) * s.tracker.noise_std_m
 
 
 def test_a_frame_without_points_records_no_measured_tip(tracking_functions):

@@ -42,11 +42,11 @@ def test_run_counts_each_fallback(tracking_functions, monkeypatch):
     calls = []
 
     def poisoned(self, *args, **kw):
-        tips, dirs, T, D = real(self, *args, **kw)
+        lin = real(self, *args, **kw)
         calls.append(1)
         if len(calls) % 7 == 0:
-            T = np.where(np.arange(T.size).reshape(T.shape) == 3, math.nan, T)
-        return tips, dirs, T, D
+            lin = replace(lin, T=np.where(np.arange(lin.T.size).reshape(lin.T.shape) == 3, math.nan, lin.T))
+        return lin
 
     monkeypatch.setattr(PredictiveController, "linearise", poisoned)
     r = run_targeting(replace(SHORT, controller="predictive"), functions=tracking_functions)
@@ -83,9 +83,12 @@ def test_ruckig_fault_in_a_run(tracking_functions, monkeypatch):
 
 # One control period of motion (1/30 s): what the stretch can change by between two checks, from what the
 # look-ahead does not see (the path cut during the period, the poses between the two checked ones, the
-# robot's stop from a state the estimator has just moved beyond the bound).  At the nominal 2 mm/s a period
-# is 67 µm of insertion; 0.1 mm covers it (measured: at most 2 µm without the UKF, 79 µm with it).
-ONE_PERIOD_M = 1e-4
+# robot's stop from a state the estimator has just moved beyond the bound).  The fastest base motion the
+# controllers command is the MPC's, up to 3 mm/s across the shaft while inserting at up to 4 mm/s: 5 mm/s, so
+# a period is up to 0.17 mm of motion; 0.15 mm covers what is measured (reactive: at most 2 µm without the UKF,
+# 79 µm with it; predictive: 110 µm without, 95 µm with; with the previous MPC, whose plans moved the base less,
+# the predictive figures were within 0.1 mm).
+ONE_PERIOD_M = 1.5e-4
 
 
 @pytest.mark.parametrize("ukf", [False, True], ids=["model-only", "ukf"])

@@ -1,0 +1,70 @@
+"""The MPC's obstacle: its settings, the side it passes on, and a plan that keeps the rolled-out tip clear where the
+same MPC without the obstacle goes through it."""
+
+import numpy as np
+import pytest
+
+from mpc_needle.control.horizon import rollout
+from mpc_needle.control.obstacle import Obstacle, choose_side, required_lateral
+from mpc_needle.control.predictive import PredictiveController
+from mpc_needle.errors import ParameterError
+from mpc_needle.model.tissue_stretch import lateral_basis
+
+from ..helpers import ROBOT
+from .helpers import TARGET, V0
+
+
+@pytest.mark.parametrize("kw, field", [(dict(radius_m=0.0), "radius_m"), (dict(clearance_m=-1e-3), "clearance_m"),
+                                       (dict(centre_m=(0.0, np.nan, 0.0)), "centre_m")])
+def test_bad_obstacles_name_the_field(kw, field):
+    args = dict(centre_m=(0.0, 0.0, 0.05), radius_m=1e-3, clearance_m=5e-4) | kw
+    with pytest.raises(ParameterError, match=field):
+        Obstacle(**args)
+
+
+def test_required_lateral_distance_is_the_sphere_section():
+    # R = 2 mm: at the centre's depth the full R, 1.2 mm above it √(4 − 1.44) = 1.6 mm, beyond R nothing
+    np.testing.assert_allclose(required_lateral(2e-3, np.array([0.0, 1.2e-3, -1.2e-3, 3e-3])),
+                               [2e-3, 1.6e-3, 1.6e-3, 0.0], rtol=0, atol=1e-15)
+
+
+def test_the_side_is_the_targets_unless_the_target_is_on_the_centre_line():
+    x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(choose_side(-3e-3 * x, 2e-3 * y, 2e-3, x), y)  # the target's side
+    np.testing.assert_array_equal(choose_side(-3e-3 * x, 1e-4 * y, 2e-3, y), -x)  # target within R/4: nominal's
+    np.testing.assert_array_equal(choose_side(0 * x, 0 * y, 2e-3, y), y)  # neither has a side: the fallback
+
+
+def _closest_lateral(model, ctrl, centre, side):
+    """Lateral distance toward ``side`` from the centre of the rolled-out tips whose depth is within R of the
+    centre's, minus the distance required there (m; negative: inside the keep-out)."""
+    tips, _, _ = rollout(model, ctrl.horizon, ctrl.plan)
+    n, Bl = model.surface_normal, lateral_basis(model.surface_normal)
+    R = ctrl.obstacle.keep_out_m(0.5 * model.needle.outer_diameter_m)
+    gap = (tips - model.surface_point) @ n - (centre - model.surface_point) @ n
+    near = np.abs(gap) < R
+    lateral = (tips[near] - centre) @ Bl.T @ Bl @ side
+    return float(np.min(lateral - required_lateral(R, gap[near])))
+
+
+def test_the_plan_keeps_the_tip_clear_of_an_obstacle_ahead(inserted):
+    """A 0.5 mm vessel 4 mm ahead of the tip (4.2 cm deep), 0.6 mm off its axis toward the target: the plan without
+    the obstacle takes the tip 1.4 mm inside the keep-out (measured); with it, three real-time iterations (the
+    trust region lets the plan move 1 mm/s and 0.03 rad/s per period) bring the rolled-out tip to within 0.3 mm of
+    it on the target's side (measured 1.0, 0.25, 0.17 mm after one, two, three), and the plan keeps moving out.
+    The obstacle is under two horizon steps ahead: a plan that starts later cannot be clear at once.
+    """
+    st = inserted.state
+    d = st.tip_direction / np.linalg.norm(st.tip_direction)
+    toward = np.array([1.0, 0.0, 0.0])  # the target (4 mm off-axis in +x) is on this side
+    centre = st.tip + 4e-3 * d + 0.6e-3 * toward
+    obstacle = Obstacle(tuple(centre), 5e-4, 5e-4)
+    free = PredictiveController(ROBOT)
+    free.step(inserted, TARGET, V0)
+    free.obstacle = obstacle  # only to measure the free plan against the same keep-out
+    assert _closest_lateral(inserted, free, centre, toward) < -0.5e-3
+    ctrl = PredictiveController(ROBOT, obstacle=obstacle)
+    for _ in range(3):  # real-time iterations from nominal insertion (the linearisation moves with the plan)
+        assert ctrl.step(inserted, TARGET, V0).status == "solved"
+    assert ctrl._side @ toward > 0.8  # the target's side (the target is not exactly along +x from the centre)
+    assert _closest_lateral(inserted, ctrl, centre, ctrl._side) > -0.3e-3
