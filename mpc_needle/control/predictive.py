@@ -20,13 +20,16 @@ arrival time is free: that crossing is taken from the last step above the
 target depth, wherever it falls, and the insertion speed costs only
 ``insertion_weight``; with a target that moves with the tissue the target is
 the forecast one at the crossing time, which moves with the plan
-(d target/dt × d arrival/dz).  Further terms: the deviation from nominal
+(d target/dt × d arrival/dz, through the crossing distance; the change of the
+insertion speed with z is left out).  Further terms: the deviation from nominal
 insertion (effort), the change of the command (smoothness, from the robot's
 velocity), the roll rate toward the reactive law's (weakly).
 
 Constraints: velocity and acceleration limits per axis (acceleration between
 blocks; ruckig enforces the robot's real limits), insertion speed bounds (no
-withdrawal), the lateral tissue stretch at stations from the surface to the
+withdrawal), bounds on the base's lateral speed, tilt and roll rates in its own
+frame with a trust region around the plan the linearisation is taken along
+(dropped for one re-solve if it makes the QP infeasible), the lateral tissue stretch at stations from the surface to the
 tip after every block, kept inside an octagon inscribed in the bound's circle
 (or, where it already exceeds it, not increased), and the obstacle's
 clearance (:mod:`mpc_needle.control.obstacle`), all linearised.
@@ -580,7 +583,9 @@ class PredictiveController:
         obstacle is shifted by it too (None: none).  ``obstacle_m`` (m, world): the obstacle's centre as last
         measured (None: its centre at rest moved by the tissue translation).
 
-        Only OSQP's "solved" is accepted.  Every other status falls back to the
+        Only OSQP's "solved" is accepted.  A "primal infeasible" QP is solved once more without the trust region
+        (its iterations and time are added); solved then, the status is "solved without trust region" and the
+        kept :attr:`last_qp` has the bounds without it.  Every other status falls back to the
         reactive command (a stop if that fails too), recorded as
         "fallback: <status>"; so do non-finite QP data ("fallback: non-finite
         QP data"), a failed rollout or linearisation ("fallback: linearisation
@@ -626,6 +631,7 @@ class PredictiveController:
                 if self.plan is not None:
                     self.solver.warm_start(x=np.r_[self.plan, np.zeros(self._nx - self._n)] / S)
             res = self.solver.solve(raise_error=False)  # the status is checked below
+            iters, solve_ms, retried = int(res.info.iter), 1e3 * float(res.info.solve_time), False
             if str(res.info.status).startswith("primal infeasible"):
                 # the trust region can conflict with the stretch rows (a forced insertion growing the stretch that
                 # the lateral motion the region allows cannot relieve): solve once more without it
@@ -633,17 +639,20 @@ class PredictiveController:
                 lo[r: r + m], hi[r: r + m] = -self._rate_bound, self._rate_bound
                 self.solver.update(l=lo, u=hi)
                 res = self.solver.solve(raise_error=False)
+                iters, solve_ms, retried = iters + int(res.info.iter), solve_ms + 1e3 * float(res.info.solve_time), True
+                self.last_qp = qp = QPData(qp.P, qp.q, qp.A, np.where(lo <= -inf, -np.inf, lo),
+                                           np.where(hi >= inf, np.inf, hi))
         except (ValueError, RuntimeError) as exc:
             self.solver, self.plan = None, None  # set up afresh next time
             return self._fallback(model, target_m, f"fallback: OSQP error ({exc})", 0, 0.0, t0, predicted)
         status = str(res.info.status)
-        iters = int(res.info.iter)
-        solve_ms = 1e3 * float(res.info.solve_time)
         if status != "solved" or res.x is None or not np.all(np.isfinite(res.x)):
             self.plan = None
             return self._fallback(model, target_m, f"fallback: {status}", iters, solve_ms, t0, predicted)
         x = np.array(res.x) * S
         self.plan = x[: self._n]
+        if retried:
+            status = "solved without trust region"
         return StepRecord(self.plan[:6].copy(), status, iters, solve_ms, 1e3 * (time.perf_counter() - t0), predicted,
                           self._stretch_active(qp, x))
 

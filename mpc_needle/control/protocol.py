@@ -22,7 +22,8 @@ class StepRecord:
     command : ndarray, shape (6,)
         The base screw sent to the robot.
     status : str
-        "reactive" or "reactive failed: stop", or the OSQP status ("solved")
+        "reactive" or "reactive failed: stop", or the OSQP status ("solved", or "solved without trust region"
+        after the MPC's re-solve)
         or "fallback: <why>" (the reactive command, or a stop if that failed
         too: "fallback: <why>; reactive failed: stop").
     iterations : int

@@ -50,9 +50,10 @@ def _closest_lateral(model, ctrl, centre, side):
 def test_the_plan_keeps_the_tip_clear_of_an_obstacle_ahead(inserted):
     """A 0.5 mm vessel 4 mm ahead of the tip (4.2 cm deep), 0.6 mm off its axis toward the target: the plan without
     the obstacle takes the tip 1.4 mm inside the keep-out (measured); with it, three real-time iterations (the
-    trust region lets the plan move 1 mm/s and 0.03 rad/s per period) bring the rolled-out tip to within 0.3 mm of
-    it on the target's side (measured 1.0, 0.25, 0.17 mm after one, two, three), and the plan keeps moving out.
-    The obstacle is under two horizon steps ahead: a plan that starts later cannot be clear at once.
+    trust region lets the plan move 1 mm/s, 0.01 rad/s of tilt and 0.3 rad/s of roll per period) bring the
+    rolled-out tip to within 0.3 mm of it on the target's side (measured 1.0, 0.25, 0.17 mm after one, two,
+    three), and the plan keeps moving out.  The obstacle is under two horizon steps ahead: a plan that starts
+    later cannot be clear at once.
     """
     st = inserted.state
     d = st.tip_direction / np.linalg.norm(st.tip_direction)

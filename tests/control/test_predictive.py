@@ -7,6 +7,7 @@ import pytest
 import scipy.sparse as sps
 
 from mpc_needle.control.horizon import rollout
+from mpc_needle.control.obstacle import Obstacle
 from mpc_needle.control.predictive import PredictiveController, PredictiveSettings
 from mpc_needle.control.reactive import ReactiveController
 from mpc_needle.model.robot_params import RobotParams, load_robot
@@ -117,8 +118,16 @@ def test_the_bevel_state_is_what_captures_a_roll(inserted):
     assert err_t > 0.5 and err_d > 0.5
 
 
-def test_constraint_matrix_fits_the_fixed_sparsity_pattern(inserted):
-    ctrl = PredictiveController(load_robot("needle-holder-6dof"))
+@pytest.mark.parametrize("with_obstacle", [False, True], ids=["plain", "obstacle"])
+def test_constraint_matrix_fits_the_fixed_sparsity_pattern(inserted, with_obstacle):
+    """Every entry the QP fills lies in the pattern OSQP is updated through (one outside would be dropped); with
+    an obstacle 4 mm ahead of the tip its tip, axis and slack rows are filled as well."""
+    st = inserted.state
+    centre = st.tip + 4e-3 * st.tip_direction / np.linalg.norm(st.tip_direction) + np.array([6e-4, 0.0, 0.0])
+    obstacle = Obstacle(tuple(centre), 5e-4) if with_obstacle else None
+    ctrl = PredictiveController(load_robot("needle-holder-6dof"), obstacle=obstacle)
     qp, _ = ctrl.build_qp(inserted, TARGET, np.zeros(6))
+    if with_obstacle:
+        assert np.count_nonzero(qp.A[ctrl._r_ob:, :ctrl._n]) > 0 and np.all(qp.A[ctrl._r_ob:, ctrl._n] == 1.0)
     mask = ctrl._A_pattern.toarray() != 0
     assert not qp.A[~mask].any()  # nothing would be dropped by the in-place update

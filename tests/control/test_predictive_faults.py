@@ -95,3 +95,28 @@ def test_nonfinite_jacobian_stops_when_the_reactive_fallback_fails_too(inserted,
     assert step.status == ("fallback: linearisation failed (tip Jacobian has non-finite values); "
                            "reactive failed: stop")
     np.testing.assert_array_equal(step.command, np.zeros(6))
+
+
+def test_primal_infeasible_is_solved_again_without_the_trust_region(inserted, monkeypatch):
+    """An infeasible first solve (here injected) is repeated once with the trust region's rows opened to the rate
+    bounds: the step is then "solved without trust region", with both solves' iterations, and the kept QP has the
+    opened bounds."""
+    ctrl = PredictiveController(ROBOT)
+    assert ctrl.step(inserted, TARGET, V0).status == "solved"
+    real = ctrl.solver.solve
+    calls = []
+
+    def first_infeasible(raise_error=False):
+        res = real(raise_error=raise_error)
+        calls.append(res.info.iter)
+        if len(calls) == 1:
+            return SimpleNamespace(x=None, info=SimpleNamespace(status="primal infeasible", iter=res.info.iter,
+                                                                solve_time=res.info.solve_time))
+        return res
+
+    monkeypatch.setattr(ctrl.solver, "solve", first_infeasible)
+    step = ctrl.step(inserted, TARGET, V0)
+    assert step.status == "solved without trust region" and step.iterations == sum(calls) and len(calls) == 2
+    rows = slice(ctrl._r_tr, ctrl._r_st)
+    np.testing.assert_array_equal(ctrl.last_qp.lower[rows], -ctrl._rate_bound)
+    np.testing.assert_array_equal(ctrl.last_qp.upper[rows], ctrl._rate_bound)
