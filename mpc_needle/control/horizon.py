@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ParameterError, check_positive, check_range
-from ..model.geometry import exp_so3
+from ..model.geometry import exp_so3, screw_poses
 from ..model.needle_model import NeedleModel
 
 __all__ = ["BlockedHorizon", "Linearisation", "ROLL_STEP_RAD", "RollSensitivity", "linearise", "roll_sensitivity",
@@ -137,22 +137,6 @@ class Linearisation:
     speeds: np.ndarray
 
 
-def _poses(model: NeedleModel, plan: np.ndarray, dt: np.ndarray) -> np.ndarray:
-    """Base poses (N, 12) after each step of a per-step plan held for ``dt`` (N,) each."""
-    N = len(plan)
-    poses = np.empty((N, 12))
-    poses[:, :3] = model.position + np.cumsum(plan[:, :3] * dt[:, None], axis=0)
-    R = model.rotation
-    step, last = None, None
-    for k in range(N):
-        w = plan[k, 3:] * dt[k]
-        if last is None or not np.array_equal(w, last):  # a block repeats its rotation step
-            step, last = exp_so3(w), w
-        R = step @ R
-        poses[k, 3:] = R.reshape(9)
-    return poses
-
-
 def _substeps(model: NeedleModel, plan: np.ndarray, step_s: float) -> np.ndarray:
     """Sub-steps per step, so that none advances the tip more than SUBSTEP_FRACTION of a cut segment."""
     d_b = model.rotation[:, 2]
@@ -168,7 +152,7 @@ def _rollout(model: NeedleModel, plan: np.ndarray, step_s: float, offset_at: Cal
     sub = _substeps(model, plan, step_s)
     fine = np.repeat(plan, sub, axis=0)
     dt = np.repeat(step_s / sub, sub)
-    poses = _poses(model, fine, dt)
+    poses = screw_poses(model.position, model.rotation, fine, dt)
     # a long horizon near the end of the insertion would drive the base into the surface: the rollout holds the
     # base once it comes within MIN_BASE_HEIGHT_M of it (only steps past the target depth, which carry no cost)
     height = (model.surface_point - poses[:, :3]) @ model.surface_normal

@@ -72,6 +72,33 @@ FORECAST_DIFF_S = 0.05
 _OCTAGON = np.array([[1.0, 0.0], [math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0], [-math.sqrt(0.5), math.sqrt(0.5)]])
 
 
+def _memoised(offset_at: Callable[[float], np.ndarray] | None) -> Callable[[float], np.ndarray] | None:
+    """``offset_at`` evaluated once per time asked (the forecast is a pure function of the time ahead)."""
+    if offset_at is None:
+        return None
+    cache: dict[float, np.ndarray] = {}
+
+    def cached(tau_s: float) -> np.ndarray:
+        if tau_s not in cache:
+            cache[tau_s] = np.asarray(offset_at(tau_s), float)
+        return cache[tau_s]
+
+    return cached
+
+
+def _axis_at_depth(t: np.ndarray, d: np.ndarray, T: np.ndarray, D: np.ndarray, normal: np.ndarray,
+                   point: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Where the tip axis (tip t, unit direction d; their Jacobians T, D in z) crosses the depth of ``point``.
+
+    Returns the distance along the axis λ (m), the projection Q = I − d nᵀ/(n·d), the crossing p = t + λ d (m)
+    and its Jacobian Q T + λ Q D (3, 6 B).  The caller checks that n·d is not small.
+    """
+    nd = float(normal @ d)
+    lam = float(normal @ (point - t)) / nd
+    Q = np.eye(3) - np.outer(d, normal) / nd
+    return lam, Q, t + lam * d, Q @ T + lam * Q @ D
+
+
 @dataclass(frozen=True)
 class PredictiveSettings:
     """Settings of :class:`PredictiveController` (SI units).
@@ -367,6 +394,7 @@ class PredictiveController:
         d_b = model.rotation[:, 2]
         nominal = self.nominal(model)
         z0 = nominal.copy() if self.plan is None else self.plan
+        offset_at = _memoised(offset_at)  # both rollouts, the shifts and the crossing ask for the same times
         lin = self.linearise(model, z0, offset_at)
         tips, dirs, T, D = lin.tips, lin.dirs, lin.T, lin.D
         times = dt * np.arange(N + 1)
@@ -469,10 +497,9 @@ class PredictiveController:
             # tip error after the first step is the targeting error
             k = max(k_c, 1)
             return goals[k] - lin.tips[k], Bl @ (-lin.T[k - 1])
-        lam = float(normal @ (g - t)) / nd
-        Q = np.eye(3) - np.outer(d, normal) / nd
-        hit = g - (t + lam * d)
-        M = -Q @ Tk - lam * Q @ Dk
+        lam, Q, p, dp = _axis_at_depth(t, d, Tk, Dk, normal, g)
+        hit = g - p
+        M = -dp
         if self.target_moves and offset_at is not None:
             speed = max(abs(float(lin.speeds[min(k_c, len(lin.speeds) - 1)])), 1e-6)
             t_cross = k_c * dt + lam / speed
@@ -536,10 +563,7 @@ class PredictiveController:
         nd = float(normal @ d)
         ahead = bool(gap[-1] < -R) and nd > 0.1
         if ahead:
-            lam = float(normal @ (centres[N] - t)) / nd
-            Q = np.eye(3) - np.outer(d, normal) / nd
-            p_axis = t + lam * d
-            M_axis = Q @ lin.T[N - 1] + lam * Q @ lin.D[N - 1]
+            _, _, p_axis, M_axis = _axis_at_depth(t, d, lin.T[N - 1], lin.D[N - 1], normal, centres[N])
         if self._side is None and (near.any() or ahead or shaft):
             if near.any():  # the nominal tip where its depth is closest to the obstacle's
                 k = int(np.argmin(np.abs(gap)))

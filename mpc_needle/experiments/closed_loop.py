@@ -219,21 +219,31 @@ class ClosedLoop:
             return self.target_m
         return np.asarray(self.target_truth(self.time_s if t_s is None else t_s), float)
 
+    def _measure(self, frames, since_s: float, truth, rng) -> tuple[float, np.ndarray | None]:
+        """A point of the tissue measured in each arrived frame captured after ``since_s`` (s): ``truth`` at the
+        frame's capture plus ``rng``'s noise (``target_noise_m`` per coordinate).  Returns the newest capture
+        time and its measurement (m), or ``since_s`` and None if no frame is newer."""
+        value = None
+        for frame in frames:
+            if frame.capture_s > since_s:
+                since_s = frame.capture_s
+                noise = rng.normal(0.0, self.target_noise_m, 3) if self.target_noise_m > 0 else 0.0
+                value = np.asarray(truth(frame.capture_s), float) + noise
+        return since_s, value
+
     def _measure_target(self, frames) -> None:
         """A moving target's measurement from the newest arrived frame (by capture time)."""
-        for frame in frames:
-            if frame.capture_s > self._target_capture_s:
-                self._target_capture_s = frame.capture_s
-                noise = self.target_rng.normal(0.0, self.target_noise_m, 3) if self.target_noise_m > 0 else 0.0
-                self.target_m = self.true_target_m(frame.capture_s) + noise
+        self._target_capture_s, value = self._measure(frames, self._target_capture_s, self.target_truth,
+                                                      self.target_rng)
+        if value is not None:
+            self.target_m = value
 
     def _measure_obstacle(self, frames) -> None:
         """The obstacle's measurement from the newest arrived frame (by capture time)."""
-        for frame in frames:
-            if frame.capture_s > self._obstacle_capture_s:
-                self._obstacle_capture_s = frame.capture_s
-                noise = self.obstacle_rng.normal(0.0, self.target_noise_m, 3) if self.target_noise_m > 0 else 0.0
-                self.obstacle_m = np.asarray(self.obstacle_truth(frame.capture_s), float) + noise
+        self._obstacle_capture_s, value = self._measure(frames, self._obstacle_capture_s, self.obstacle_truth,
+                                                        self.obstacle_rng)
+        if value is not None:
+            self.obstacle_m = value
 
     @property
     def time_s(self) -> float:

@@ -51,6 +51,27 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(theta) / theta * K + (1 - math.cos(theta)) / theta ** 2 * K @ K
 
 
+def screw_poses(position: np.ndarray, rotation: np.ndarray, plan: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
+    """Base poses after each step of a plan of screws (v, ω) held for ``dt_s`` (N,) each, world frame.
+
+    Row k is the position (m) and the row-major rotation after step k, shape (N, 12): p + Σ v dt and
+    exp([ω dt]×) R step by step (a rotation repeated from the step before is not recomputed).
+    """
+    u = np.asarray(plan, dtype=float).reshape(-1, 6)
+    dt = np.asarray(dt_s, dtype=float)
+    poses = np.empty((len(u), 12))
+    poses[:, :3] = np.asarray(position, float) + np.cumsum(u[:, :3] * dt[:, None], axis=0)
+    R = np.asarray(rotation, float)
+    step, last = None, None
+    for k in range(len(u)):
+        w = u[k, 3:] * dt[k]
+        if last is None or not np.array_equal(w, last):
+            step, last = exp_so3(w), w
+        R = step @ R
+        poses[k, 3:] = R.reshape(9)
+    return poses
+
+
 def rotate(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     """R v for a 3 × 3 matrix, summed in a fixed order (the compiled kernel's, whatever BLAS numpy uses)."""
     return R[:, 0] * v[0] + R[:, 1] * v[1] + R[:, 2] * v[2]

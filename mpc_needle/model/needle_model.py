@@ -43,10 +43,10 @@ from .geometry import (
     ROTATION_TOL,
     axis_distance_to_surface,
     check_pose,
-    exp_so3,
     frame_with_z,
     interpolate_poses,
     rotate,
+    screw_poses,
 )
 from .params import Discretisation, NeedleParams, TissueParams
 
@@ -801,15 +801,8 @@ class NeedleModel:
         With the compiled kernel the updates and Jacobians are one call (:meth:`rollout_poses`).
         """
         u = np.asarray(plan, dtype=float).reshape(-1, 6)
-        N = len(u)
-        dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (N,))
-        poses = np.empty((N, 12))
-        p, R = self.position, self.rotation
-        for k in range(N):
-            p = p + u[k, :3] * dt[k]
-            R = exp_so3(u[k, 3:] * dt[k]) @ R
-            poses[k, :3], poses[k, 3:] = p, R.reshape(9)
-        return self.rollout_poses(poses, offsets_m)
+        dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (len(u),))
+        return self.rollout_poses(screw_poses(self.position, self.rotation, u, dt), offsets_m)
 
     def rollout_poses(self, poses: np.ndarray, offsets_m: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
