@@ -134,6 +134,7 @@ def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int,
         "failed_trials": failed,
         "reached_depth": int(sum(r["end_reason"] == "target depth reached" for r in g)),
         "max_tissue_stretch_mm": {"mean": float(stretch.mean()), "max": float(stretch.max())},
+        **_past_bound(g),
         "base_path_length_mm": float(np.mean([r["base_path_length_mm"] for r in g])),
         "peak_velocity": np.max([r["peak_velocity"] for r in g], axis=0).tolist(),
         "peak_acceleration": np.max([r["peak_acceleration"] for r in g], axis=0).tolist(),
@@ -147,6 +148,17 @@ def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int,
         "qp_status_counts": statuses,
         **_clearance(g),
     }
+
+
+def _past_bound(rows: list[dict]) -> dict:
+    """The trials whose phantom stretch went past their safety bound (``max_tissue_stretch_mm`` above
+    ``stretch_bound_mm``; the bound guards the model's stretch, not the phantom's), and that bound (mm); empty if
+    a row lacks either (results of earlier versions)."""
+    if any(r.get("stretch_bound_mm") is None or r.get("max_tissue_stretch_mm") is None for r in rows):
+        return {}
+    bounds = sorted({r["stretch_bound_mm"] for r in rows})
+    return {"stretch_past_bound_trials": int(sum(r["max_tissue_stretch_mm"] > r["stretch_bound_mm"] for r in rows)),
+            "stretch_bound_mm": bounds[0] if len(bounds) == 1 else bounds}
 
 
 def _clearance(rows: list[dict]) -> dict:
@@ -178,8 +190,10 @@ class ComparisonResult:
     ----------
     configurations : list of dict
         Per (scenario, motion, controller, UKF, rate): targeting error (mean, std, median, max, mm), success rate,
-        stretch, base path, peaks, model tip error, controller step time (median, p95 over all steps, ms),
-        QP statuses (see :func:`format_markdown`).
+        stretch (the phantom's, mm; and ``stretch_past_bound_trials``, the trials where it went past
+        ``stretch_bound_mm``, the safety bound the guard keeps the model's stretch within), base path, peaks,
+        model tip error, controller step time (median, p95 over all steps, ms), QP statuses (see
+        :func:`format_markdown`).
     trials : list of dict
         Every trial's summary (or its error), in trial order.
     failed_trials : list of dict
@@ -360,7 +374,8 @@ def _paired_table(paired: dict) -> list[str]:
 def verdict(configs: list[dict], paired: dict) -> str:
     """One paragraph on a group of configurations, written from its numbers: per UKF setting and rate, the two
     controllers' mean errors and success rates, the paired difference and whether it exceeds two standard
-    errors; and whether every trial reached the target."""
+    errors; the obstacle's clearance violations and the trials whose phantom stretch went past the safety bound;
+    and whether every trial reached the target."""
     by = {(c["controller"], c["ukf"], c["rate_hz"]): c for c in configs}
     parts = []
     for (_, _, u, r), d in paired.items():
@@ -383,6 +398,13 @@ def verdict(configs: list[dict], paired: dict) -> str:
             f"{c['clearance_violation_trials']} of {c['seeds']} {c['controller']} trials (UKF "
             f"{'on' if c['ukf'] else 'off'}, {c['rate_hz']:g} Hz; closest {c['min_obstacle_clearance_mm']:.2f} mm)"
             for c in hit))
+    past = [c for c in configs if c.get("stretch_past_bound_trials")]
+    if past:
+        parts.append("the phantom's true tissue stretch went past the safety bound, which guards the model's "
+                     "stretch, in " + ", ".join(
+                         f"{c['stretch_past_bound_trials']} of {c['seeds']} {c['controller']} trials (UKF "
+                         f"{'on' if c['ukf'] else 'off'}, {c['rate_hz']:g} Hz; bound {_mm(c['stretch_bound_mm'])}, "
+                         f"largest {c['max_tissue_stretch_mm']['max']:.2f} mm)" for c in past))
     failed = sum(c.get("failed_trials", 0) for c in configs)
     every = all(c["success_rate"] == 1.0 for c in configs) and not failed
     tail = "Every trial reached the target (< 1 mm)." if every else \
@@ -390,6 +412,11 @@ def verdict(configs: list[dict], paired: dict) -> str:
             f"{c['controller']} UKF {'on' if c['ukf'] else 'off'} {c['rate_hz']:g} Hz {100 * c['success_rate']:.0f} %"
             for c in configs if c["success_rate"] < 1.0) + (f"; {failed} trials failed" if failed else "") + "."
     return ("; ".join(parts) + ". " if parts else "") + tail
+
+
+def _mm(value: float | list) -> str:
+    """A bound (mm), or the bounds of a configuration whose trials differ, for the text."""
+    return f"{value:g} mm" if isinstance(value, (int, float)) else " / ".join(f"{v:g}" for v in value) + " mm"
 
 
 def format_markdown(result: ComparisonResult) -> str:

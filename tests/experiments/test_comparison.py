@@ -122,3 +122,39 @@ def test_a_latency_beyond_the_delay_bound_is_refused():
     TargetingSettings(image_latency_s=0.49, max_delay_s=0.5)
     with pytest.raises(ParameterError, match="the tracker's own processing"):
         TargetingSettings(image_latency_s=0.49, max_delay_s=0.5, tracker_kind="images")
+
+
+#: The default robot of the targeting settings (the aggregation reads its limits).
+ROBOT = "needle-holder-6dof"
+
+
+def _row(seed: int, controller: str, stretch_mm: float, bound_mm: float = 6.0) -> dict:
+    """A trial summary with the keys the aggregation reads (still tissue, UKF on, 1 Hz)."""
+    return {"scenario": "", "motion": "still", "controller": controller, "ukf": True, "rate_hz": 1.0, "seed": seed,
+            "targeting_error_mm": 0.1 * (seed + 1), "max_tissue_stretch_mm": stretch_mm, "stretch_bound_mm": bound_mm,
+            "model_tip_error_mm": [0.1], "qp_status_counts": {}, "reached": True,
+            "end_reason": "target depth reached", "base_path_length_mm": 80.0, "peak_velocity": [0.0] * 6,
+            "peak_acceleration": [0.0] * 6, "peak_jerk": [0.0] * 6, "limits_respected": True,
+            "clipped_commands": 0, "ruckig_errors": 0}
+
+
+def test_trials_whose_phantom_stretch_passed_the_safety_bound_are_counted_and_told():
+    """The guard keeps the *model's* stretch within the bound; a trial whose phantom stretch went past it (strictly
+    above: equal is within) is counted per configuration and named in the verdict, with the largest stretch."""
+    from mpc_needle.experiments.comparison import _configuration, paired_differences, verdict
+
+    steps = np.array([1.0, 2.0])
+    reactive = [_row(0, "reactive", 5.9), _row(1, "reactive", 6.0)]
+    predictive = [_row(0, "predictive", 6.01), _row(1, "predictive", 7.7)]
+    configs = [_configuration(("", "still", c, True, 1.0), rows, steps, 0, ROBOT)
+               for c, rows in (("reactive", reactive), ("predictive", predictive))]
+    assert [c["stretch_past_bound_trials"] for c in configs] == [0, 2]
+    assert [c["stretch_bound_mm"] for c in configs] == [6.0, 6.0]
+    text = verdict(configs, paired_differences(reactive + predictive))
+    assert ("true tissue stretch went past the safety bound, which guards the model's stretch, in 2 of 2 "
+            "predictive trials (UKF on, 1 Hz; bound 6 mm, largest 7.70 mm)") in text
+    assert "reactive trials (UKF" not in text.split("safety bound")[1]  # the reactive law stayed within
+    # rows of earlier versions (no bound recorded): no count, and no claim
+    old = [{k: v for k, v in r.items() if k != "stretch_bound_mm"} for r in predictive]
+    assert "stretch_past_bound_trials" not in _configuration(("", "still", "predictive", True, 1.0), old, steps, 0,
+                                                             ROBOT)
