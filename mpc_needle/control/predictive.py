@@ -280,7 +280,6 @@ class PredictiveController:
         self._w_u = 1.0 / scale ** 2
         self._S = np.r_[np.tile(scale, B), [SLACK_SCALE_M] * (self._nx - n)]
         lengths = np.asarray(h.blocks, float)
-        self._lengths6 = np.repeat(lengths, 6)
         self._Dm = np.eye(n) - np.eye(n, k=-6)
         self._P_smooth = s.smoothness_weight * self._Dm.T @ np.diag(np.tile(self._w_u, B)) @ self._Dm
         self._L = h.steps_before()

@@ -152,13 +152,13 @@ def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int,
 
 def _past_bound(rows: list[dict]) -> dict:
     """The trials whose phantom stretch went past their safety bound (``max_tissue_stretch_mm`` above
-    ``stretch_bound_mm``; the bound guards the model's stretch, not the phantom's), and that bound (mm); empty if
-    a row lacks either (results of earlier versions)."""
+    ``stretch_bound_mm``; the bound guards the model's stretch, not the phantom's), and the configuration's bound
+    (mm; its trials differ only in the seed, so they share it); empty if a row lacks either (results of earlier
+    versions)."""
     if any(r.get("stretch_bound_mm") is None or r.get("max_tissue_stretch_mm") is None for r in rows):
         return {}
-    bounds = sorted({r["stretch_bound_mm"] for r in rows})
     return {"stretch_past_bound_trials": int(sum(r["max_tissue_stretch_mm"] > r["stretch_bound_mm"] for r in rows)),
-            "stretch_bound_mm": bounds[0] if len(bounds) == 1 else bounds}
+            "stretch_bound_mm": rows[0]["stretch_bound_mm"]}
 
 
 def _clearance(rows: list[dict]) -> dict:
@@ -403,7 +403,7 @@ def verdict(configs: list[dict], paired: dict) -> str:
         parts.append("the phantom's true tissue stretch went past the safety bound, which guards the model's "
                      "stretch, in " + ", ".join(
                          f"{c['stretch_past_bound_trials']} of {c['seeds']} {c['controller']} trials (UKF "
-                         f"{'on' if c['ukf'] else 'off'}, {c['rate_hz']:g} Hz; bound {_mm(c['stretch_bound_mm'])}, "
+                         f"{'on' if c['ukf'] else 'off'}, {c['rate_hz']:g} Hz; bound {c['stretch_bound_mm']:g} mm, "
                          f"largest {c['max_tissue_stretch_mm']['max']:.2f} mm)" for c in past))
     failed = sum(c.get("failed_trials", 0) for c in configs)
     every = all(c["success_rate"] == 1.0 for c in configs) and not failed
@@ -412,11 +412,6 @@ def verdict(configs: list[dict], paired: dict) -> str:
             f"{c['controller']} UKF {'on' if c['ukf'] else 'off'} {c['rate_hz']:g} Hz {100 * c['success_rate']:.0f} %"
             for c in configs if c["success_rate"] < 1.0) + (f"; {failed} trials failed" if failed else "") + "."
     return ("; ".join(parts) + ". " if parts else "") + tail
-
-
-def _mm(value: float | list) -> str:
-    """A bound (mm), or the bounds of a configuration whose trials differ, for the text."""
-    return f"{value:g} mm" if isinstance(value, (int, float)) else " / ".join(f"{v:g}" for v in value) + " mm"
 
 
 def format_markdown(result: ComparisonResult) -> str:
