@@ -147,6 +147,7 @@ def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int,
         "peak_fraction_of_limit": _peak_fractions(g, robot),
         "qp_status_counts": statuses,
         **_clearance(g),
+        **_sensing(g),
     }
 
 
@@ -159,6 +160,40 @@ def _past_bound(rows: list[dict]) -> dict:
         return {}
     return {"stretch_past_bound_trials": int(sum(r["max_tissue_stretch_mm"] > r["stretch_bound_mm"] for r in rows)),
             "stretch_bound_mm": rows[0]["stretch_bound_mm"]}
+
+
+#: A configuration whose mean error is within this factor of its sensing floor is said to be at the floor.
+AT_FLOOR = 1.25
+
+
+def _sensing(rows: list[dict]) -> dict:
+    """The sensing floor of a configuration: the image tracker's tip error across the surface normal (the
+    direction of the targeting error; each trial's median over its frames, averaged over the trials) and its
+    systematic part (the length of each trial's mean error, averaged), mm; empty without the image tracker, or
+    for results of earlier versions."""
+    err = [(r.get("tracker") or {}).get("tip_lateral_error_mm", {}).get("median") for r in rows]
+    bias = [(r.get("tracker") or {}).get("tip_lateral_bias_mm") for r in rows]
+    if not rows or any(v is None for v in err + bias):
+        return {}
+    return {"tracker_tip_lateral_error_mm": float(np.mean(err)), "tracker_tip_lateral_bias_mm": float(np.mean(bias))}
+
+
+def _floor_text(configs: list[dict]) -> str:
+    """The verdict's sentence on the sensing floor (see :func:`_sensing`), or "" without one."""
+    have = [c for c in configs if "tracker_tip_lateral_error_mm" in c]
+    if not have:
+        return ""
+    e = float(np.mean([c["tracker_tip_lateral_error_mm"] for c in have]))
+    b = float(np.mean([c["tracker_tip_lateral_bias_mm"] for c in have]))
+    text = (f"sensing floor: the image tracker's tip error across the insertion axis was {e:.2f} mm "
+            f"({b:.2f} mm of it systematic), which a controller that puts the tracked tip on the target cannot "
+            "resolve")
+    at = [c for c in have if c["targeting_error_mm"]["mean"] <= AT_FLOOR * c["tracker_tip_lateral_error_mm"]]
+    if at:
+        text += (f"; within {AT_FLOOR:g}× of it: " + ", ".join(
+            f"{c['controller']} (UKF {'on' if c['ukf'] else 'off'}, {c['rate_hz']:g} Hz, "
+            f"{c['targeting_error_mm']['mean']:.2f} mm)" for c in at))
+    return text
 
 
 def _clearance(rows: list[dict]) -> dict:
@@ -192,7 +227,9 @@ class ComparisonResult:
         Per (scenario, motion, controller, UKF, rate): targeting error (mean, std, median, max, mm), success rate,
         stretch (the phantom's, mm; and ``stretch_past_bound_trials``, the trials where it went past
         ``stretch_bound_mm``, the safety bound the guard keeps the model's stretch within), base path, peaks,
-        model tip error, controller step time (median, p95 over all steps, ms), QP statuses (see
+        model tip error, controller step time (median, p95 over all steps, ms), QP statuses, and with the image
+        tracker its tip error across the insertion axis and that error's systematic part
+        (``tracker_tip_lateral_error_mm``, ``tracker_tip_lateral_bias_mm``: the sensing floor) (see
         :func:`format_markdown`).
     trials : list of dict
         Every trial's summary (or its error), in trial order.
@@ -375,7 +412,8 @@ def verdict(configs: list[dict], paired: dict) -> str:
     """One paragraph on a group of configurations, written from its numbers: per UKF setting and rate, the two
     controllers' mean errors and success rates, the paired difference and whether it exceeds two standard
     errors; the obstacle's clearance violations and the trials whose phantom stretch went past the safety bound;
-    and whether every trial reached the target."""
+    the sensing floor (the image tracker's tip error, and the configurations within :data:`AT_FLOOR` of it); and
+    whether every trial reached the target."""
     by = {(c["controller"], c["ukf"], c["rate_hz"]): c for c in configs}
     parts = []
     for (_, _, u, r), d in paired.items():
@@ -405,6 +443,9 @@ def verdict(configs: list[dict], paired: dict) -> str:
                          f"{c['stretch_past_bound_trials']} of {c['seeds']} {c['controller']} trials (UKF "
                          f"{'on' if c['ukf'] else 'off'}, {c['rate_hz']:g} Hz; bound {c['stretch_bound_mm']:g} mm, "
                          f"largest {c['max_tissue_stretch_mm']['max']:.2f} mm)" for c in past))
+    floor = _floor_text(configs)
+    if floor:
+        parts.append(floor)
     failed = sum(c.get("failed_trials", 0) for c in configs)
     every = all(c["success_rate"] == 1.0 for c in configs) and not failed
     tail = "Every trial reached the target (< 1 mm)." if every else \

@@ -125,10 +125,13 @@ class ImagePipeline:
         self.tracker = ImageTracker(self.calibration.rig, needle_length_m, *LAB_SURFACE, s.tracker)
         self.diameter_m = float(needle_diameter_m)
         self.length_m = float(needle_length_m)
+        n = np.asarray(surface_normal, float)
+        self._normal = n / np.linalg.norm(n)
         self._frames = 0
         self._found = 0
         self._fallbacks = 0
         self._tip_err: list[float] = []
+        self._tip_lateral: list[np.ndarray] = []  # tracked minus true tip, across the surface normal (3,), m
         self._point_err: list[float] = []
         self._searched: list[float] = []
         self._frame_ms: list[float] = []
@@ -195,7 +198,9 @@ class ImagePipeline:
             self._since_blind = None
         self._found += 1
         m = phantom.model
-        self._tip_err.append(float(np.linalg.norm(n.tip_m - m.state.tip)))
+        miss = n.tip_m - m.state.tip
+        self._tip_err.append(float(np.linalg.norm(miss)))
+        self._tip_lateral.append(miss - (miss @ self._normal) * self._normal)
         truth = m.points(n.arc_lengths_m)
         self._point_err.extend(np.linalg.norm(n.points_m - truth, axis=1).tolist())
         return n.points_m, n.arc_lengths_m
@@ -204,10 +209,18 @@ class ImagePipeline:
         """The ``"tracker"`` object of ``track --json``: errors against the plant's truth (mm), detection rate
         (of the frames taken), fallbacks, searched fraction, times (ms), the calibration's RMS reprojection error
         (px), and per dropout the frames taken after it until the needle was tracked (1: at once).  What was not
-        measured is None: the full-frame times without a prediction to compare with (no UKF), for instance."""
+        measured is None: the full-frame times without a prediction to compare with (no UKF), for instance.
+
+        ``tip_lateral_error_mm`` is the tip's error across the surface normal (the direction of the targeting
+        error), and ``tip_lateral_bias_mm`` the length of its mean over the frames: its systematic part, which
+        no averaging of frames removes (the specular streak and the calibration shift the detected centreline).
+        A controller that puts the tracked tip on a target cannot, from the images alone, resolve less."""
         mm = lambda v: [1e3 * x for x in v]  # noqa: E731
+        lateral = np.asarray(self._tip_lateral, float).reshape(-1, 3)
         return {"kind": "images",
                 "tip_error_mm": _median_p95(mm(self._tip_err)),
+                "tip_lateral_error_mm": _median_p95(mm(np.linalg.norm(lateral, axis=1).tolist())),
+                "tip_lateral_bias_mm": float(1e3 * np.linalg.norm(lateral.mean(axis=0))) if len(lateral) else None,
                 "point_error_mm": _median_p95(mm(self._point_err)),
                 "detection_rate": self._found / self._frames if self._frames else None,
                 "full_frame_fallbacks": int(self._fallbacks),

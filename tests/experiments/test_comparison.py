@@ -5,6 +5,7 @@ from dataclasses import replace
 
 import matplotlib.image as mpimg
 import numpy as np
+import pytest
 
 from mpc_needle.experiments.targeting import run_targeting
 
@@ -158,3 +159,37 @@ def test_trials_whose_phantom_stretch_passed_the_safety_bound_are_counted_and_to
     old = [{k: v for k, v in r.items() if k != "stretch_bound_mm"} for r in predictive]
     assert "stretch_past_bound_trials" not in _configuration(("", "still", "predictive", True, 1.0), old, steps, 0,
                                                              ROBOT)
+
+
+def test_the_sensing_floor_is_the_trackers_transversal_tip_error_and_the_verdict_names_who_sits_on_it():
+    """With the image tracker, each configuration carries the tracker's tip error across the insertion axis (the
+    mean over trials of each trial's median) and its systematic part; the verdict states the floor and names the
+    configurations whose mean error is within AT_FLOOR (1.25×) of it.  Without it (points, earlier results): no
+    figure and no claim."""
+    from mpc_needle.experiments.comparison import AT_FLOOR, _configuration, paired_differences, verdict
+
+    steps = np.array([1.0, 2.0])
+
+    def imaged(row: dict, lateral_mm: float, bias_mm: float) -> dict:
+        return row | {"tracker": {"kind": "images", "tip_lateral_error_mm": {"median": lateral_mm, "p95": 0.2},
+                                  "tip_lateral_bias_mm": bias_mm}}
+
+    # reactive errors 0.1 and 0.2 mm (mean 0.15), predictive the same; floors 0.12 and 0.14 mm (mean 0.13)
+    reactive = [imaged(_row(0, "reactive", 1.0), 0.12, 0.10), imaged(_row(1, "reactive", 1.0), 0.14, 0.08)]
+    predictive = [imaged(_row(0, "predictive", 1.0) | {"targeting_error_mm": 0.5}, 0.12, 0.10),
+                  imaged(_row(1, "predictive", 1.0) | {"targeting_error_mm": 0.7}, 0.14, 0.08)]
+    configs = [_configuration(("", "still", c, True, 1.0), rows, steps, 0, ROBOT)
+               for c, rows in (("reactive", reactive), ("predictive", predictive))]
+    assert configs[0]["tracker_tip_lateral_error_mm"] == pytest.approx(0.13, abs=1e-12)
+    assert configs[0]["tracker_tip_lateral_bias_mm"] == pytest.approx(0.09, abs=1e-12)
+    assert 0.15 <= AT_FLOOR * 0.13 < 0.6  # reactive at the floor, predictive (0.60 mm) not
+    text = verdict(configs, paired_differences(reactive + predictive))
+    assert ("sensing floor: the image tracker's tip error across the insertion axis was 0.13 mm (0.09 mm of it "
+            "systematic)") in text
+    assert "within 1.25× of it: reactive (UKF on, 1 Hz, 0.15 mm)." in text
+    assert "predictive (UKF on, 1 Hz, 0.60" not in text
+    points = [_row(0, "reactive", 1.0), _row(1, "reactive", 1.0)]
+    assert "tracker_tip_lateral_error_mm" not in _configuration(("", "still", "reactive", True, 1.0), points, steps, 0,
+                                                                ROBOT)
+    assert "sensing floor" not in verdict([_configuration(("", "still", "reactive", True, 1.0), points, steps, 0,
+                                                          ROBOT)], {})

@@ -1,6 +1,7 @@
 """The tracking experiment (paper Section III-B): case ordering, determinism, outputs, CLI."""
 
 import json
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -181,11 +182,14 @@ def test_track_with_the_image_tracker_reports_its_errors_against_the_truth(capsy
     assert main(["track", "--tracker", "images", "--depth", "0.02", "--rates", "30", "--seed", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     t = out["tracker"]
-    assert set(t) == {"kind", "tip_error_mm", "point_error_mm", "detection_rate", "full_frame_fallbacks",
-                      "roi_area_fraction", "frame_ms", "full_frame_ms", "calibration_rms_px",
-                      "refound_after_dropout_frames"}
+    assert set(t) == {"kind", "tip_error_mm", "tip_lateral_error_mm", "tip_lateral_bias_mm", "point_error_mm",
+                      "detection_rate", "full_frame_fallbacks", "roi_area_fraction", "frame_ms", "full_frame_ms",
+                      "calibration_rms_px", "refound_after_dropout_frames"}
     assert t["kind"] == "images" and t["detection_rate"] == 1.0
     assert t["tip_error_mm"]["median"] <= 0.3 and t["tip_error_mm"]["p95"] <= 0.8
+    # the error across the insertion axis is a component of the tip's error frame by frame, so also in the median
+    assert 0.0 <= t["tip_lateral_error_mm"]["median"] <= t["tip_error_mm"]["median"]
+    assert math.isfinite(t["tip_lateral_bias_mm"]) and t["tip_lateral_bias_mm"] >= 0.0
     assert 0 < t["roi_area_fraction"] < 0.05 and 0 < t["calibration_rms_px"] < 0.3
     # the UKF cases see the tracked points: the tip is followed to well under a millimetre
     assert out["cases"]["5"]["30"]["position_error_mm"][0] < 0.5
