@@ -151,9 +151,18 @@ class PredictiveSettings:
         translation and rotation), the insertion speed's deviation from
         nominal, the change of the command, and the roll rate's deviation
         from the reactive law's.
+    obstacle_stretch_bound_m : float or None
+        The plan's stretch bound (m) while it has an obstacle to keep clear of; None: ``stretch_bound_m``.  The
+        clearance is a hard requirement and ``stretch_bound_m`` a planning preference: going round a vessel and
+        back to the target takes lateral displacement, and with the preference's bound the plan cannot turn
+        back once past it (its rows only say "do not grow").  The run's safety guard bounds the model's
+        stretch either way.  5 mm (with ``obstacle_margin_m`` 0.4 mm) was chosen on seeds 0–19 of
+        ``sims/scenarios/obstacle.toml`` (1 Hz, UKF on): mean error 0.56 mm, no clearance violation, against
+        1.15 mm and 8 of 20 trials violating with 3 mm and 0.2 mm.
     obstacle_margin_m : float
         Added to the required clearance of an obstacle in the plan, m (the model's tip error and the
-        linearisation).
+        linearisation; with 0.2 or 0.3 mm the realistic plant's needle came 0.1–0.2 mm inside the clearance in
+        2–3 of 10 tuning trials at 1 Hz).
     obstacle_weight : float
         Weight of the squared obstacle slack relative to the stage cost's.
     eps_abs, eps_rel : float
@@ -189,7 +198,8 @@ class PredictiveSettings:
     insertion_weight: float = 0.5
     smoothness_weight: float = 0.05
     roll_weight: float = 0.2
-    obstacle_margin_m: float = 2e-4
+    obstacle_stretch_bound_m: float | None = 5e-3
+    obstacle_margin_m: float = 4e-4
     obstacle_weight: float = 1e4
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
@@ -211,6 +221,8 @@ class PredictiveSettings:
         for name in ("stretch_margin_m", "stage_weight", "terminal_weight", "effort_weight", "insertion_weight",
                      "smoothness_weight", "roll_weight", "obstacle_weight", "obstacle_margin_m"):
             check_range(name, getattr(self, name), 0.0, None, src)
+        if self.obstacle_stretch_bound_m is not None:
+            check_positive("obstacle_stretch_bound_m", self.obstacle_stretch_bound_m, src)
         check_finite("min_insertion_speed_m_s", self.min_insertion_speed_m_s, src)
         if not self.min_insertion_speed_m_s <= self.insertion_speed_m_s <= self.max_insertion_speed_m_s:
             raise ParameterError("insertion_speed_m_s", self.insertion_speed_m_s,
@@ -509,6 +521,15 @@ class PredictiveController:
             M = M + np.outer(Q @ g_rate, dlam / speed)
         return hit, Bl @ M
 
+    @property
+    def planning_bound_m(self) -> float:
+        """The lateral stretch the plan allows, m: ``obstacle_stretch_bound_m`` with an obstacle (if set), else
+        ``stretch_bound_m``."""
+        s = self.settings
+        if self.obstacle is not None and s.obstacle_stretch_bound_m is not None:
+            return s.obstacle_stretch_bound_m
+        return s.stretch_bound_m
+
     def _stretch_rows(self, model, A, lo, hi, depths, k_stretch: int, stretch_offset_m, Bl, dt) -> None:
         """The stretch rows after every block (octagon), and the stretch Jacobian at ``depths`` (the stations,
         then the obstacle's depth if the tip is past it) kept for the obstacle's shaft rows."""
@@ -524,7 +545,7 @@ class PredictiveController:
         Js = np.einsum("ij,kjl->kil", O, self._Js[:k_stretch]).reshape(-1, 6)  # (4k, 6)
         # |o·r| <= b cos(22.5°) in four directions: an octagon inside the circle of radius b;
         # where the stretch is already beyond it, it may not grow
-        bound = np.maximum((s.stretch_bound_m - s.stretch_margin_m) * math.cos(math.pi / 8), np.abs(now))
+        bound = np.maximum((self.planning_bound_m - s.stretch_margin_m) * math.cos(math.pi / 8), np.abs(now))
         m_st = len(now)
         r = self._r_st
         B = len(h.blocks)

@@ -131,3 +131,37 @@ def test_constraint_matrix_fits_the_fixed_sparsity_pattern(inserted, with_obstac
         assert np.count_nonzero(qp.A[ctrl._r_ob:, :ctrl._n]) > 0 and np.all(qp.A[ctrl._r_ob:, ctrl._n] == 1.0)
     mask = ctrl._A_pattern.toarray() != 0
     assert not qp.A[~mask].any()  # nothing would be dropped by the in-place update
+
+
+def test_the_plan_takes_its_obstacle_stretch_bound_only_with_an_obstacle(inserted):
+    """``obstacle_stretch_bound_m`` (5 mm by default) replaces ``stretch_bound_m`` in the stretch rows only
+    while the controller has an obstacle (None: never).  A row's half-width is (bound − margin)·cos 22.5° where
+    the present stretch is inside the octagon, so raising the bound from 3 to 5 mm widens those rows by
+    2 × 2 mm·cos 22.5° exactly (to round-off, 1e-12 m); without an obstacle the setting changes nothing
+    (bitwise)."""
+    import math
+
+    st = inserted.state
+    far = Obstacle(tuple(st.tip + np.array([0.0, 0.03, 0.0])), 5e-4)  # 3 cm aside: no obstacle row binds
+    robot = load_robot("needle-holder-6dof")
+
+    def widths(settings, obstacle):
+        ctrl = PredictiveController(robot, settings, obstacle=obstacle)
+        qp, _ = ctrl.build_qp(inserted, TARGET, np.zeros(6))
+        r = slice(ctrl._r_st, ctrl._r_ob)
+        return qp.upper[r] - qp.lower[r], ctrl
+
+    assert PredictiveSettings().obstacle_stretch_bound_m == 5e-3
+    plain, c0 = widths(PredictiveSettings(obstacle_stretch_bound_m=None), None)
+    same, c1 = widths(PredictiveSettings(), None)
+    assert c0.planning_bound_m == c1.planning_bound_m == 3e-3
+    assert np.array_equal(plain, same)
+    near, c2 = widths(PredictiveSettings(obstacle_stretch_bound_m=None), far)
+    wide, c3 = widths(PredictiveSettings(), far)
+    assert c2.planning_bound_m == 3e-3 and c3.planning_bound_m == 5e-3
+    # rows where the present stretch is inside the octagon get the full widening (both sides: 2 × 2 mm cos 22.5°)
+    inside = near < 2 * (3e-3 - 1e-4) * math.cos(math.pi / 8) + 1e-12
+    assert inside.any()
+    np.testing.assert_allclose(wide[inside] - near[inside], 2 * 2e-3 * math.cos(math.pi / 8), atol=1e-12)
+    with pytest.raises(Exception, match="obstacle_stretch_bound_m"):
+        PredictiveSettings(obstacle_stretch_bound_m=0.0)
