@@ -221,8 +221,11 @@ class PredictiveSettings:
         for name in ("stretch_margin_m", "stage_weight", "terminal_weight", "effort_weight", "insertion_weight",
                      "smoothness_weight", "roll_weight", "obstacle_weight", "obstacle_margin_m"):
             check_range(name, getattr(self, name), 0.0, None, src)
-        if self.obstacle_stretch_bound_m is not None:
-            check_positive("obstacle_stretch_bound_m", self.obstacle_stretch_bound_m, src)
+        for name in ("stretch_bound_m", "obstacle_stretch_bound_m"):  # a bound within the margin plans nothing
+            b = getattr(self, name)
+            if b is not None and not (math.isfinite(b) and b > self.stretch_margin_m):
+                raise ParameterError(name, b, f"a finite bound above stretch_margin_m ({self.stretch_margin_m} m)",
+                                     src)
         check_finite("min_insertion_speed_m_s", self.min_insertion_speed_m_s, src)
         if not self.min_insertion_speed_m_s <= self.insertion_speed_m_s <= self.max_insertion_speed_m_s:
             raise ParameterError("insertion_speed_m_s", self.insertion_speed_m_s,

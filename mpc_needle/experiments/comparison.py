@@ -162,37 +162,52 @@ def _past_bound(rows: list[dict]) -> dict:
             "stretch_bound_mm": rows[0]["stretch_bound_mm"]}
 
 
-#: A configuration whose mean error is within this factor of its sensing floor is said to be at the floor.
+#: A configuration whose mean error is within this factor of the sensing floor it is stated with is said to be
+#: at the floor.
 AT_FLOOR = 1.25
 
 
 def _sensing(rows: list[dict]) -> dict:
-    """The sensing floor of a configuration: the image tracker's tip error across the surface normal (the
-    direction of the targeting error; each trial's median over its frames, averaged over the trials) and its
-    systematic part (the length of each trial's mean error, averaged), mm; empty without the image tracker, or
-    for results of earlier versions."""
-    err = [(r.get("tracker") or {}).get("tip_lateral_error_mm", {}).get("median") for r in rows]
-    bias = [(r.get("tracker") or {}).get("tip_lateral_bias_mm") for r in rows]
-    if not rows or any(v is None for v in err + bias):
+    """The sensing floor of a configuration, from the image tracker's figures of its trials (each over all the
+    trial's frames; :func:`~mpc_needle.sim.image_pipeline.lateral_tip_errors`), averaged over the trials that
+    have them, mm: ``tracker_tip_lateral_bias_mm``, the length of the mean tip error across the insertion axis
+    (the systematic part, the floor), and ``tracker_tip_lateral_error_mm``, the median error per frame; with
+    ``tracker_floor_trials``, how many trials had them.  Empty if none did (the point tracker, results of
+    earlier versions, or the needle never found)."""
+    figures = []
+    for r in rows:
+        t = r.get("tracker") or {}
+        e, b = (t.get("tip_lateral_error_mm") or {}).get("median"), t.get("tip_lateral_bias_mm")
+        if e is not None and b is not None:
+            figures.append((e, b))
+    if not figures:
         return {}
-    return {"tracker_tip_lateral_error_mm": float(np.mean(err)), "tracker_tip_lateral_bias_mm": float(np.mean(bias))}
+    e, b = np.mean(figures, axis=0)
+    return {"tracker_tip_lateral_error_mm": float(e), "tracker_tip_lateral_bias_mm": float(b),
+            "tracker_floor_trials": len(figures)}
 
 
 def _floor_text(configs: list[dict]) -> str:
-    """The verdict's sentence on the sensing floor (see :func:`_sensing`), or "" without one."""
-    have = [c for c in configs if "tracker_tip_lateral_error_mm" in c]
+    """The verdict's sentence on the sensing floor (see :func:`_sensing`): the floor averaged over the
+    configurations that have one, the configurations whose mean error is within :data:`AT_FLOOR` of that
+    stated floor, and the trials left out for want of figures; "" without a floor."""
+    have = [c for c in configs if "tracker_tip_lateral_bias_mm" in c]
     if not have:
         return ""
-    e = float(np.mean([c["tracker_tip_lateral_error_mm"] for c in have]))
-    b = float(np.mean([c["tracker_tip_lateral_bias_mm"] for c in have]))
-    text = (f"sensing floor: the image tracker's tip error across the insertion axis was {e:.2f} mm "
-            f"({b:.2f} mm of it systematic), which a controller that puts the tracked tip on the target cannot "
-            "resolve")
-    at = [c for c in have if c["targeting_error_mm"]["mean"] <= AT_FLOOR * c["tracker_tip_lateral_error_mm"]]
+    floor = float(np.mean([c["tracker_tip_lateral_bias_mm"] for c in have]))
+    per_frame = float(np.mean([c["tracker_tip_lateral_error_mm"] for c in have]))
+    text = (f"sensing floor: the image tracker's mean tip error across the insertion axis was {floor:.2f} mm long "
+            f"(its systematic part; the median error per frame was {per_frame:.2f} mm), so a controller that puts "
+            "the tracked tip on the target leaves the true tip about that far off on average, less only where "
+            "other errors cancel it")
+    at = [c for c in have if c["targeting_error_mm"]["mean"] <= AT_FLOOR * floor]
     if at:
         text += (f"; within {AT_FLOOR:g}× of it: " + ", ".join(
             f"{c['controller']} (UKF {'on' if c['ukf'] else 'off'}, {c['rate_hz']:g} Hz, "
             f"{c['targeting_error_mm']['mean']:.2f} mm)" for c in at))
+    missing = sum(c["seeds"] for c in configs) - sum(c["tracker_floor_trials"] for c in have)
+    if missing:
+        text += f" ({missing} trials without the tracker's figures left out)"
     return text
 
 
@@ -228,9 +243,9 @@ class ComparisonResult:
         stretch (the phantom's, mm; and ``stretch_past_bound_trials``, the trials where it went past
         ``stretch_bound_mm``, the safety bound the guard keeps the model's stretch within), base path, peaks,
         model tip error, controller step time (median, p95 over all steps, ms), QP statuses, and with the image
-        tracker its tip error across the insertion axis and that error's systematic part
-        (``tracker_tip_lateral_error_mm``, ``tracker_tip_lateral_bias_mm``: the sensing floor) (see
-        :func:`format_markdown`).
+        tracker the length of its mean tip error across the insertion axis (``tracker_tip_lateral_bias_mm``:
+        the sensing floor), its median error per frame and the trials these come from (see :func:`_sensing`
+        and :func:`format_markdown`).
     trials : list of dict
         Every trial's summary (or its error), in trial order.
     failed_trials : list of dict
@@ -412,8 +427,8 @@ def verdict(configs: list[dict], paired: dict) -> str:
     """One paragraph on a group of configurations, written from its numbers: per UKF setting and rate, the two
     controllers' mean errors and success rates, the paired difference and whether it exceeds two standard
     errors; the obstacle's clearance violations and the trials whose phantom stretch went past the safety bound;
-    the sensing floor (the image tracker's tip error, and the configurations within :data:`AT_FLOOR` of it); and
-    whether every trial reached the target."""
+    the sensing floor (the length of the image tracker's mean tip error, and the configurations within
+    :data:`AT_FLOOR` of it); and whether every trial reached the target."""
     by = {(c["controller"], c["ukf"], c["rate_hz"]): c for c in configs}
     parts = []
     for (_, _, u, r), d in paired.items():

@@ -29,6 +29,7 @@ from ..control.predictive import PredictiveController
 from ..control.reactive import ReactiveController
 from ..control.safety_guard import StretchGuard
 from ..control.tip_bias import TipBias
+from ..errors import ParameterError
 from ..estimation.factory import estimator_model, make_updater
 from ..model.codegen.build import ModelFunctions
 from ..model.robot_params import load_robot
@@ -139,14 +140,20 @@ def build_targeting_loop(settings: TargetingSettings,
     if s.tracker_kind == "images":  # the renderer draws the plant's own needle and surface
         pipeline = ImagePipeline(s.imaging, s.seed, needle_length_m=plant.needle.length_m,
                                  needle_diameter_m=plant.true_needle.outer_diameter_m,
-                                 surface_point_m=plant.model.surface_point, surface_normal=plant.model.surface_normal)
+                                 surface_point_m=plant.model.surface_point, surface_normal=normal)
     feed = CameraFeed(pipeline or s.tracker, "targeting-camera", s.seed, s.faults,
                       needle_length_m=plant.needle.length_m, surface_point_m=surface_point, surface_normal=normal,
                       processing_s=(1.0 / s.control_rate_hz if pipeline is not None else 0.0) + s.image_latency_s)
     reactive = ReactiveController(s.reactive)
     predictive = s.predictive
+    if s.controller == "predictive" and s.max_stretch_m <= predictive.stretch_margin_m:
+        raise ParameterError("max_stretch_m", s.max_stretch_m,
+                             f"above the predictive controller's stretch_margin_m ({predictive.stretch_margin_m} m)",
+                             "targeting")
     if predictive.stretch_bound_m > s.max_stretch_m:  # the MPC plans within the run's safety bound
         predictive = replace(predictive, stretch_bound_m=s.max_stretch_m)
+    if predictive.obstacle_stretch_bound_m is not None and predictive.obstacle_stretch_bound_m > s.max_stretch_m:
+        predictive = replace(predictive, obstacle_stretch_bound_m=s.max_stretch_m)
     centre = s.obstacle_centre(surface_point, normal)  # known in the model's frame, like the target
     obstacle = Obstacle(tuple(centre), s.obstacle_radius_m, s.obstacle_clearance_m) if centre is not None else None
     controller = PredictiveController(robot_params, predictive, fallback=reactive, obstacle=obstacle,
@@ -159,7 +166,7 @@ def build_targeting_loop(settings: TargetingSettings,
     loop = ClosedLoop(robot, plant, feed, updater, period_s=1.0 / s.control_rate_hz, image_every=s.image_every,
                       controller=controller, guard=guard, target_m=target, tip_bias=tip_bias, recorder=recorder,
                       supervisor=supervisor,
-                      plans_at_bound=s.controller == "predictive" and predictive.stretch_bound_m >= s.max_stretch_m,
+                      plans_at_bound=s.controller == "predictive" and controller.planning_bound_m >= s.max_stretch_m,
                       prediction=(lambda t: predicted_needle(updater, t)) if pipeline is not None else None,
                       target_truth=(lambda t: plant.displace(target, t)) if s.target_moves else None,
                       target_rng=stream("target-camera", s.seed) if s.target_moves else None,

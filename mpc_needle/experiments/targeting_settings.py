@@ -126,7 +126,8 @@ class TargetingSettings:
         scenarios under predictive control).  The stretch guard limits every
         command of either controller to it, one control period ahead; the
         predictive controller plans within the smaller of this and its own
-        ``stretch_bound_m``.
+        ``stretch_bound_m`` (``obstacle_stretch_bound_m``, 5 mm, with an
+        obstacle).
     unreachable_after_s : float
         The run ends as "target unreachable within the tissue-stretch bound"
         once, for this long without a break, the bound held the controller

@@ -17,13 +17,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import check_range, check_seed
+from ..errors import ParameterError, check_range, check_seed
 from ..vision.camera import default_rig
 from ..vision.image_tracker import ImageTracker, ImageTrackerSettings, TrackResult
 from .lab_calibration import LabCalibrationSettings, lab_calibration
 from .renderer import GelRenderer, RenderSettings
 
-__all__ = ["ImagingSettings", "ImagePipeline", "StereoFrame"]
+__all__ = ["ImagingSettings", "ImagePipeline", "StereoFrame", "lateral_tip_errors"]
 
 #: Arc-length step of the plant's needle as drawn, m.
 RENDER_STEP_M = 5e-4
@@ -89,6 +89,31 @@ class StereoFrame:
     rig: object
 
 
+def lateral_tip_errors(misses_m: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, float | None]:
+    """The tracked tip's errors across the insertion axis, and their systematic part.
+
+    Parameters
+    ----------
+    misses_m : ndarray, shape (k, 3)
+        Tracked minus true tip, one row per frame, m.
+    normal : ndarray, shape (3,)
+        Unit surface normal (the insertion axis at rest).
+
+    Returns
+    -------
+    lengths : ndarray, shape (k,)
+        Length of each miss's part perpendicular to ``normal``, m.
+    bias : float or None
+        Length of the mean of those parts, m (None without frames): the error that no averaging of frames
+        removes (the specular streak on the needle and the calibration shift the detected centreline the same
+        way in every frame).  A controller that puts the tracked tip on a target leaves the true tip about this
+        far from it on average; less only where other errors cancel it.
+    """
+    d = np.asarray(misses_m, float).reshape(-1, 3)
+    across = d - np.outer(d @ normal, normal)
+    return np.linalg.norm(across, axis=1), (float(np.linalg.norm(across.mean(axis=0))) if len(d) else None)
+
+
 def _median_p95(values: list[float]) -> dict:
     """Median and 95th percentile; None for each if nothing was measured (JSON null, never NaN)."""
     if not values:
@@ -126,12 +151,14 @@ class ImagePipeline:
         self.diameter_m = float(needle_diameter_m)
         self.length_m = float(needle_length_m)
         n = np.asarray(surface_normal, float)
+        if n.shape != (3,) or not np.all(np.isfinite(n)) or not np.linalg.norm(n) > 0.0:
+            raise ParameterError("surface_normal", surface_normal, "a non-zero finite 3-vector", "image pipeline")
         self._normal = n / np.linalg.norm(n)
         self._frames = 0
         self._found = 0
         self._fallbacks = 0
         self._tip_err: list[float] = []
-        self._tip_lateral: list[np.ndarray] = []  # tracked minus true tip, across the surface normal (3,), m
+        self._tip_lateral: list[np.ndarray] = []  # tracked minus true tip (3,), m
         self._point_err: list[float] = []
         self._searched: list[float] = []
         self._frame_ms: list[float] = []
@@ -200,7 +227,7 @@ class ImagePipeline:
         m = phantom.model
         miss = n.tip_m - m.state.tip
         self._tip_err.append(float(np.linalg.norm(miss)))
-        self._tip_lateral.append(miss - (miss @ self._normal) * self._normal)
+        self._tip_lateral.append(miss)
         truth = m.points(n.arc_lengths_m)
         self._point_err.extend(np.linalg.norm(n.points_m - truth, axis=1).tolist())
         return n.points_m, n.arc_lengths_m
@@ -211,16 +238,14 @@ class ImagePipeline:
         (px), and per dropout the frames taken after it until the needle was tracked (1: at once).  What was not
         measured is None: the full-frame times without a prediction to compare with (no UKF), for instance.
 
-        ``tip_lateral_error_mm`` is the tip's error across the surface normal (the direction of the targeting
-        error), and ``tip_lateral_bias_mm`` the length of its mean over the frames: its systematic part, which
-        no averaging of frames removes (the specular streak and the calibration shift the detected centreline).
-        A controller that puts the tracked tip on a target cannot, from the images alone, resolve less."""
+        ``tip_lateral_error_mm`` and ``tip_lateral_bias_mm``: :func:`lateral_tip_errors` over all the run's
+        frames, across the insertion axis (the plane the targeting error is measured in)."""
         mm = lambda v: [1e3 * x for x in v]  # noqa: E731
-        lateral = np.asarray(self._tip_lateral, float).reshape(-1, 3)
+        lateral, bias = lateral_tip_errors(np.asarray(self._tip_lateral, float).reshape(-1, 3), self._normal)
         return {"kind": "images",
                 "tip_error_mm": _median_p95(mm(self._tip_err)),
-                "tip_lateral_error_mm": _median_p95(mm(np.linalg.norm(lateral, axis=1).tolist())),
-                "tip_lateral_bias_mm": float(1e3 * np.linalg.norm(lateral.mean(axis=0))) if len(lateral) else None,
+                "tip_lateral_error_mm": _median_p95(mm(lateral.tolist())),
+                "tip_lateral_bias_mm": None if bias is None else 1e3 * bias,
                 "point_error_mm": _median_p95(mm(self._point_err)),
                 "detection_rate": self._found / self._frames if self._frames else None,
                 "full_frame_fallbacks": int(self._fallbacks),

@@ -1,6 +1,8 @@
 """The MPC: its QP against an independent KKT solve, safe fallback from an infeasible QP, the linearised
 tip (bevel roll included) against a perturbed rollout, and the constraint matrix's fixed sparsity pattern."""
 
+from dataclasses import replace
+
 import numpy as np
 import osqp
 import pytest
@@ -135,33 +137,40 @@ def test_constraint_matrix_fits_the_fixed_sparsity_pattern(inserted, with_obstac
 
 def test_the_plan_takes_its_obstacle_stretch_bound_only_with_an_obstacle(inserted):
     """``obstacle_stretch_bound_m`` (5 mm by default) replaces ``stretch_bound_m`` in the stretch rows only
-    while the controller has an obstacle (None: never).  A row's half-width is (bound − margin)·cos 22.5° where
-    the present stretch is inside the octagon, so raising the bound from 3 to 5 mm widens those rows by
-    2 × 2 mm·cos 22.5° exactly (to round-off, 1e-12 m); without an obstacle the setting changes nothing
-    (bitwise)."""
+    while the controller has an obstacle (None: never).  Each row is the octagon's, lo = −w − now and
+    hi = w − now with w = max((bound − margin)·cos 22.5°, |now|), so its width hi − lo is 2·max((bound −
+    margin)·cos 22.5°, |now|): checked on every row for both bounds (to round-off, 1e-15 relative: a subtraction
+    of numbers of a few mm).  Without an obstacle the setting changes nothing (bitwise)."""
     import math
+
+    from mpc_needle.errors import ParameterError
 
     st = inserted.state
     far = Obstacle(tuple(st.tip + np.array([0.0, 0.03, 0.0])), 5e-4)  # 3 cm aside: no obstacle row binds
     robot = load_robot("needle-holder-6dof")
+    d = PredictiveSettings()
+    assert d.obstacle_stretch_bound_m == 5e-3 and d.stretch_bound_m == 3e-3
 
-    def widths(settings, obstacle):
+    def rows(settings, obstacle):
         ctrl = PredictiveController(robot, settings, obstacle=obstacle)
         qp, _ = ctrl.build_qp(inserted, TARGET, np.zeros(6))
         r = slice(ctrl._r_st, ctrl._r_ob)
-        return qp.upper[r] - qp.lower[r], ctrl
+        return qp.upper[r] - qp.lower[r], -(qp.upper[r] + qp.lower[r]) / 2, ctrl
 
-    assert PredictiveSettings().obstacle_stretch_bound_m == 5e-3
-    plain, c0 = widths(PredictiveSettings(obstacle_stretch_bound_m=None), None)
-    same, c1 = widths(PredictiveSettings(), None)
-    assert c0.planning_bound_m == c1.planning_bound_m == 3e-3
+    plain, _, c0 = rows(replace(d, obstacle_stretch_bound_m=None), None)
+    same, _, c1 = rows(d, None)
+    assert c0.planning_bound_m == c1.planning_bound_m == d.stretch_bound_m
     assert np.array_equal(plain, same)
-    near, c2 = widths(PredictiveSettings(obstacle_stretch_bound_m=None), far)
-    wide, c3 = widths(PredictiveSettings(), far)
-    assert c2.planning_bound_m == 3e-3 and c3.planning_bound_m == 5e-3
-    # rows where the present stretch is inside the octagon get the full widening (both sides: 2 × 2 mm cos 22.5°)
-    inside = near < 2 * (3e-3 - 1e-4) * math.cos(math.pi / 8) + 1e-12
-    assert inside.any()
-    np.testing.assert_allclose(wide[inside] - near[inside], 2 * 2e-3 * math.cos(math.pi / 8), atol=1e-12)
-    with pytest.raises(Exception, match="obstacle_stretch_bound_m"):
-        PredictiveSettings(obstacle_stretch_bound_m=0.0)
+    for settings, bound in ((replace(d, obstacle_stretch_bound_m=None), d.stretch_bound_m),
+                            (d, d.obstacle_stretch_bound_m)):
+        width, now, ctrl = rows(settings, far)
+        assert ctrl.planning_bound_m == bound
+        expect = 2 * np.maximum((bound - d.stretch_margin_m) * math.cos(math.pi / 8), np.abs(now))
+        np.testing.assert_allclose(width, expect, rtol=1e-15, atol=0.0)
+    # some rows are inside the 3 mm octagon, so the bound decides their width
+    assert np.any(np.abs(now) < (d.stretch_bound_m - d.stretch_margin_m) * math.cos(math.pi / 8))
+    for bad in (0.0, d.stretch_margin_m, float("nan")):
+        with pytest.raises(ParameterError, match="obstacle_stretch_bound_m"):
+            PredictiveSettings(obstacle_stretch_bound_m=bad)
+    with pytest.raises(ParameterError, match="stretch_bound_m"):
+        PredictiveSettings(stretch_bound_m=5e-5)

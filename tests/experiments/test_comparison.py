@@ -161,35 +161,61 @@ def test_trials_whose_phantom_stretch_passed_the_safety_bound_are_counted_and_to
                                                              ROBOT)
 
 
-def test_the_sensing_floor_is_the_trackers_transversal_tip_error_and_the_verdict_names_who_sits_on_it():
-    """With the image tracker, each configuration carries the tracker's tip error across the insertion axis (the
-    mean over trials of each trial's median) and its systematic part; the verdict states the floor and names the
-    configurations whose mean error is within AT_FLOOR (1.25×) of it.  Without it (points, earlier results): no
-    figure and no claim."""
+def test_the_sensing_floor_is_the_trackers_systematic_tip_error_and_the_verdict_names_who_sits_on_it():
+    """With the image tracker, each configuration carries the mean over its trials of the tracker's systematic tip
+    error across the insertion axis (the floor) and of its median error per frame; the verdict states the floor
+    averaged over the configurations and names those whose mean error is within AT_FLOOR (1.25×) of that stated
+    floor, the boundary included.  Trials without the figures are left out and counted; none at all: no claim."""
     from mpc_needle.experiments.comparison import AT_FLOOR, _configuration, paired_differences, verdict
 
     steps = np.array([1.0, 2.0])
 
-    def imaged(row: dict, lateral_mm: float, bias_mm: float) -> dict:
-        return row | {"tracker": {"kind": "images", "tip_lateral_error_mm": {"median": lateral_mm, "p95": 0.2},
+    def imaged(row: dict, error_mm: float, per_frame_mm: float, bias_mm: float) -> dict:
+        return row | {"targeting_error_mm": error_mm,
+                      "tracker": {"kind": "images", "tip_lateral_error_mm": {"median": per_frame_mm, "p95": 0.3},
                                   "tip_lateral_bias_mm": bias_mm}}
 
-    # reactive errors 0.1 and 0.2 mm (mean 0.15), predictive the same; floors 0.12 and 0.14 mm (mean 0.13)
-    reactive = [imaged(_row(0, "reactive", 1.0), 0.12, 0.10), imaged(_row(1, "reactive", 1.0), 0.14, 0.08)]
-    predictive = [imaged(_row(0, "predictive", 1.0) | {"targeting_error_mm": 0.5}, 0.12, 0.10),
-                  imaged(_row(1, "predictive", 1.0) | {"targeting_error_mm": 0.7}, 0.14, 0.08)]
+    # floors (biases) 0.08 and 0.12 mm per configuration, 0.10 mm stated; AT_FLOOR × 0.10 = 0.125 mm
+    reactive = [imaged(_row(0, "reactive", 1.0), 0.10, 0.13, 0.07), imaged(_row(1, "reactive", 1.0), 0.15, 0.15, 0.09)]
+    predictive = [imaged(_row(0, "predictive", 1.0), 0.12, 0.16, 0.11), imaged(_row(1, "predictive", 1.0), 0.14, 0.18,
+                                                                                0.13)]
     configs = [_configuration(("", "still", c, True, 1.0), rows, steps, 0, ROBOT)
                for c, rows in (("reactive", reactive), ("predictive", predictive))]
-    assert configs[0]["tracker_tip_lateral_error_mm"] == pytest.approx(0.13, abs=1e-12)
-    assert configs[0]["tracker_tip_lateral_bias_mm"] == pytest.approx(0.09, abs=1e-12)
-    assert 0.15 <= AT_FLOOR * 0.13 < 0.6  # reactive at the floor, predictive (0.60 mm) not
+    assert [c["tracker_tip_lateral_bias_mm"] for c in configs] == pytest.approx([0.08, 0.12], abs=1e-12)
+    assert [c["tracker_tip_lateral_error_mm"] for c in configs] == pytest.approx([0.14, 0.17], abs=1e-12)
+    assert [c["tracker_floor_trials"] for c in configs] == [2, 2]
     text = verdict(configs, paired_differences(reactive + predictive))
-    assert ("sensing floor: the image tracker's tip error across the insertion axis was 0.13 mm (0.09 mm of it "
-            "systematic)") in text
-    assert "within 1.25× of it: reactive (UKF on, 1 Hz, 0.15 mm)." in text
-    assert "predictive (UKF on, 1 Hz, 0.60" not in text
+    assert ("sensing floor: the image tracker's mean tip error across the insertion axis was 0.10 mm long (its "
+            "systematic part; the median error per frame was 0.15 mm)") in text
+    # reactive's mean 0.125 mm is exactly AT_FLOOR × the stated 0.10 mm (within, the boundary included);
+    # predictive's 0.13 mm is within 1.25× of its own floor (0.12) but not of the stated one
+    assert AT_FLOOR == 1.25
+    assert "within 1.25× of it: reactive (UKF on, 1 Hz, 0.12 mm)." in text
+    # a trial whose needle was never found has no figures: left out of the mean, and counted
+    lost = reactive[:1] + [reactive[1] | {"tracker": {"kind": "images", "tip_lateral_error_mm":
+                                                      {"median": None, "p95": None}, "tip_lateral_bias_mm": None}}]
+    c = _configuration(("", "still", "reactive", True, 1.0), lost, steps, 0, ROBOT)
+    assert c["tracker_tip_lateral_bias_mm"] == pytest.approx(0.07) and c["tracker_floor_trials"] == 1
+    assert "(1 trials without the tracker's figures left out)" in verdict([c], {})
     points = [_row(0, "reactive", 1.0), _row(1, "reactive", 1.0)]
-    assert "tracker_tip_lateral_error_mm" not in _configuration(("", "still", "reactive", True, 1.0), points, steps, 0,
-                                                                ROBOT)
-    assert "sensing floor" not in verdict([_configuration(("", "still", "reactive", True, 1.0), points, steps, 0,
-                                                          ROBOT)], {})
+    plain = _configuration(("", "still", "reactive", True, 1.0), points, steps, 0, ROBOT)
+    assert "tracker_tip_lateral_bias_mm" not in plain and "sensing floor" not in verdict([plain], {})
+
+
+def test_the_lateral_tip_errors_are_the_parts_across_the_insertion_axis_and_the_bias_their_mean():
+    """Known misses: one along the normal has no part across it; (3, 4, 7) mm across +z is 5 mm; a tilted normal
+    takes its own perpendicular part; misses ±v average to no bias, and a constant miss is all bias.  Exact to
+    round-off (1e-15 relative)."""
+    from mpc_needle.sim.image_pipeline import lateral_tip_errors
+
+    z = np.array([0.0, 0.0, 1.0])
+    lengths, bias = lateral_tip_errors(np.array([[0.0, 0.0, 2e-3], [3e-3, 4e-3, 7e-3]]), z)
+    np.testing.assert_allclose(lengths, [0.0, 5e-3], rtol=1e-15, atol=1e-18)
+    assert bias == pytest.approx(np.hypot(1.5e-3, 2e-3), rel=1e-15)
+    n = np.array([1.0, 0.0, 1.0]) / np.sqrt(2.0)
+    lengths, _ = lateral_tip_errors(np.array([[1e-3, 0.0, 1e-3], [1e-3, 0.0, -1e-3]]), n)
+    np.testing.assert_allclose(lengths, [0.0, np.sqrt(2.0) * 1e-3], rtol=1e-15, atol=1e-18)
+    v = np.array([1e-4, -2e-4, 5e-5])
+    assert lateral_tip_errors(np.array([v, -v]), z)[1] == pytest.approx(0.0, abs=1e-20)
+    assert lateral_tip_errors(np.array([v, v, v]), z)[1] == pytest.approx(np.hypot(1e-4, 2e-4), rel=1e-15)
+    assert lateral_tip_errors(np.zeros((0, 3)), z)[1] is None

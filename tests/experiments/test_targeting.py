@@ -197,10 +197,11 @@ def test_obstacle_clearance_is_counted_along_the_inserted_needle(tracking_functi
 def test_the_predictive_controller_plans_around_the_obstacle_the_reactive_law_crosses(tracking_functions):
     """The obstacle of the previous test, on the reactive law's path (the reactive law crosses it: closest -0.75 mm,
     248 periods inside the required 0.5 mm): the MPC, told of it, keeps the needle out along its whole inserted
-    length.  Measured: closest 0.497 mm (3 periods 3 µm inside the required clearance); asserted: at least 0.45 mm
-    (the plan keeps 0.2 mm more than required, less the model's tip error) and no more than a twentieth of the
-    reactive law's violations.  It then misses this short run's target (1.4 mm, not asserted): passing on the
-    target's side puts the tip 2.55 mm off-axis at 1.5 cm, beyond the 2 mm target 1.5 cm further.  The loop
+    length.  Measured: closest 0.94 mm, no period inside the required clearance (0.497 mm and 3 periods with the
+    earlier 0.2 mm margin and 3 mm planning bound); asserted: at least 0.45 mm (the plan keeps 0.4 mm more than
+    required, less the model's tip error) and no more than a twentieth of the reactive law's violations.  It
+    then reaches this short run's target (0.12 mm, not asserted; 1.4 mm off with the 3 mm bound, which held the
+    plan on the far side of the obstacle).  The loop
     measures the obstacle's centre in each frame like a moving target: within 5 σ of the tracker's noise of the
     truth (still tissue: the centre at rest)."""
     from mpc_needle.experiments.targeting import build_targeting_loop
@@ -214,6 +215,22 @@ def test_the_predictive_controller_plans_around_the_obstacle_the_reactive_law_cr
         loop.step()
     centre = s.obstacle_centre(loop.plant.surface_point, loop.plant.surface_normal)
     assert np.linalg.norm(loop.obstacle_m - centre) < 5 * math.sqrt(3) * s.tracker.noise_std_m
+
+
+def test_the_mpc_plans_round_an_obstacle_within_the_runs_safety_bound(tracking_functions):
+    """With an obstacle the MPC's plan takes its 5 mm obstacle bound, but never more than the run's safety bound:
+    with a 3 mm safety bound it plans to 3 mm and the run knows it plans at the bound (its stretch rows then
+    count toward "unreachable"); a safety bound within the MPC's own stretch margin is refused, naming it."""
+    from mpc_needle.experiments.targeting import build_targeting_loop
+
+    s = replace(SHORT, controller="predictive", obstacle_radius_m=5e-4, obstacle_depth_m=0.015,
+                obstacle_lateral_m=1e-3)
+    loop, _, _ = build_targeting_loop(s, tracking_functions)
+    assert loop.controller.planning_bound_m == 5e-3 and not loop.plans_at_bound
+    loop, _, _ = build_targeting_loop(replace(s, max_stretch_m=3e-3), tracking_functions)
+    assert loop.controller.planning_bound_m == 3e-3 and loop.plans_at_bound
+    with pytest.raises(ParameterError, match="max_stretch_m"):
+        build_targeting_loop(replace(s, max_stretch_m=1e-4), tracking_functions)
 
 
 def test_a_frame_without_points_records_no_measured_tip(tracking_functions):
