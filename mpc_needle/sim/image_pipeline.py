@@ -21,7 +21,7 @@ from ..errors import ParameterError, check_range, check_seed
 from ..vision.camera import default_rig
 from ..vision.image_tracker import ImageTracker, ImageTrackerSettings, TrackResult
 from .lab_calibration import LabCalibrationSettings, lab_calibration
-from .renderer import GelRenderer, RenderSettings
+from .renderer import GelRenderer, RenderSettings, UndrawableNeedle
 
 __all__ = ["ImagingSettings", "ImagePipeline", "StereoFrame", "lateral_tip_errors"]
 
@@ -157,6 +157,7 @@ class ImagePipeline:
         self._frames = 0
         self._found = 0
         self._fallbacks = 0
+        self._undrawable = 0
         self._tip_err: list[float] = []
         self._tip_lateral: list[np.ndarray] = []  # tracked minus true tip (3,), m
         self._point_err: list[float] = []
@@ -196,7 +197,14 @@ class ImagePipeline:
             return np.zeros((0, 3)), np.zeros(0)
         if self._blind:
             self._blind, self._since_blind = False, 0
-        front, side, res, seconds = self.film(phantom, prediction)
+        try:
+            front, side, res, seconds = self.film(phantom, prediction)
+        except UndrawableNeedle:
+            # a needle bent or tilted beyond what the renderer draws (the robot's pose, not the images, is then
+            # the problem): the frame is not taken, and the run goes on without it (counted in the summary)
+            self._undrawable += 1
+            self._frames += 1
+            return np.zeros((0, 3)), np.zeros(0)
         self.last, self.last_images = res, (front, side)
         every = self.keep_every
         if self.keep_frame == self._frames or (every and self._frames % every == 0):
@@ -234,7 +242,8 @@ class ImagePipeline:
 
     def summary(self) -> dict:
         """The ``"tracker"`` object of ``track --json``: errors against the plant's truth (mm), detection rate
-        (of the frames taken), fallbacks, searched fraction, times (ms), the calibration's RMS reprojection error
+        (of the frames taken), the frames the renderer could not draw (a needle tilted beyond 60° in the image:
+        no image, no points), fallbacks, searched fraction, times (ms), the calibration's RMS reprojection error
         (px), and per dropout the frames taken after it until the needle was tracked (1: at once).  What was not
         measured is None: the full-frame times without a prediction to compare with (no UKF), for instance.
 
@@ -248,6 +257,7 @@ class ImagePipeline:
                 "tip_lateral_bias_mm": None if bias is None else 1e3 * bias,
                 "point_error_mm": _median_p95(mm(self._point_err)),
                 "detection_rate": self._found / self._frames if self._frames else None,
+                "undrawable_frames": int(self._undrawable),
                 "full_frame_fallbacks": int(self._fallbacks),
                 "roi_area_fraction": float(np.median(self._searched)) if self._searched else None,
                 "frame_ms": _median_p95(self._frame_ms),

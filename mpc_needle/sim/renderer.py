@@ -37,7 +37,13 @@ from ..errors import ParameterError, check_range
 from ..vision.camera import PinholeCamera, StereoRig
 from .random_streams import stream
 
-__all__ = ["RenderSettings", "GelRenderer"]
+__all__ = ["RenderSettings", "GelRenderer", "UndrawableNeedle"]
+
+class UndrawableNeedle(ParameterError):
+    """The needle's image is not one the renderer can draw: its projection must be a function v(u) of the image
+    columns within 60° of them (a needle near the insertion axis).  A frame of such a needle is not taken (see
+    :class:`~mpc_needle.sim.image_pipeline.ImagePipeline`); any other bad input stays a :class:`ParameterError`."""
+
 
 #: Margin of the precomputed noise image beyond the frame, px (each frame takes it at a random offset).
 NOISE_MARGIN_PX = 64
@@ -196,12 +202,12 @@ class GelRenderer:
         u, v = uv[:, 0], uv[:, 1]
         du = np.diff(u)
         if np.any(du <= 0):
-            raise ParameterError("needle points", "not monotone along the image columns",
+            raise UndrawableNeedle("needle points", "not monotone along the image columns",
                                  "a needle within 60° of the insertion axis (its projection a function v(u))",
                                  "renderer")
         slope = np.diff(v) / du
         if np.any(np.abs(slope) > math.tan(math.radians(60))):
-            raise ParameterError("needle points", "tilted beyond 60°", "a needle within 60° of the insertion axis",
+            raise UndrawableNeedle("needle points", "tilted beyond 60°", "a needle within 60° of the insertion axis",
                                  "renderer")
         w, h = cam.width_px, cam.height_px
         r_px = 0.5 * diameter_m / cam.pixel_size_m(points_m[-1])

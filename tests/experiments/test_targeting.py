@@ -248,3 +248,31 @@ def test_a_frame_without_points_records_no_measured_tip(tracking_functions):
     assert np.isnan(recorder.series["measured_tips_m"][-1]).all()
     assert np.isnan(recorder.series["axis_distance_measured_m"][-1])
     assert np.isfinite(recorder.series["model_tips_m"][-1]).all()
+
+
+def test_frames_the_renderer_cannot_draw_are_skipped_and_counted(tracking_functions, monkeypatch):
+    """A needle bent or tilted beyond what the renderer draws (UndrawableNeedle) costs the frame, not the run:
+    from the third frame on every render fails, the loop goes on without measurements, and the tracker's summary
+    counts the frames (detection rate below 1, no NaN in its figures)."""
+    from mpc_needle.experiments.targeting import build_targeting_loop
+    from mpc_needle.sim.renderer import UndrawableNeedle
+
+    s = replace(SHORT, controller="reactive", tracker_kind="images")
+    loop, _, _ = build_targeting_loop(s, tracking_functions)
+    pipeline = loop.feed.tracker
+    calls = {"n": 0}
+    render = pipeline.renderer.render
+
+    def failing(points, diameter):
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise UndrawableNeedle("needle points", "tilted beyond 60°", "a needle within 60° of the insertion axis")
+        return render(points, diameter)
+
+    monkeypatch.setattr(pipeline.renderer, "render", failing)
+    for _ in range(40):
+        loop.step()
+    t = pipeline.summary()
+    assert t["undrawable_frames"] == calls["n"] - 2 > 0
+    assert t["detection_rate"] == pytest.approx(2 / (calls["n"]))
+    assert all(v is None or math.isfinite(v) for v in (t["tip_lateral_bias_mm"], t["tip_error_mm"]["median"]))

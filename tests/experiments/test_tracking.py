@@ -183,9 +183,9 @@ def test_track_with_the_image_tracker_reports_its_errors_against_the_truth(capsy
     out = json.loads(capsys.readouterr().out)
     t = out["tracker"]
     assert set(t) == {"kind", "tip_error_mm", "tip_lateral_error_mm", "tip_lateral_bias_mm", "point_error_mm",
-                      "detection_rate", "full_frame_fallbacks", "roi_area_fraction", "frame_ms", "full_frame_ms",
-                      "calibration_rms_px", "refound_after_dropout_frames"}
-    assert t["kind"] == "images" and t["detection_rate"] == 1.0
+                      "detection_rate", "undrawable_frames", "full_frame_fallbacks", "roi_area_fraction", "frame_ms",
+                      "full_frame_ms", "calibration_rms_px", "refound_after_dropout_frames"}
+    assert t["kind"] == "images" and t["detection_rate"] == 1.0 and t["undrawable_frames"] == 0
     assert t["tip_error_mm"]["median"] <= 0.3 and t["tip_error_mm"]["p95"] <= 0.8
     # the error across the insertion axis is a component of the tip's error frame by frame, so also in the median
     assert 0.0 <= t["tip_lateral_error_mm"]["median"] <= t["tip_error_mm"]["median"]

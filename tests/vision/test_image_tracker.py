@@ -124,3 +124,22 @@ def test_rendering_is_reproducible_and_settings_are_checked():
         RenderSettings(blur_px=0.0)
     with pytest.raises(ParameterError, match="diameter_m"):
         GelRenderer(RIG, 4).render(pts, 0.5)
+
+
+def test_a_needle_tilted_beyond_60_degrees_is_undrawable_and_says_so():
+    """The renderer draws the needle's image as v(u), within 60° of the image columns: a straight needle 3 cm long
+    tilted 70° from the insertion axis toward y (the front camera sees it 70° from its columns: slope tan 70° =
+    2.75) raises UndrawableNeedle, a ParameterError naming the needle points, which the pipeline tells from bad
+    input; the same needle at 50° is drawn."""
+    from mpc_needle.sim.renderer import UndrawableNeedle
+
+    def needle(deg: float) -> np.ndarray:
+        t = np.radians(deg)
+        return np.array([0.0, -0.01, 0.0]) + np.linspace(0.0, 0.03, 60)[:, None] * np.array([0.0, np.sin(t),
+                                                                                               np.cos(t)])
+
+    with pytest.raises(UndrawableNeedle, match="needle points"):
+        GelRenderer(RIG, 0).render(needle(70.0), 7e-4)
+    assert issubclass(UndrawableNeedle, ParameterError)
+    front, side = GelRenderer(RIG, 0).render(needle(50.0), 7e-4)
+    assert front.shape == (RIG.front.height_px, RIG.front.width_px)
