@@ -215,17 +215,15 @@ class PredictiveSettings:
         check_range("horizon_s", self.horizon_s, 0.1, 60.0, src, unit="s")
         for name in ("max_lateral_speed_m_s", "max_tilt_rate_rad_s", "max_roll_rate_rad_s", "trust_speed_m_s",
                      "trust_rate_rad_s", "trust_roll_rad_s",
-                     "max_insertion_speed_m_s", "insertion_speed_m_s", "stretch_bound_m", "axis_error_scale_m",
+                     "max_insertion_speed_m_s", "insertion_speed_m_s", "axis_error_scale_m",
                      "speed_scale_m_s", "rate_scale_rad_s", "eps_abs", "eps_rel"):
             check_positive(name, getattr(self, name), src)
         for name in ("stretch_margin_m", "stage_weight", "terminal_weight", "effort_weight", "insertion_weight",
                      "smoothness_weight", "roll_weight", "obstacle_weight", "obstacle_margin_m"):
             check_range(name, getattr(self, name), 0.0, None, src)
         for name in ("stretch_bound_m", "obstacle_stretch_bound_m"):  # a bound within the margin plans nothing
-            b = getattr(self, name)
-            if b is not None and not (math.isfinite(b) and b > self.stretch_margin_m):
-                raise ParameterError(name, b, f"a finite bound above stretch_margin_m ({self.stretch_margin_m} m)",
-                                     src)
+            if getattr(self, name) is not None:
+                check_range(name, getattr(self, name), self.stretch_margin_m, None, src, unit="m", low_open=True)
         check_finite("min_insertion_speed_m_s", self.min_insertion_speed_m_s, src)
         if not self.min_insertion_speed_m_s <= self.insertion_speed_m_s <= self.max_insertion_speed_m_s:
             raise ParameterError("insertion_speed_m_s", self.insertion_speed_m_s,

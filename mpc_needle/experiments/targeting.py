@@ -29,7 +29,7 @@ from ..control.predictive import PredictiveController
 from ..control.reactive import ReactiveController
 from ..control.safety_guard import StretchGuard
 from ..control.tip_bias import TipBias
-from ..errors import ParameterError
+from ..errors import check_range
 from ..estimation.factory import estimator_model, make_updater
 from ..model.codegen.build import ModelFunctions
 from ..model.robot_params import load_robot
@@ -146,10 +146,9 @@ def build_targeting_loop(settings: TargetingSettings,
                       processing_s=(1.0 / s.control_rate_hz if pipeline is not None else 0.0) + s.image_latency_s)
     reactive = ReactiveController(s.reactive)
     predictive = s.predictive
-    if s.controller == "predictive" and s.max_stretch_m <= predictive.stretch_margin_m:
-        raise ParameterError("max_stretch_m", s.max_stretch_m,
-                             f"above the predictive controller's stretch_margin_m ({predictive.stretch_margin_m} m)",
-                             "targeting")
+    if s.controller == "predictive":  # the MPC plans within it, less its stretch margin
+        check_range("max_stretch_m", s.max_stretch_m, predictive.stretch_margin_m, None,
+                    "targeting (above the predictive controller's stretch_margin_m)", unit="m", low_open=True)
     if predictive.stretch_bound_m > s.max_stretch_m:  # the MPC plans within the run's safety bound
         predictive = replace(predictive, stretch_bound_m=s.max_stretch_m)
     if predictive.obstacle_stretch_bound_m is not None and predictive.obstacle_stretch_bound_m > s.max_stretch_m:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ParameterError, check_range, check_seed
+from ..model.tissue_stretch import lateral_basis
 from ..vision.camera import default_rig
 from ..vision.image_tracker import ImageTracker, ImageTrackerSettings, TrackResult
 from .lab_calibration import LabCalibrationSettings, lab_calibration
@@ -109,9 +110,8 @@ def lateral_tip_errors(misses_m: np.ndarray, normal: np.ndarray) -> tuple[np.nda
         way in every frame).  A controller that puts the tracked tip on a target leaves the true tip about this
         far from it on average; less only where other errors cancel it.
     """
-    d = np.asarray(misses_m, float).reshape(-1, 3)
-    across = d - np.outer(d @ normal, normal)
-    return np.linalg.norm(across, axis=1), (float(np.linalg.norm(across.mean(axis=0))) if len(d) else None)
+    across = np.asarray(misses_m, float).reshape(-1, 3) @ lateral_basis(normal).T  # (k, 2)
+    return np.linalg.norm(across, axis=1), (float(np.linalg.norm(across.mean(axis=0))) if len(across) else None)
 
 
 def _median_p95(values: list[float]) -> dict:

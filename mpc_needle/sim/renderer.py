@@ -39,6 +39,7 @@ from .random_streams import stream
 
 __all__ = ["RenderSettings", "GelRenderer", "UndrawableNeedle"]
 
+
 class UndrawableNeedle(ParameterError):
     """The needle's image is not one the renderer can draw: its projection must be a function v(u) of the image
     columns within 60° of them (a needle near the insertion axis).  A frame of such a needle is not taken (see
@@ -203,12 +204,12 @@ class GelRenderer:
         du = np.diff(u)
         if np.any(du <= 0):
             raise UndrawableNeedle("needle points", "not monotone along the image columns",
-                                 "a needle within 60° of the insertion axis (its projection a function v(u))",
-                                 "renderer")
+                                   "a needle within 60° of the insertion axis (its projection a function v(u))",
+                                   "renderer")
         slope = np.diff(v) / du
         if np.any(np.abs(slope) > math.tan(math.radians(60))):
             raise UndrawableNeedle("needle points", "tilted beyond 60°", "a needle within 60° of the insertion axis",
-                                 "renderer")
+                                   "renderer")
         w, h = cam.width_px, cam.height_px
         r_px = 0.5 * diameter_m / cam.pixel_size_m(points_m[-1])
         cols = np.arange(max(0, math.floor(u[0])), min(w, math.ceil(u[-1]) + 4))
