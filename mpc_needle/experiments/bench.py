@@ -194,31 +194,54 @@ def _image_bench(repeats: int) -> dict:
     return out
 
 
-def _control_bench() -> dict:
+#: Interleaved pairs of MPC targeting runs (ideal plant, then realistic) behind ``target_run_s``,
+#: ``target_run_realistic_s`` and ``plant_trial_ratio`` (one pair with ``--quick``).
+PLANT_PAIRS = 3
+
+
+def _control_bench(pairs: int = PLANT_PAIRS) -> dict:
     """Controller step times measured inside real targeting runs (10 cm, manual motion, UKF, 1 Hz images,
-    30 Hz control, 1 kHz ruckig), and the wall time of the predictive run."""
+    30 Hz control, 1 kHz ruckig), and the wall times of the runs.
+
+    The MPC run is timed ``pairs`` times, each time followed by the same run in the realistic plant:
+    ``target_run_s`` and ``target_run_realistic_s`` are the medians of the two, and ``plant_trial_ratio``
+    the median of the pairs' ratios, so that a load on the machine during one run moves neither much.  The
+    step times are the median and 95th percentile over the ideal plant's runs' steps (the runs are the same
+    seeded trial, so they repeat the same steps).
+    """
     from .functions import load_experiment_functions
     from .targeting import run_targeting
     from .targeting_settings import TargetingSettings
 
     funs = load_experiment_functions(TargetingSettings())
-    out = {}
-    for ctrl in ("reactive", "predictive"):
+    ideal = {ctrl: TargetingSettings(controller=ctrl, rate_hz=1.0, motion="manual", target_depth_m=0.10)
+             for ctrl in ("reactive", "predictive")}
+    real = replace(ideal["predictive"], phantom=replace(ideal["predictive"].phantom,
+                                                        plant=PLANT_PRESETS["realistic"]))
+
+    def timed(settings) -> tuple[float, np.ndarray]:
         t0 = time.perf_counter()
-        r = run_targeting(TargetingSettings(controller=ctrl, rate_hz=1.0, motion="manual", target_depth_m=0.10),
-                          functions=funs)
-        wall = time.perf_counter() - t0
-        steps = r.series["controller_ms"][:-1]
-        out[f"{ctrl}_step_ms"] = float(np.median(steps))
-        out[f"{ctrl}_step_p95_ms"] = float(np.percentile(steps, 95))
-        out[f"{ctrl}_run_s"] = wall
-    out["target_run_s"] = out.pop("predictive_run_s")
-    real = TargetingSettings(rate_hz=1.0, motion="manual", target_depth_m=0.10)
-    real = replace(real, phantom=replace(real.phantom, plant=PLANT_PRESETS["realistic"]))
-    t0 = time.perf_counter()
-    run_targeting(real, functions=funs)
-    out["target_run_realistic_s"] = time.perf_counter() - t0
-    out["plant_trial_ratio"] = out["target_run_realistic_s"] / out["target_run_s"]
+        r = run_targeting(settings, functions=funs)
+        return time.perf_counter() - t0, r.series["controller_ms"][:-1]
+
+    out = {}
+    wall, steps = timed(ideal["reactive"])
+    out["reactive_step_ms"] = float(np.median(steps))
+    out["reactive_step_p95_ms"] = float(np.percentile(steps, 95))
+    out["reactive_run_s"] = wall
+    walls, real_walls, mpc_steps = [], [], []
+    for _ in range(pairs):
+        wall, steps = timed(ideal["predictive"])
+        walls.append(wall)
+        mpc_steps.append(steps)
+        real_walls.append(timed(real)[0])
+    steps = np.concatenate(mpc_steps)
+    out["predictive_step_ms"] = float(np.median(steps))
+    out["predictive_step_p95_ms"] = float(np.percentile(steps, 95))
+    out["target_run_s"] = statistics.median(walls)
+    out["target_run_realistic_s"] = statistics.median(real_walls)
+    out["plant_trial_ratio"] = statistics.median(r / w for r, w in zip(real_walls, walls))
+    out["plant_trial_pairs"] = pairs
     return out
 
 
@@ -332,7 +355,7 @@ def run_bench(quick: bool = False) -> dict:
     out["plant_step_ms"] = _plant_step_ms("ideal", 60 if quick else 240)
     out["plant_update_realistic_ms"] = _plant_step_ms("realistic", 60 if quick else 240)
     out.update(_track_experiment_s(1 if quick else 3))
-    out.update(_control_bench())
+    out.update(_control_bench(1 if quick else PLANT_PAIRS))
     out.update(_image_bench(50 if quick else 300))
     if not quick:
         out["compare_s"] = _compare_s()

@@ -46,6 +46,7 @@ from ..control.safety_guard import StretchGuard, StretchLimit
 from ..control.tip_bias import TipBias
 from ..estimation.model_updater import TIP_GATE_M, ModelUpdate, ModelUpdater
 from ..estimation.tip_placement import tissue_offset_for_tip
+from ..estimation.tissue_point import TissuePointTrack
 from ..model.needle_model import NeedleModel
 from ..sim.camera_feed import CameraFeed, FeedStep
 from ..sim.phantom import Phantom
@@ -151,16 +152,24 @@ class ClosedLoop:
     target_truth : callable, optional
         ``t -> true target (m)`` of a target that moves with the tissue, or None for one fixed at ``target_m``.
         The controllers then aim at its measurement: at each arrived frame, the true target at the frame's
-        capture plus ``target_rng``'s noise (``target_noise_m`` per coordinate), held until the next.
+        capture plus ``target_rng``'s noise (``target_noise_m`` per coordinate), held until the next; or,
+        with ``tissue_point_window_s`` and a UKF, the average of those detections in the estimated tissue frame
+        (:class:`~mpc_needle.estimation.tissue_point.TissuePointTrack`), placed with the translation estimated
+        each period.
     target_rng : numpy.random.Generator, optional
     target_noise_m : float
         Standard deviation of the target's (and the obstacle's) measurement per coordinate, m.
     obstacle_truth : callable, optional
         ``t -> true centre (m)`` of an obstacle in the tissue, or None.  It is measured like a moving target
-        (``obstacle_rng``'s noise), and the controller gets the last measurement (:attr:`obstacle_m`).  The
-        UKF's translation is no estimate of it: in a plant that is not the model the filter's translation also
-        absorbs the model's error (2.3 mm in still tissue in the obstacle scenario, seed 0).
+        (``obstacle_rng``'s noise, and averaged like it), and the controller gets the result
+        (:attr:`obstacle_m`).  The UKF's translation alone is no estimate of it: in a plant that is not the model
+        the filter's translation also absorbs the model's error (2.3 mm in still tissue in the obstacle scenario,
+        seed 0), which is why the average takes in only a window of frames.
     obstacle_rng : numpy.random.Generator, optional
+    tissue_point_window_s : float, optional
+        Average the target's and the obstacle's detections of this many seconds of captures in the tissue frame
+        of the UKF's estimate (:class:`~mpc_needle.estimation.tissue_point.TissuePointTrack`).  None, or a loop
+        without a UKF: the newest detection, held.
     """
 
     def __init__(self, base, plant: Phantom, feed: CameraFeed, updater: ModelUpdater, *, period_s: float,
@@ -168,7 +177,8 @@ class ClosedLoop:
                  target_m: np.ndarray | None = None, tip_bias: TipBias | None = None,
                  recorder: Recorder | None = None, supervisor: Supervisor | None = None,
                  plans_at_bound: bool = False, prediction=None, target_truth=None, target_rng=None,
-                 target_noise_m: float = 0.0, obstacle_truth=None, obstacle_rng=None) -> None:
+                 target_noise_m: float = 0.0, obstacle_truth=None, obstacle_rng=None,
+                 tissue_point_window_s: float | None = None) -> None:
         if controller is not None and target_m is None:
             raise ValueError("a controlled loop needs a target")
         self.base, self.plant, self.feed, self.updater = base, plant, feed, updater
@@ -187,6 +197,12 @@ class ClosedLoop:
         if obstacle_truth is not None and obstacle_rng is None:
             raise ValueError("an obstacle needs the generator of its measurement noise")
         self.obstacle_truth, self.obstacle_rng = obstacle_truth, obstacle_rng
+        averaged = tissue_point_window_s is not None and updater.estimator is not None
+
+        def track(truth) -> TissuePointTrack | None:
+            return TissuePointTrack(tissue_point_window_s) if averaged and truth is not None else None
+
+        self._target_track, self._obstacle_track = track(target_truth), track(obstacle_truth)
         #: The obstacle's centre as last measured, m (world; None before the first frame or without one).
         self.obstacle_m: np.ndarray | None = None
         self._obstacle_capture_s = -np.inf
@@ -219,29 +235,36 @@ class ClosedLoop:
             return self.target_m
         return np.asarray(self.target_truth(self.time_s if t_s is None else t_s), float)
 
-    def _measure(self, frames, since_s: float, truth, rng) -> tuple[float, np.ndarray | None]:
+    def _measure(self, frames, since_s: float, truth, rng,
+                 track: TissuePointTrack | None) -> tuple[float, np.ndarray | None]:
         """A point of the tissue measured in each arrived frame captured after ``since_s`` (s): ``truth`` at the
         frame's capture plus ``rng``'s noise (``target_noise_m`` per coordinate).  Returns the newest capture
-        time and its measurement (m), or ``since_s`` and None if no frame is newer."""
+        time and the point (m): the newest measurement, or with a ``track`` its estimate now from all it keeps
+        (each measurement added with the UKF's translation at its capture); ``since_s`` and None if no frame is
+        newer and there is no track with a measurement."""
         value = None
         for frame in frames:
             if frame.capture_s > since_s:
                 since_s = frame.capture_s
                 noise = rng.normal(0.0, self.target_noise_m, 3) if self.target_noise_m > 0 else 0.0
                 value = np.asarray(truth(frame.capture_s), float) + noise
+                if track is not None:
+                    track.add(frame.capture_s, value, self.updater.offset_at(frame.capture_s))
+        if track is not None and len(track):
+            value = track.estimate(self.updater.offset_at(self.time_s))
         return since_s, value
 
     def _measure_target(self, frames) -> None:
-        """A moving target's measurement from the newest arrived frame (by capture time)."""
+        """A moving target's measurement from the arrived frames (see :meth:`_measure`)."""
         self._target_capture_s, value = self._measure(frames, self._target_capture_s, self.target_truth,
-                                                      self.target_rng)
+                                                      self.target_rng, self._target_track)
         if value is not None:
             self.target_m = value
 
     def _measure_obstacle(self, frames) -> None:
-        """The obstacle's measurement from the newest arrived frame (by capture time)."""
+        """The obstacle's measurement from the arrived frames (see :meth:`_measure`)."""
         self._obstacle_capture_s, value = self._measure(frames, self._obstacle_capture_s, self.obstacle_truth,
-                                                        self.obstacle_rng)
+                                                        self.obstacle_rng, self._obstacle_track)
         if value is not None:
             self.obstacle_m = value
 

@@ -171,7 +171,8 @@ def build_targeting_loop(settings: TargetingSettings,
                       target_rng=stream("target-camera", s.seed) if s.target_moves else None,
                       target_noise_m=s.tracker.noise_std_m,
                       obstacle_truth=(lambda t: plant.displace(centre, t)) if centre is not None else None,
-                      obstacle_rng=stream("obstacle-camera", s.seed) if centre is not None else None)
+                      obstacle_rng=stream("obstacle-camera", s.seed) if centre is not None else None,
+                      tissue_point_window_s=s.tissue_point_window_s or None)
     return loop, supervisor, recorder
 
 

@@ -217,6 +217,42 @@ def test_the_predictive_controller_plans_around_the_obstacle_the_reactive_law_cr
     assert np.linalg.norm(loop.obstacle_m - centre) < 5 * math.sqrt(3) * s.tracker.noise_std_m
 
 
+def test_tissue_points_are_averaged_in_the_estimated_tissue_frame_over_their_window(tracking_functions):
+    """With the UKF, the loop's target (breathing, the target a tissue point) and obstacle are the mean of the
+    window's detections, each minus the UKF's translation at its capture, plus the translation now: recomputed
+    here from the detections the loop made (recorded as they were added), to round-off (1e-15 m).  With a 0 s
+    window, or without the UKF, the newest detection is held (the estimate is never formed)."""
+    from mpc_needle.estimation.tissue_point import TissuePointTrack
+    from mpc_needle.experiments.targeting import build_targeting_loop
+
+    s = replace(SHORT, motion="breathing", controller="reactive", rate_hz=10.0, target_moves=True,
+                obstacle_radius_m=5e-4, obstacle_depth_m=0.015, obstacle_lateral_m=0.015, tissue_point_window_s=0.5)
+    loop, _, _ = build_targeting_loop(s, tracking_functions)
+    seen = {"target": [], "obstacle": []}
+    for name, track in (("target", loop._target_track), ("obstacle", loop._obstacle_track)):
+        assert isinstance(track, TissuePointTrack) and track.window_s == 0.5
+        add = track.add
+
+        def recording(capture_s, detected_m, translation_m, _add=add, _seen=seen[name]):
+            _seen.append((capture_s, np.array(detected_m), np.array(translation_m)))
+            _add(capture_s, detected_m, translation_m)
+
+        track.add = recording
+    for _ in range(45):  # 1.5 s: 15 frames at 10 Hz, 6 in each 0.5 s window
+        loop.step()
+    t_now = loop.time_s - loop.period_s  # the period just run
+    for name, value in (("target", loop.target_m), ("obstacle", loop.obstacle_m)):
+        kept = [d - o for c, d, o in seen[name] if c >= seen[name][-1][0] - 0.5 - 1e-9]
+        assert len(seen[name]) == 15 and len(kept) == 6
+        expected = np.mean(kept, axis=0) + loop.updater.offset_at(t_now)
+        assert np.allclose(value, expected, rtol=0.0, atol=1e-15)
+    for held in (replace(s, tissue_point_window_s=0.0), replace(s, ukf=False)):
+        loop, _, _ = build_targeting_loop(held, tracking_functions)
+        assert loop._target_track is None and loop._obstacle_track is None
+    with pytest.raises(ParameterError, match="tissue_point_window_s"):
+        replace(s, tissue_point_window_s=-1.0)
+
+
 def test_the_mpc_plans_round_an_obstacle_within_the_runs_safety_bound(tracking_functions):
     """With an obstacle the MPC's plan takes its 5 mm obstacle bound, but never more than the run's safety bound:
     with a 3 mm safety bound it plans to 3 mm and the run knows it plans at the bound (its stretch rows then
