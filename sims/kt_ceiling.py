@@ -8,7 +8,7 @@ Usage (from an installed mpc-needle)::
 The plant is ``realistic`` (K_T drawn per layer from the tissue file's spread); the plant's own K_T is its
 layers' depth-weighted mean over the first 10 cm (the insertion).  Prints, per case and rate, the mean position
 and prediction errors (mm) of each estimator K_T over the seeds, and the paired difference of the plant's own
-against the paper's ± its standard error.  About 4 s per seed and K_T on the point tracker, 2-core machine.
+against the paper's ± its standard error.  About 2 s per seed and K_T on the point tracker (one core).
 """
 
 from __future__ import annotations
@@ -46,6 +46,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=0)
     args = ap.parse_args()
+    if args.seeds < 2:
+        ap.error(f"--seeds must be at least 2 (a paired standard error needs two), not {args.seeds}")
     base = TrackingSettings(insertion_depth_m=DEPTH_M)
     base = replace(base, phantom=replace(base.phantom, plant=PLANT_PRESETS["realistic"]))
     funs = load_experiment_functions(base)

@@ -3,8 +3,8 @@
 A target that moves with the organ, or an obstacle in it, is detected in each image frame with the tracker's
 noise (σ_n per coordinate, 0.25 mm for the paper's tracker).  The point is fixed in the tissue, so its
 detections agree once the tissue's motion is taken out: :class:`TissuePointTrack` keeps each detection
-minus the UKF's tissue translation at its capture, averages those over the last ``window_s`` seconds of
-captures, and puts the average back with the translation estimated now.  The noise of the result falls as
+minus the UKF's tissue translation at its capture, averages those captured within ``window_s`` seconds of the
+newest capture, and puts the average back with the translation estimated now.  The noise of the result falls as
 1/√n with the n frames in the window; what the UKF's translation gets wrong over the window (its drift: in a
 plant that is not the model it also absorbs the model's error) and the tissue's non-rigid motion are not taken
 out, which is why the window is bounded.  Only the detections and the estimate are used: nothing a real
@@ -17,9 +17,12 @@ from collections import deque
 
 import numpy as np
 
-from ..errors import check_range
+from ..errors import ParameterError, check_range
 
-__all__ = ["TissuePointTrack"]
+__all__ = ["TissuePointTrack", "MAX_WINDOW_S"]
+
+#: Longest window, s: ten minutes, longer than any insertion.
+MAX_WINDOW_S = 600.0
 
 
 class TissuePointTrack:
@@ -28,11 +31,13 @@ class TissuePointTrack:
     Parameters
     ----------
     window_s : float
-        Captures within this many seconds of the newest one are averaged, s (0: the newest alone).
+        Captures within this many seconds of the newest capture are averaged, s (0: the newest alone).  The
+        window is counted from the newest capture, not from now: through a gap in the frames the last
+        detections stay in use.
     """
 
     def __init__(self, window_s: float) -> None:
-        check_range("tissue_point_window_s", window_s, 0.0, 600.0, "tissue point", unit="s")
+        check_range("tissue_point_window_s", window_s, 0.0, MAX_WINDOW_S, "tissue point", unit="s")
         self.window_s = float(window_s)
         self._samples: deque[tuple[float, np.ndarray]] = deque()  # (capture s, detection minus translation, m)
 
@@ -44,9 +49,11 @@ class TissuePointTrack:
         that instant (m, world).  Captures must come in increasing order; samples older than the window go."""
         if self._samples and not capture_s > self._samples[-1][0]:
             raise ValueError(f"capture times must increase: {capture_s} after {self._samples[-1][0]}")
-        rest = np.asarray(detected_m, float) - np.asarray(translation_m, float)
-        if rest.shape != (3,) or not np.all(np.isfinite(rest)):
-            raise ValueError("a detection and its translation must be 3 finite numbers (m)")
+        detected, translation = np.asarray(detected_m, float), np.asarray(translation_m, float)
+        for name, v in (("detected_m", detected), ("translation_m", translation)):
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise ParameterError(name, v.tolist(), "3 finite numbers (m)", "tissue point")
+        rest = detected - translation
         self._samples.append((float(capture_s), rest))
         oldest = capture_s - self.window_s - 1e-9
         while self._samples[0][0] < oldest:

@@ -18,6 +18,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..errors import check_range
 from ..model.codegen.build import cache_dir, load_functions
 from ..model.codegen.layout import ShapeLayout
 from ..model.insertion import run_steps
@@ -203,9 +204,10 @@ def _control_bench(pairs: int = PLANT_PAIRS) -> dict:
     """Controller step times measured inside real targeting runs (10 cm, manual motion, UKF, 1 Hz images,
     30 Hz control, 1 kHz ruckig), and the wall times of the runs.
 
-    The MPC run is timed ``pairs`` times, each time followed by the same run in the realistic plant:
-    ``target_run_s`` and ``target_run_realistic_s`` are the medians of the two, and ``plant_trial_ratio``
-    the median of the pairs' ratios, so that a load on the machine during one run moves neither much.  The
+    The MPC run is timed ``pairs`` times (at least 1), each time beside the same run in the realistic plant,
+    which goes first in every other pair: ``target_run_s`` and ``target_run_realistic_s`` are the medians of
+    the two, and ``plant_trial_ratio`` the median of the pairs' ratios, so that a load on the machine during
+    one run moves neither much.  The
     step times are the median and 95th percentile over the ideal plant's runs' steps (the runs are the same
     seeded trial, so they repeat the same steps).
     """
@@ -213,6 +215,7 @@ def _control_bench(pairs: int = PLANT_PAIRS) -> dict:
     from .targeting import run_targeting
     from .targeting_settings import TargetingSettings
 
+    check_range("pairs", pairs, 1, 100, "bench", integer=True)
     funs = load_experiment_functions(TargetingSettings())
     ideal = {ctrl: TargetingSettings(controller=ctrl, rate_hz=1.0, motion="manual", target_depth_m=0.10)
              for ctrl in ("reactive", "predictive")}
@@ -230,11 +233,14 @@ def _control_bench(pairs: int = PLANT_PAIRS) -> dict:
     out["reactive_step_p95_ms"] = float(np.percentile(steps, 95))
     out["reactive_run_s"] = wall
     walls, real_walls, mpc_steps = [], [], []
-    for _ in range(pairs):
+    for i in range(pairs):
+        if i % 2:
+            real_walls.append(timed(real)[0])
         wall, steps = timed(ideal["predictive"])
         walls.append(wall)
         mpc_steps.append(steps)
-        real_walls.append(timed(real)[0])
+        if not i % 2:
+            real_walls.append(timed(real)[0])
     steps = np.concatenate(mpc_steps)
     out["predictive_step_ms"] = float(np.median(steps))
     out["predictive_step_p95_ms"] = float(np.percentile(steps, 95))

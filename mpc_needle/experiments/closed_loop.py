@@ -167,9 +167,10 @@ class ClosedLoop:
         seed 0), which is why the average takes in only a window of frames.
     obstacle_rng : numpy.random.Generator, optional
     tissue_point_window_s : float, optional
-        Average the target's and the obstacle's detections of this many seconds of captures in the tissue frame
-        of the UKF's estimate (:class:`~mpc_needle.estimation.tissue_point.TissuePointTrack`).  None, or a loop
-        without a UKF: the newest detection, held.
+        Average the target's and the obstacle's detections captured within this many seconds of the newest in the
+        tissue frame of the UKF's estimate (:class:`~mpc_needle.estimation.tissue_point.TissuePointTrack`).  None,
+        0, or a loop without a UKF: the newest detection, held.  Either way a detection that arrives after a
+        later-captured one is not used.
     """
 
     def __init__(self, base, plant: Phantom, feed: CameraFeed, updater: ModelUpdater, *, period_s: float,
@@ -197,13 +198,14 @@ class ClosedLoop:
         if obstacle_truth is not None and obstacle_rng is None:
             raise ValueError("an obstacle needs the generator of its measurement noise")
         self.obstacle_truth, self.obstacle_rng = obstacle_truth, obstacle_rng
-        averaged = tissue_point_window_s is not None and updater.estimator is not None
+        averaged = bool(tissue_point_window_s) and updater.estimator is not None
 
         def track(truth) -> TissuePointTrack | None:
             return TissuePointTrack(tissue_point_window_s) if averaged and truth is not None else None
 
         self._target_track, self._obstacle_track = track(target_truth), track(obstacle_truth)
-        #: The obstacle's centre as last measured, m (world; None before the first frame or without one).
+        #: The obstacle's centre as measured (the newest detection, or the track's estimate now), m (world; None
+        #: before the first frame or without one).
         self.obstacle_m: np.ndarray | None = None
         self._obstacle_capture_s = -np.inf
         self.periods = 0

@@ -172,7 +172,7 @@ def build_targeting_loop(settings: TargetingSettings,
                       target_noise_m=s.tracker.noise_std_m,
                       obstacle_truth=(lambda t: plant.displace(centre, t)) if centre is not None else None,
                       obstacle_rng=stream("obstacle-camera", s.seed) if centre is not None else None,
-                      tissue_point_window_s=s.tissue_point_window_s or None)
+                      tissue_point_window_s=s.tissue_point_window_s)
     return loop, supervisor, recorder
 
 

@@ -18,6 +18,7 @@ from ..control.predictive import PredictiveSettings
 from ..control.reactive import ReactiveSettings
 from ..errors import ParameterError, check_seed
 from ..estimation.settings import MOTION_MODELS
+from ..estimation.tissue_point import MAX_WINDOW_S
 from ..io.schema import Field, check_fields
 from ..model.params import KT_MAX, Discretisation, load_needle
 from ..model.tissue_stretch import lateral_basis
@@ -76,9 +77,9 @@ TARGETING_FIELDS: tuple[Field, ...] = (
           doc="distance of the obstacle's centre from the initial needle axis, toward the target's azimuth"),
     Field("obstacle_clearance_m", "float", minimum=0.0, maximum=0.01, unit="m",
           doc="clearance the whole inserted needle must keep from the obstacle's surface"),
-    Field("tissue_point_window_s", "float", minimum=0.0, maximum=600.0, unit="s",
-          doc="with the UKF, a moving target's and an obstacle's detections are averaged over this many seconds of "
-              "captures in the estimated tissue frame; 0: the newest detection, held"),
+    Field("tissue_point_window_s", "float", minimum=0.0, maximum=MAX_WINDOW_S, unit="s",
+          doc="with the UKF, a moving target's and an obstacle's detections captured within this many seconds of "
+              "the newest are averaged in the estimated tissue frame; 0: the newest detection, held"),
     Field("target_moves", "bool",
           doc="the target is a point of the tissue and moves with the plant's displacement field (a lesion moving "
               "with the organ), measured at each image frame; false: fixed in space"),
@@ -175,14 +176,15 @@ class TargetingSettings:
         the point tracker's noise, arriving with the frame), and at its rest position before the first frame;
         see ``tissue_point_window_s``.  The targeting error is taken against its true position at the end.
     tissue_point_window_s : float
-        With the UKF, a moving target's and an obstacle's detections are averaged in the tissue frame of the
-        UKF's estimate over the captures of the last this many seconds, and the average is placed with the
-        translation estimated each control period
+        With the UKF, a moving target's and an obstacle's detections captured within this many seconds of the
+        newest capture are averaged in the tissue frame of the UKF's estimate, and the average is placed with
+        the translation estimated each control period
         (:class:`~mpc_needle.estimation.tissue_point.TissuePointTrack`): the detection noise falls as 1/√n with
-        the n frames averaged, while the estimate's drift over the window is not taken out.  0 (and any run
-        without the UKF): the newest detection, held until the next.  5 s was chosen on seeds 0–19 of
-        ``breathing-embedded`` and 20–39 of ``obstacle`` (1 Hz, UKF on; 10 s did as well, within the noise, and
-        the shorter window is less exposed to the drift).
+        the n frames averaged, while the estimate's drift over the window is not taken out.  A detection that
+        arrives after a later-captured one is not used.  0 (the default, and any run without the UKF): the
+        newest detection, held until the next.  The suite's ``breathing-embedded`` and ``obstacle`` files set
+        5 s, chosen on seeds 0–19 and 20–39 of them (1 Hz, UKF on; 10 s did as well, within the noise, and the
+        shorter window is less exposed to the drift).
     """
 
     controller: str = "predictive"
@@ -217,7 +219,7 @@ class TargetingSettings:
     obstacle_lateral_m: float = 0.002
     obstacle_clearance_m: float = 5e-4
     target_moves: bool = False
-    tissue_point_window_s: float = 5.0
+    tissue_point_window_s: float = 0.0
 
     def __post_init__(self) -> None:
         src = "target"

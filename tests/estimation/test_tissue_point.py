@@ -14,7 +14,8 @@ from mpc_needle.estimation.tissue_point import TissuePointTrack
 def test_the_estimate_is_the_mean_detection_in_the_tissue_frame_plus_the_translation_now():
     """Three detections, each minus its translation: (1, 2, 3), (3, 2, 1), (2, 2, 2) mm in the tissue frame, mean
     (2, 2, 2) mm; moved by the translation now, (0.5, -0.25, 0) mm.  Equal to round-off: 1e-18 m,
-    about five units in the last place of float64 at 2 mm (two subtractions, a mean of three, one addition)."""
+    about two units in the last place of float64 at 2 mm (4.3e-19 m; two subtractions, a mean of three, one
+    addition)."""
     track = TissuePointTrack(window_s=10.0)
     assert track.estimate(np.zeros(3)) is None and len(track) == 0
     mm = 1e-3
@@ -69,6 +70,8 @@ def test_bad_input_is_refused_by_name():
     track.add(1.0, np.zeros(3), np.zeros(3))
     with pytest.raises(ValueError, match="capture times must increase"):
         track.add(1.0, np.zeros(3), np.zeros(3))
-    with pytest.raises(ValueError, match="3 finite numbers"):
+    with pytest.raises(ParameterError, match="detected_m"):
         track.add(2.0, np.array([0.0, math.nan, 0.0]), np.zeros(3))
+    with pytest.raises(ParameterError, match="translation_m"):
+        track.add(2.0, np.zeros(3), np.zeros(2))
     assert len(track) == 1  # the refused detections were not kept

@@ -219,14 +219,18 @@ def test_the_predictive_controller_plans_around_the_obstacle_the_reactive_law_cr
 
 def test_tissue_points_are_averaged_in_the_estimated_tissue_frame_over_their_window(tracking_functions):
     """With the UKF, the loop's target (breathing, the target a tissue point) and obstacle are the mean of the
-    window's detections, each minus the UKF's translation at its capture, plus the translation now: recomputed
-    here from the detections the loop made (recorded as they were added), to round-off (1e-15 m).  With a 0 s
-    window, or without the UKF, the newest detection is held (the estimate is never formed)."""
+    window's detections, each minus the UKF's translation at its capture, plus the translation now.  Frames
+    arrive 0.2 s after capture and the UKF predicts motion (constant velocity), so the translations at capture,
+    at arrival and now all differ: each detection must go in with the one at its capture (checked as it is
+    added), and the result is recomputed here from what went in; the same operations in the same order, so
+    bitwise equal.  Between frames the averaged aim moves with the estimate; with a 0 s window, or without the
+    UKF, the newest detection is held (no track, the aim constant between frames)."""
     from mpc_needle.estimation.tissue_point import TissuePointTrack
     from mpc_needle.experiments.targeting import build_targeting_loop
 
     s = replace(SHORT, motion="breathing", controller="reactive", rate_hz=10.0, target_moves=True,
-                obstacle_radius_m=5e-4, obstacle_depth_m=0.015, obstacle_lateral_m=0.015, tissue_point_window_s=0.5)
+                motion_model="constant-velocity", image_latency_s=0.2, obstacle_radius_m=5e-4,
+                obstacle_depth_m=0.015, obstacle_lateral_m=0.015, tissue_point_window_s=0.5)
     loop, _, _ = build_targeting_loop(s, tracking_functions)
     seen = {"target": [], "obstacle": []}
     for name, track in (("target", loop._target_track), ("obstacle", loop._obstacle_track)):
@@ -234,21 +238,31 @@ def test_tissue_points_are_averaged_in_the_estimated_tissue_frame_over_their_win
         add = track.add
 
         def recording(capture_s, detected_m, translation_m, _add=add, _seen=seen[name]):
+            assert np.array_equal(translation_m, loop.updater.offset_at(capture_s))  # at capture, not now
+            assert loop.time_s - capture_s > 0.15  # the frame came late
             _seen.append((capture_s, np.array(detected_m), np.array(translation_m)))
             _add(capture_s, detected_m, translation_m)
 
         track.add = recording
-    for _ in range(45):  # 1.5 s: 15 frames at 10 Hz, 6 in each 0.5 s window
+    aims = []
+    for _ in range(45):  # 1.5 s: captures every 0.1 s, the last arrived captured at 1.2 s; 6 in each window
         loop.step()
+        aims.append(loop.target_m.copy())
     t_now = loop.time_s - loop.period_s  # the period just run
     for name, value in (("target", loop.target_m), ("obstacle", loop.obstacle_m)):
         kept = [d - o for c, d, o in seen[name] if c >= seen[name][-1][0] - 0.5 - 1e-9]
-        assert len(seen[name]) == 15 and len(kept) == 6
-        expected = np.mean(kept, axis=0) + loop.updater.offset_at(t_now)
-        assert np.allclose(value, expected, rtol=0.0, atol=1e-15)
+        assert len(seen[name]) == 13 and len(kept) == 6
+        assert np.array_equal(value, np.mean(kept, axis=0) + loop.updater.offset_at(t_now))
+    assert not np.array_equal(aims[-1], aims[-2])  # no frame arrived in the last period: the estimate moved it
     for held in (replace(s, tissue_point_window_s=0.0), replace(s, ukf=False)):
         loop, _, _ = build_targeting_loop(held, tracking_functions)
         assert loop._target_track is None and loop._obstacle_track is None
+        aims = []
+        for _ in range(45):
+            loop.step()
+            aims.append(loop.target_m.copy())
+        changes = [k for k, (a, b) in enumerate(zip(aims, aims[1:])) if not np.array_equal(a, b)]
+        assert changes == list(range(5, 44, 3))  # only as a frame arrives: 13 of them, every third period
     with pytest.raises(ParameterError, match="tissue_point_window_s"):
         replace(s, tissue_point_window_s=-1.0)
 
