@@ -195,8 +195,8 @@ def _image_bench(repeats: int) -> dict:
     return out
 
 
-#: Interleaved pairs of MPC targeting runs (ideal plant, then realistic) behind ``target_run_s``,
-#: ``target_run_realistic_s`` and ``plant_trial_ratio`` (one pair with ``--quick``).
+#: Interleaved pairs of MPC targeting runs (ideal and realistic plant, the realistic first in every other pair)
+#: behind ``target_run_s``, ``target_run_realistic_s`` and ``plant_trial_ratio`` (one pair with ``--quick``).
 PLANT_PAIRS = 3
 
 
@@ -207,9 +207,8 @@ def _control_bench(pairs: int = PLANT_PAIRS) -> dict:
     The MPC run is timed ``pairs`` times (at least 1), each time beside the same run in the realistic plant,
     which goes first in every other pair: ``target_run_s`` and ``target_run_realistic_s`` are the medians of
     the two, and ``plant_trial_ratio`` the median of the pairs' ratios, so that a load on the machine during
-    one run moves neither much.  The
-    step times are the median and 95th percentile over the ideal plant's runs' steps (the runs are the same
-    seeded trial, so they repeat the same steps).
+    one run moves neither much.  The step times are the median and 95th percentile over the ideal plant's
+    runs' steps (the runs are the same seeded trial, so they repeat the same steps).
     """
     from .functions import load_experiment_functions
     from .targeting import run_targeting
