@@ -133,8 +133,9 @@ class PredictiveSettings:
     stretch_stations : int
         Depths along the inserted needle where the stretch is constrained (after every block).
     stretch_jacobian_every : int
-        Recompute the stretch Jacobian (6 extra solves) every this many steps;
-        in between the last one is reused (it changes slowly with depth).
+        Recompute the stretch Jacobian (7 extra solves) every this many steps;
+        in between the last one is reused (it changes slowly with depth).  A recomputation that falls on a
+        step that recomputes the bevel's effect (``roll_sensitivity_every``) waits one step.
     bevel_state : bool
         Linearise the bevel's roll as a state (one extra rollout every ``roll_sensitivity_every`` steps);
         False: a roll acts through the instantaneous Jacobians only.
@@ -325,6 +326,7 @@ class PredictiveController:
         self._Js_age = 0
         self._roll: RollSensitivity | None = None
         self._roll_age = 0
+        self._roll_fresh = False  # the bevel's effect was recomputed in this step's linearisation
         self._side: np.ndarray | None = None
 
     # ------------------------------------------------------------ structure
@@ -384,10 +386,12 @@ class PredictiveController:
         s = self.settings
         nominal = rollout(model, self.horizon, plan, offset_at)
         roll = None
+        self._roll_fresh = False
         if s.bevel_state:
             if self._roll is None or self._roll_age >= s.roll_sensitivity_every:
                 self._roll = roll_sensitivity(model, self.horizon, plan, offset_at, nominal)
                 self._roll_age = 0
+                self._roll_fresh = True
             self._roll_age += 1
             roll = self._roll
         return linearise(model, self.horizon, plan, offset_at, roll, nominal)
@@ -538,7 +542,10 @@ class PredictiveController:
         o = stretch_offset_m
         O = _OCTAGON @ Bl  # four directions in the lateral plane, 45° apart
         self._now = stretch_vectors(model, depths, None, o)
-        if self._Js is None or self._Js_age >= s.stretch_jacobian_every or len(self._Js) != len(depths):
+        # a recomputation that falls due on a step that recomputed the bevel's effect waits one step: steps
+        # paying for both set the step time's 95th percentile (they were 1 in 10)
+        due = self._Js_age >= s.stretch_jacobian_every and not self._roll_fresh
+        if self._Js is None or due or len(self._Js) != len(depths):
             self._Js = stretch_jacobian(model, depths, tissue_offset=o)
             self._Js_age = 0
         self._Js_age += 1
