@@ -3,16 +3,21 @@ estimate of the tip exactly on its aim.
 
 Usage (from an installed mpc-needle)::
 
-    python sims/aim_floor.py sims/scenarios/breathing-embedded.toml --seeds 20 --first-seed 200 [--rate 1]
+    python sims/aim_floor.py sims/scenarios/breathing-embedded.toml --seeds 20 --first-seed 200 --rate 1 \
+        [--controllers reactive,predictive]
 
-Each trial runs as ``mpc-needle target --scenario FILE --controller C --seed S`` does.  At its end, in the plane
-across the surface normal (mm):
+Each trial runs as ``mpc-needle target --scenario FILE --controller C --seed S [--rate R]`` does (``--rate``
+overrides the scenario's imaging rate; the UKF is as the scenario sets it, on by default).  At its end, in the
+plane across the surface normal (mm):
 
 - ``error``: the true tip minus the true target (the trial's targeting error);
 - ``control``: the controller's estimate of the tip (the model tip plus the visual tip correction) minus its aim
   (the target as last measured): what the controller left;
-- ``floor``: ``error`` minus ``control``, the error of the estimated tip relative to the estimated target.  A
-  controller that closed ``control`` exactly would miss by this much.
+- ``floor``: ``error`` minus ``control``, the error of the estimated tip relative to the estimated target.  Had
+  the controller closed ``control`` exactly along the same path, it would have missed by this much.
+
+The three are lengths of vectors, so ``error`` is not their sum; the floor is measured along each controller's
+own path, so it differs between controllers.
 
 Prints, per controller, the means ± std over the seeds and the largest mean error a controller could reach if it
 were 30 % below the reactive law's (issue 15's target), beside the mean floor.  About 10 s per trial (one core).
@@ -28,11 +33,22 @@ import numpy as np
 from mpc_needle.experiments.functions import load_experiment_functions
 from mpc_needle.experiments.scenario import load_scenario
 from mpc_needle.experiments.targeting import build_targeting_loop
+from mpc_needle.experiments.targeting_settings import TargetingSettings
+from mpc_needle.model.codegen.build import ModelFunctions
 from mpc_needle.model.tissue_stretch import lateral_basis
 
 
-def decompose(settings, functions) -> tuple[float, float, float]:
-    """(error, control, floor) of one trial at its end, mm (see the module notes)."""
+def decompose(settings: TargetingSettings, functions: tuple[ModelFunctions, ModelFunctions]
+              ) -> tuple[float, float, float]:
+    """Run one trial and return its (error, control, floor) at the end, mm (see the module notes).
+
+    Parameters
+    ----------
+    settings : TargetingSettings
+        The trial.
+    functions : (ModelFunctions, ModelFunctions)
+        The generated code of the estimator's and the plant's discretisations (:func:`load_experiment_functions`).
+    """
     loop, _, _ = build_targeting_loop(settings, functions)
     while not loop.done:
         loop.step()
@@ -48,18 +64,26 @@ def main() -> None:
     ap.add_argument("scenario", help="a scenario file (sims/scenarios/*.toml)")
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=200)
-    ap.add_argument("--rate", type=float, default=1.0, help="imaging rate, Hz [1]")
+    ap.add_argument("--rate", type=float, default=None, help="imaging rate, Hz [the scenario's]")
     ap.add_argument("--controllers", default="reactive,predictive")
     args = ap.parse_args()
     if args.seeds < 2:
         ap.error(f"--seeds must be at least 2 (a standard deviation needs two), not {args.seeds}")
-    base = replace(load_scenario(args.scenario), rate_hz=args.rate)
+    base = load_scenario(args.scenario)
+    if args.rate is not None:
+        base = replace(base, rate_hz=args.rate)  # validated by the settings
+    controllers = args.controllers.split(",")
+    if len(set(controllers)) != len(controllers):
+        ap.error(f"--controllers names a controller twice: {args.controllers}")
+    for controller in controllers:
+        replace(base, controller=controller)  # a bad name fails here, before any trial runs
     funs = load_experiment_functions(base)
     rows = {}
-    for controller in args.controllers.split(","):
+    for controller in controllers:
         rows[controller] = np.array([decompose(replace(base, controller=controller, seed=seed), funs)
                                      for seed in range(args.first_seed, args.first_seed + args.seeds)])
-    print(f"{args.scenario}, {args.rate:g} Hz, seeds {args.first_seed}–{args.first_seed + args.seeds - 1}")
+    print(f"{args.scenario}, {base.rate_hz:g} Hz, UKF {'on' if base.ukf else 'off'}, "
+          f"seeds {args.first_seed}–{args.first_seed + args.seeds - 1}")
     print("| controller | error (mm) | control (mm) | floor (mm) |")
     print("|---|---|---|---|")
     for controller, a in rows.items():

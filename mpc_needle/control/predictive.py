@@ -135,7 +135,7 @@ class PredictiveSettings:
     stretch_jacobian_every : int
         Recompute the stretch Jacobian (7 extra solves) every this many steps;
         in between the last one is reused (it changes slowly with depth).  A recomputation that falls on a
-        step that recomputes the bevel's effect (``roll_sensitivity_every``) waits one step.
+        step that recomputes the bevel's effect (``roll_sensitivity_every``) waits one step, never more.
     bevel_state : bool
         Linearise the bevel's roll as a state (one extra rollout every ``roll_sensitivity_every`` steps);
         False: a roll acts through the instantaneous Jacobians only.
@@ -384,9 +384,9 @@ class PredictiveController:
         """Roll the model out along the blocked ``plan`` and linearise (:func:`~mpc_needle.control.horizon.linearise`),
         with the bevel's effect refreshed every ``roll_sensitivity_every`` calls."""
         s = self.settings
+        self._roll_fresh = False
         nominal = rollout(model, self.horizon, plan, offset_at)
         roll = None
-        self._roll_fresh = False
         if s.bevel_state:
             if self._roll is None or self._roll_age >= s.roll_sensitivity_every:
                 self._roll = roll_sensitivity(model, self.horizon, plan, offset_at, nominal)
@@ -542,9 +542,11 @@ class PredictiveController:
         o = stretch_offset_m
         O = _OCTAGON @ Bl  # four directions in the lateral plane, 45° apart
         self._now = stretch_vectors(model, depths, None, o)
-        # a recomputation that falls due on a step that recomputed the bevel's effect waits one step: steps
-        # paying for both set the step time's 95th percentile (they were 1 in 10)
-        due = self._Js_age >= s.stretch_jacobian_every and not self._roll_fresh
+        # a recomputation that falls due on a step that recomputed the bevel's effect waits one step (never more,
+        # also where the bevel's is recomputed every step): steps paying for both set the step time's 95th
+        # percentile (they were 1 in 10)
+        every = s.stretch_jacobian_every
+        due = self._Js_age > every or (self._Js_age == every and not self._roll_fresh)
         if self._Js is None or due or len(self._Js) != len(depths):
             self._Js = stretch_jacobian(model, depths, tissue_offset=o)
             self._Js_age = 0

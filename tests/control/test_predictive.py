@@ -176,22 +176,29 @@ def test_the_plan_takes_its_obstacle_stretch_bound_only_with_an_obstacle(inserte
         PredictiveSettings(stretch_bound_m=5e-5)
 
 
-def test_the_stretch_jacobian_and_the_bevel_effect_are_not_recomputed_in_the_same_step(inserted, monkeypatch):
-    # both are recomputed every 10 steps; a step that did both set the step time's 95th percentile, so the
-    # stretch Jacobian's recomputation waits one step when it falls on the bevel's (the first step computes both)
+
+@pytest.mark.parametrize("roll_every, bevel_state, rolls, jacobians", [
+    (10, True, [0, 10, 20, 30], [0, 11, 21, 31]),  # the Jacobian's recomputation waits one step
+    (1, True, list(range(32)), [0, 11, 22]),        # the bevel's every step: never more than one
+    (10, False, [], [0, 10, 20, 30]),               # no bevel state: every 10 steps, as before
+])
+def test_the_stretch_jacobian_and_the_bevel_effect_are_not_recomputed_in_the_same_step(
+        inserted, monkeypatch, roll_every, bevel_state, rolls, jacobians):
+    # both are recomputed every 10 steps by default; a step that did both set the step time's 95th percentile,
+    # so the stretch Jacobian's recomputation waits one step when it falls on the bevel's (the first step
+    # computes both), and never longer
     import mpc_needle.control.predictive as predictive
 
     done: list[str] = []
     for name in ("stretch_jacobian", "roll_sensitivity"):
         real = getattr(predictive, name)
         monkeypatch.setattr(predictive, name, lambda *a, _f=real, _n=name, **k: done.append(_n) or _f(*a, **k))
-    ctrl = PredictiveController(load_robot("needle-holder-6dof"))
+    settings = PredictiveSettings(roll_sensitivity_every=roll_every, bevel_state=bevel_state)
+    ctrl = PredictiveController(load_robot("needle-holder-6dof"), settings)
     per_step = []
     for _ in range(32):
         done.clear()
         ctrl.step(inserted, TARGET, np.array([0.0, 0.0, 2e-3, 0.0, 0.0, 0.0]))
         per_step.append(set(done))
-    rolls = [k for k, d in enumerate(per_step) if "roll_sensitivity" in d]
-    jacobians = [k for k, d in enumerate(per_step) if "stretch_jacobian" in d]
-    assert rolls == [0, 10, 20, 30]
-    assert jacobians == [0, 11, 21, 31]
+    assert [k for k, d in enumerate(per_step) if "roll_sensitivity" in d] == rolls
+    assert [k for k, d in enumerate(per_step) if "stretch_jacobian" in d] == jacobians
