@@ -326,7 +326,6 @@ class PredictiveController:
         self._Js_age = 0
         self._roll: RollSensitivity | None = None
         self._roll_age = 0
-        self._roll_fresh = False  # the bevel's effect was recomputed in this step's linearisation
         self._side: np.ndarray | None = None
 
     # ------------------------------------------------------------ structure
@@ -384,14 +383,12 @@ class PredictiveController:
         """Roll the model out along the blocked ``plan`` and linearise (:func:`~mpc_needle.control.horizon.linearise`),
         with the bevel's effect refreshed every ``roll_sensitivity_every`` calls."""
         s = self.settings
-        self._roll_fresh = False
         nominal = rollout(model, self.horizon, plan, offset_at)
         roll = None
         if s.bevel_state:
             if self._roll is None or self._roll_age >= s.roll_sensitivity_every:
                 self._roll = roll_sensitivity(model, self.horizon, plan, offset_at, nominal)
                 self._roll_age = 0
-                self._roll_fresh = True
             self._roll_age += 1
             roll = self._roll
         return linearise(model, self.horizon, plan, offset_at, roll, nominal)
@@ -546,7 +543,10 @@ class PredictiveController:
         # also where the bevel's is recomputed every step): steps paying for both set the step time's 95th
         # percentile (they were 1 in 10)
         every = s.stretch_jacobian_every
-        due = self._Js_age > every or (self._Js_age == every and not self._roll_fresh)
+        # the bevel's effect was recomputed in this step's linearisation: its age restarts there at 1 (it stays 0
+        # without a bevel state, and is at least 2 on a step that reused it)
+        roll_fresh = self._roll_age == 1
+        due = self._Js_age > every or (self._Js_age == every and not roll_fresh)
         if self._Js is None or due or len(self._Js) != len(depths):
             self._Js = stretch_jacobian(model, depths, tissue_offset=o)
             self._Js_age = 0

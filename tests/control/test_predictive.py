@@ -176,7 +176,6 @@ def test_the_plan_takes_its_obstacle_stretch_bound_only_with_an_obstacle(inserte
         PredictiveSettings(stretch_bound_m=5e-5)
 
 
-
 @pytest.mark.parametrize("roll_every, bevel_state, rolls, jacobians", [
     (10, True, [0, 10, 20, 30], [0, 11, 21, 31]),  # the Jacobian's recomputation waits one step
     (1, True, list(range(32)), [0, 11, 22]),        # the bevel's every step: never more than one
