@@ -164,7 +164,7 @@ def _rollout(model: NeedleModel, plan: np.ndarray, step_s: float, offset_at: Cal
         poses[:, 3:] = (poses[:, 3:].reshape(-1, 3, 3) @ Rz).reshape(-1, 9)
     offsets = None if offset_at is None else np.array([offset_at(t) for t in np.cumsum(dt)])
     tips, dirs, jacs = model.rollout_poses(poses, offsets)
-    ends = np.r_[0, np.cumsum(sub)]
+    ends = np.concatenate(([0], np.cumsum(sub)))
     return tips[ends], dirs[ends], jacs[ends[:-1]]
 
 
@@ -228,17 +228,19 @@ def linearise(model: NeedleModel, horizon: BlockedHorizon, z: np.ndarray,
     Jd = np.einsum("kij,kjl->kil", sk, jacs[:, 3:]) * -dt
     T, D = np.empty((N, 3, n)), np.empty((N, 3, n))
     xt, xd, xr = np.zeros((3, n)), np.zeros((3, n)), np.zeros(n)
-    for k in range(N):
+    roll_step = d_b * dt
+    for k in range(N):  # written in place into T[k], D[k], which then hold x_t, x_d of step k
         c = slice(6 * blocks[k], 6 * blocks[k] + 6)
-        xt = xt + (speeds[k] * dt) * xd
+        np.multiply(xd, speeds[k] * dt, out=T[k])
+        T[k] += xt  # x_t + (speed dt) x_d
         if roll is not None:
-            xt += roll.h[k][:, None] * xr
-            xd = xd + roll.g[k][:, None] * xr
+            T[k] += roll.h[k][:, None] * xr
+            np.multiply(roll.g[k][:, None], xr, out=D[k])
+            D[k] += xd  # x_d + g x_r
         else:
-            xd = xd.copy()
+            D[k] = xd
+        xt, xd = T[k], D[k]
         xt[:, c] += Jv[k]
         xd[:, c] += Jd[k]
-        T[k], D[k] = xt, xd
-        xr = xr.copy()
-        xr[c.start + 3: c.stop] += d_b * dt
+        xr[c.start + 3: c.stop] += roll_step
     return Linearisation(tips, dirs, T, D, speeds)

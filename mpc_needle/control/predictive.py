@@ -375,7 +375,9 @@ class PredictiveController:
     def nominal(self, model: NeedleModel) -> np.ndarray:
         """The blocked plan of nominal insertion along the shaft, m/s."""
         d_b = model.rotation[:, 2]
-        return np.tile(np.r_[self.settings.insertion_speed_m_s * d_b, 0.0, 0.0, 0.0], len(self.horizon.blocks))
+        screw = np.zeros(6)
+        screw[:3] = self.settings.insertion_speed_m_s * d_b
+        return np.tile(screw, len(self.horizon.blocks))
 
     # ------------------------------------------------------------- rollout
     def linearise(self, model: NeedleModel, plan: np.ndarray,
@@ -683,7 +685,7 @@ class PredictiveController:
             else:
                 self.solver.update(Px=Px, Ax=Ax, q=qz, l=lo, u=hi)
                 if self.plan is not None:
-                    self.solver.warm_start(x=np.r_[self.plan, np.zeros(self._nx - self._n)] / S)
+                    self.solver.warm_start(x=np.concatenate((self.plan, np.zeros(self._nx - self._n))) / S)
             res = self.solver.solve(raise_error=False)  # the status is checked below
             iters, solve_ms, retried = int(res.info.iter), 1e3 * float(res.info.solve_time), False
             if str(res.info.status).startswith("primal infeasible"):

@@ -77,7 +77,9 @@ def bevel_misalignment(model: NeedleModel, target_m: np.ndarray) -> tuple[float,
     dist = float(np.linalg.norm(g))
     if np.linalg.norm(b) < MIN_BEVEL_OFFSET_M or dist < MIN_TARGET_DISTANCE_M:
         return 0.0, dist
-    return float(math.atan2(np.cross(b, g) @ d, b @ g)), dist
+    (b0, b1, b2), (g0, g1, g2) = b.tolist(), g.tolist()
+    cross = np.array([b1 * g2 - b2 * g1, b2 * g0 - b0 * g2, b0 * g1 - b1 * g0])  # np.cross's arithmetic
+    return float(math.atan2(cross @ d, b @ g)), dist
 
 
 class ReactiveController:

@@ -23,6 +23,10 @@ from ..errors import ParameterError
 #: Tolerance on RᵀR = I for a base rotation.
 ROTATION_TOL = 1e-6
 
+#: The identity (read only: exp_so3 adds to it, never into it).
+_I3 = np.eye(3)
+_I3.setflags(write=False)
+
 
 def rot_z(angle_rad: float) -> np.ndarray:
     """Rotation matrix about z by ``angle_rad``."""
@@ -39,16 +43,18 @@ def frame_with_z(axis: np.ndarray) -> np.ndarray:
 
 def skew(w: np.ndarray) -> np.ndarray:
     """Cross-product matrix [w]×."""
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    x, y, z = np.asarray(w, float).tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
     """Rotation exp([w]×) by Rodrigues' formula (w in rad)."""
-    theta = float(np.linalg.norm(w))
+    w = np.asarray(w, float)
+    theta = math.sqrt(w.dot(w))  # np.linalg.norm's arithmetic, without its overhead
     K = skew(w)
     if theta < 1e-9:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + math.sin(theta) / theta * K + (1 - math.cos(theta)) / theta ** 2 * K @ K
+        return _I3 + K + 0.5 * K @ K
+    return _I3 + math.sin(theta) / theta * K + (1 - math.cos(theta)) / theta ** 2 * K @ K
 
 
 def screw_poses(position: np.ndarray, rotation: np.ndarray, plan: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
@@ -65,7 +71,7 @@ def screw_poses(position: np.ndarray, rotation: np.ndarray, plan: np.ndarray, dt
     step, last = None, None
     for k in range(len(u)):
         w = u[k, 3:] * dt[k]
-        if last is None or not np.array_equal(w, last):
+        if last is None or not (w == last).all():
             step, last = exp_so3(w), w
         R = step @ R
         poses[k, 3:] = R.reshape(9)

@@ -833,8 +833,8 @@ class NeedleModel:
                     self.update(poses[k, :3], poses[k, 3:].reshape(3, 3))
         finally:
             self.restore(snap)
-        for k in range(N + 1):  # one norm per row, as np.linalg.norm of a vector computes it
-            dirs[k] = dirs[k] / np.linalg.norm(dirs[k])
+        for d in dirs:  # one norm per row, as np.linalg.norm of a vector computes it (sqrt of its dot)
+            d /= math.sqrt(d.dot(d))
         return tips, dirs, jacs
 
     def points(self, s_m: np.ndarray) -> np.ndarray:
