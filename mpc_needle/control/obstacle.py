@@ -6,8 +6,11 @@ the surface normal) on one side of the centre, linearised along the rollout:
 
 * the tip at each horizon step whose depth is within R of the centre's: its lateral distance from the centre,
   toward the chosen side, at least √(R² − Δdepth²);
-* the tip axis at the end of the horizon, continued to the centre's depth (a look-ahead beyond the horizon while
-  the tip is above the obstacle): at least R;
+* the tip axis after each block, continued to the centre's depth, while the tip then is more than R above it:
+  at least R.  After the last block this looks beyond the horizon; after the earlier ones it keeps the plan from
+  leaving the swing round the obstacle to the horizon's end, where, re-planned every period, it would never
+  begin (with the horizon's end alone, tuning seed 21 of ``sims/scenarios/obstacle.toml`` kept its tip axis
+  about 1 mm short of R for 15 s, then swung round at the insertion's top speed);
 * once the tip is past the obstacle, the needle point at the centre's depth after each block (through the
   stretch Jacobian: the shaft moves with the base): at least R.
 

@@ -338,7 +338,7 @@ class PredictiveController:
         self._r_tr = self._r_ins + B  # lateral speed, tilt and roll rates in the base frame: 5 per block
         self._r_st = self._r_tr + 5 * B
         self._r_ob = self._r_st + m_st * B
-        rows = self._r_ob + ((N + 1 + B) if self.obstacle is not None else 0)
+        rows = self._r_ob + ((N + 2 * B) if self.obstacle is not None else 0)
         mask = np.zeros((rows, nx), bool)
         mask[:nx, :nx] = np.eye(nx, dtype=bool)
         mask[self._r_acc: self._r_acc + n, :n] = self._Dm != 0
@@ -351,9 +351,9 @@ class PredictiveController:
             blocks = h.block_of_step
             for k in range(N):  # the tip after step k+1 depends on the blocks up to that step's
                 mask[self._r_ob + k, : 6 * (blocks[k] + 1)] = True
-            mask[self._r_ob + N, :n] = True
-            for b in range(B):
-                mask[self._r_ob + N + 1 + b, : 6 * (b + 1)] = True
+            for b in range(B):  # the look-ahead after block b, and the shaft after it
+                mask[self._r_ob + N + b, : 6 * (b + 1)] = True
+                mask[self._r_ob + N + B + b, : 6 * (b + 1)] = True
             mask[self._r_ob:, n] = True
         self._rows = rows
         self._A_pattern = sps.csc_matrix(mask.astype(float))
@@ -580,7 +580,7 @@ class PredictiveController:
                        shaft: bool, stretch_offset_m, dt) -> None:
         """The obstacle's rows (:mod:`mpc_needle.control.obstacle`), each ``a·z + slack >= b``."""
         s, h = self.settings, self.horizon
-        N, n = h.steps, self._n
+        N, n, B = h.steps, self._n, len(h.blocks)
         normal = model.surface_normal
         c0, c_depth = obs_depth
         R = self.obstacle.keep_out_m(0.5 * model.needle.outer_diameter_m, s.obstacle_margin_m)
@@ -590,18 +590,21 @@ class PredictiveController:
         margin = 0.5 * np.abs(lin.speeds) * dt  # the nominal depth of a step is uncertain by this much
         gap = depth[1:] - (centres[1:] - model.surface_point) @ normal
         near = np.abs(gap) < R + margin
-        # the axis at the horizon's end, continued to the obstacle's depth while the tip is above it
-        t, d = tips[N], lin.dirs[N]
-        nd = float(normal @ d)
-        ahead = bool(gap[-1] < -R) and nd > 0.1
-        if ahead:
-            _, _, p_axis, M_axis = _axis_at_depth(t, d, lin.T[N - 1], lin.D[N - 1], normal, centres[N])
+        # the tip axis after each block, continued to the obstacle's depth while the tip is above it: where it
+        # crosses that depth and the crossing's Jacobian, by block
+        ends = h.block_ends
+        crossings = {}
+        for b, k in enumerate(ends):
+            if gap[k - 1] < -R and float(normal @ lin.dirs[k]) > 0.1:
+                crossings[b] = _axis_at_depth(tips[k], lin.dirs[k], lin.T[k - 1], lin.D[k - 1], normal,
+                                              centres[k])[2:]
+        ahead = B - 1 in crossings  # at the horizon's end
         if self._side is None and (near.any() or ahead or shaft):
             if near.any():  # the nominal tip where its depth is closest to the obstacle's
                 k = int(np.argmin(np.abs(gap)))
                 closest = tips[k + 1] - centres[k + 1]
             elif ahead:
-                closest = p_axis - centres[N]
+                closest = crossings[B - 1][0] - centres[N]
             else:
                 closest = tips[0] - c0
             self._side = choose_side(Bl.T @ (Bl @ closest), Bl.T @ (Bl @ (goals[0] - c0)), R, Bl[0])
@@ -614,17 +617,17 @@ class PredictiveController:
             a = a_side @ lin.T[k]
             A[r + k, :n] = a
             lo[r + k] = need[k] - a_side @ (tips[k + 1] - centres[k + 1]) + a @ z0
-        if ahead:
+        for b, (p_axis, M_axis) in crossings.items():
             a = a_side @ M_axis
-            A[r + N, :n] = a
-            lo[r + N] = R - a_side @ (p_axis - centres[N]) + a @ z0
+            A[r + N + b, :n] = a
+            lo[r + N + b] = R - a_side @ (p_axis - centres[ends[b]]) + a @ z0
         if shaft:  # the needle at the obstacle's depth, after every block (the stretch Jacobian's last station)
             point = model.rest_path_world(np.array([c_depth]))[0] + self._now[-1]
             if stretch_offset_m is not None:
                 point = point + (np.asarray(stretch_offset_m, float) - model.tissue_offset)
             a = a_side @ self._Js[-1]  # (6,)
-            rows = slice(r + N + 1, r + N + 1 + len(h.blocks))
-            A[rows, :n] = ((self._L * dt)[:, :, None] * a).reshape(len(h.blocks), -1)
+            rows = slice(r + N + B, r + N + 2 * B)
+            A[rows, :n] = ((self._L * dt)[:, :, None] * a).reshape(B, -1)
             lo[rows] = R - a_side @ (point - c0)
 
     def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,

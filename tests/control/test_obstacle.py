@@ -51,9 +51,9 @@ def test_the_plan_keeps_the_tip_clear_of_an_obstacle_ahead(inserted):
     """A 0.5 mm vessel 4 mm ahead of the tip (4.2 cm deep), 0.6 mm off its axis toward the target: the plan without
     the obstacle takes the tip 1.4 mm inside the keep-out (measured); with it, three real-time iterations (the
     trust region lets the plan move 1 mm/s, 0.01 rad/s of tilt and 0.3 rad/s of roll per period) bring the
-    rolled-out tip to within 0.3 mm of it on the target's side (measured 1.0, 0.25, 0.17 mm after one, two,
-    three), and the plan keeps moving out.  The obstacle is under two horizon steps ahead: a plan that starts
-    later cannot be clear at once.
+    rolled-out tip to within 0.3 mm of it on the target's side (measured 0.61, 0.33, 0.004 mm inside after one,
+    two, three; 1.0, 0.25, 0.17 mm before the look-ahead after every block), and the plan keeps moving out.
+    The obstacle is under two horizon steps ahead: a plan that starts later cannot be clear at once.
     """
     st = inserted.state
     d = st.tip_direction / np.linalg.norm(st.tip_direction)
@@ -69,3 +69,42 @@ def test_the_plan_keeps_the_tip_clear_of_an_obstacle_ahead(inserted):
         assert ctrl.step(inserted, TARGET, V0).status == "solved"
     assert ctrl._side @ toward > 0.8  # the target's side (the target is not exactly along +x from the centre)
     assert _closest_lateral(inserted, ctrl, centre, ctrl._side) > -0.3e-3
+
+
+def test_the_look_ahead_after_each_block_matches_finite_differences(inserted):
+    """A vessel 12 mm ahead of the tip: the tip axis after each block whose tip stays more than R above it,
+    continued to its depth, is a row of the QP (the plan cannot leave the swing round it to the horizon's end).
+    Each row is the side-projected crossing's Jacobian in z, against central differences of the rollout along
+    z ± ε dz (ε = 0.1, as for the terminal crossing in test_horizon).  Measured 1.0-11.7 % over draws 0-4
+    (relative to the differences' norm over the rows); asserted within 15 %: the propagation is first order
+    and the bevel's effect enters through one finite-difference rollout.  A row depends on its own block and
+    the ones before it only (exactly zero after)."""
+    st = inserted.state
+    d = st.tip_direction / np.linalg.norm(st.tip_direction)
+    centre = st.tip + 12e-3 * d + 0.6e-3 * np.array([1.0, 0.0, 0.0])
+    ctrl = PredictiveController(ROBOT, obstacle=Obstacle(tuple(centre), 5e-4, 5e-4))
+    h = ctrl.horizon
+    z = ctrl.nominal(inserted)  # the first step linearises along nominal insertion
+    assert ctrl.step(inserted, TARGET, V0).status == "solved"
+    N, B, n = h.steps, len(h.blocks), ctrl._n
+    normal = inserted.surface_normal
+    Bl = lateral_basis(normal)
+    side = ctrl._side @ Bl.T @ Bl
+    R = ctrl.obstacle.keep_out_m(0.5 * inserted.needle.outer_diameter_m, ctrl.settings.obstacle_margin_m)
+    tips, dirs, _ = rollout(inserted, h, z)
+    above = [b for b, k in enumerate(h.block_ends) if normal @ (centre - tips[k]) > R]
+    rows = ctrl.last_qp.A[ctrl._r_ob + N: ctrl._r_ob + N + B, :n]
+    assert [b for b in range(B) if np.any(rows[b])] == above and 1 < len(above) < B
+    for b in above:
+        assert np.all(rows[b, 6 * (b + 1):] == 0.0)
+
+    def crossing(zz, k):
+        tips, dirs, _ = rollout(inserted, h, zz)
+        lam = float(normal @ (centre - tips[k])) / float(normal @ dirs[k])
+        return side @ (tips[k] + lam * dirs[k] - centre)
+
+    eps = 0.1
+    for draw in range(5):
+        du = np.random.default_rng(draw).normal(size=n) * np.tile([2e-4, 2e-4, 2e-4, 0.02, 0.02, 0.1], B)
+        fd = np.array([crossing(z + eps * du, k) - crossing(z - eps * du, k) for k in h.block_ends[above]]) / (2 * eps)
+        assert np.linalg.norm(rows[above] @ du - fd) < 0.15 * np.linalg.norm(fd)
