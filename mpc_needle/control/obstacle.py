@@ -8,9 +8,8 @@ the surface normal) on one side of the centre, linearised along the rollout:
   toward the chosen side, at least √(R² − Δdepth²);
 * the tip axis after each block, continued to the centre's depth, while the tip then is more than R above it:
   at least R.  After the last block this looks beyond the horizon; after the earlier ones it keeps the plan from
-  leaving the swing round the obstacle to the horizon's end, where, re-planned every period, it would never
-  begin (with the horizon's end alone, tuning seed 21 of ``sims/scenarios/obstacle.toml`` kept its tip axis
-  about 1 mm short of R for 15 s, then swung round at the insertion's top speed);
+  leaving the swing round the obstacle to the horizon's end, where, re-planned every period, it begins late
+  (README, "Obstacle");
 * once the tip is past the obstacle, the needle point at the centre's depth after each block (through the
   stretch Jacobian: the shaft moves with the base): at least R.
 

@@ -598,13 +598,14 @@ class PredictiveController:
             if gap[k - 1] < -R and float(normal @ lin.dirs[k]) > 0.1:
                 crossings[b] = _axis_at_depth(tips[k], lin.dirs[k], lin.T[k - 1], lin.D[k - 1], normal,
                                               centres[k])[2:]
-        ahead = B - 1 in crossings  # at the horizon's end
+        ahead = bool(crossings)
         if self._side is None and (near.any() or ahead or shaft):
             if near.any():  # the nominal tip where its depth is closest to the obstacle's
                 k = int(np.argmin(np.abs(gap)))
                 closest = tips[k + 1] - centres[k + 1]
-            elif ahead:
-                closest = crossings[B - 1][0] - centres[N]
+            elif ahead:  # the latest crossing
+                b = max(crossings)
+                closest = crossings[b][0] - centres[ends[b]]
             else:
                 closest = tips[0] - c0
             self._side = choose_side(Bl.T @ (Bl @ closest), Bl.T @ (Bl @ (goals[0] - c0)), R, Bl[0])

@@ -47,10 +47,16 @@ def skew(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def norm3(v: np.ndarray) -> float:
+    """|v| of a float vector, as :func:`numpy.linalg.norm` computes it (the square root of v·v), without its
+    overhead."""
+    return math.sqrt(v.dot(v))
+
+
 def exp_so3(w: np.ndarray) -> np.ndarray:
     """Rotation exp([w]×) by Rodrigues' formula (w in rad)."""
     w = np.asarray(w, float)
-    theta = math.sqrt(w.dot(w))  # np.linalg.norm's arithmetic, without its overhead
+    theta = norm3(w)
     K = skew(w)
     if theta < 1e-9:
         return _I3 + K + 0.5 * K @ K

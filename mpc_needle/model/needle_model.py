@@ -45,6 +45,7 @@ from .geometry import (
     check_pose,
     frame_with_z,
     interpolate_poses,
+    norm3,
     rotate,
     screw_poses,
 )
@@ -833,8 +834,8 @@ class NeedleModel:
                     self.update(poses[k, :3], poses[k, 3:].reshape(3, 3))
         finally:
             self.restore(snap)
-        for d in dirs:  # one norm per row, as np.linalg.norm of a vector computes it (sqrt of its dot)
-            d /= math.sqrt(d.dot(d))
+        for d in dirs:  # one norm per row, as np.linalg.norm of a vector computes it
+            d /= norm3(d)
         return tips, dirs, jacs
 
     def points(self, s_m: np.ndarray) -> np.ndarray:

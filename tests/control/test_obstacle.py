@@ -71,30 +71,42 @@ def test_the_plan_keeps_the_tip_clear_of_an_obstacle_ahead(inserted):
     assert _closest_lateral(inserted, ctrl, centre, ctrl._side) > -0.3e-3
 
 
+def _pattern_holds(ctrl, A):
+    """Whether A has no entry outside the QP's fixed sparsity pattern (OSQP updates the pattern's values only)."""
+    return not np.any(A[~ctrl._A_pattern.toarray().astype(bool)])
+
+
 def test_the_look_ahead_after_each_block_matches_finite_differences(inserted):
     """A vessel 12 mm ahead of the tip: the tip axis after each block whose tip stays more than R above it,
-    continued to its depth, is a row of the QP (the plan cannot leave the swing round it to the horizon's end).
-    Each row is the side-projected crossing's Jacobian in z, against central differences of the rollout along
-    z ± ε dz (ε = 0.1, as for the terminal crossing in test_horizon).  Measured 1.0-11.7 % over draws 0-4
-    (relative to the differences' norm over the rows); asserted within 15 %: the propagation is first order
-    and the bevel's effect enters through one finite-difference rollout.  A row depends on its own block and
-    the ones before it only (exactly zero after)."""
+    continued to its depth, is a row of the QP (the plan cannot leave the swing round it to the horizon's end;
+    here the horizon's last block is within R of the vessel's depth, so its row is not among them).
+
+    - Each row's value at the plan it is linearised along is the rolled-out crossing's, exactly (round-off).
+    - Its coefficients, the side-projected crossing's Jacobian in z, against central differences of the rollout
+      along z ± ε dz (ε = 0.1, as for the terminal crossing in test_horizon): measured 1.0-11.7 % over draws
+      0-9 (relative to the differences' norm over the rows); asserted within 15 %: the propagation is first
+      order and the bevel's effect enters through one finite-difference rollout.
+    - A row depends on its own block and the ones before it only (exactly zero after), inside the fixed
+      sparsity pattern."""
     st = inserted.state
     d = st.tip_direction / np.linalg.norm(st.tip_direction)
-    centre = st.tip + 12e-3 * d + 0.6e-3 * np.array([1.0, 0.0, 0.0])
-    ctrl = PredictiveController(ROBOT, obstacle=Obstacle(tuple(centre), 5e-4, 5e-4))
+    ctrl = PredictiveController(ROBOT, obstacle=Obstacle(tuple(st.tip + 12e-3 * d + 0.6e-3 * np.array([1.0, 0.0, 0.0])),
+                                                         5e-4, 5e-4))
     h = ctrl.horizon
-    z = ctrl.nominal(inserted)  # the first step linearises along nominal insertion
-    assert ctrl.step(inserted, TARGET, V0).status == "solved"
+    z = ctrl.nominal(inserted)  # a controller without a plan linearises along nominal insertion
+    qp, _ = ctrl.build_qp(inserted, TARGET, V0)
     N, B, n = h.steps, len(h.blocks), ctrl._n
     normal = inserted.surface_normal
     Bl = lateral_basis(normal)
     side = ctrl._side @ Bl.T @ Bl
+    centre = ctrl._obstacle_depth(inserted, inserted.tissue_offset, None, None)[0]  # moved with the tissue
     R = ctrl.obstacle.keep_out_m(0.5 * inserted.needle.outer_diameter_m, ctrl.settings.obstacle_margin_m)
     tips, dirs, _ = rollout(inserted, h, z)
     above = [b for b, k in enumerate(h.block_ends) if normal @ (centre - tips[k]) > R]
-    rows = ctrl.last_qp.A[ctrl._r_ob + N: ctrl._r_ob + N + B, :n]
+    r = ctrl._r_ob + N
+    rows = qp.A[r: r + B, :n]
     assert [b for b in range(B) if np.any(rows[b])] == above and 1 < len(above) < B
+    assert _pattern_holds(ctrl, qp.A)
     for b in above:
         assert np.all(rows[b, 6 * (b + 1):] == 0.0)
 
@@ -103,8 +115,28 @@ def test_the_look_ahead_after_each_block_matches_finite_differences(inserted):
         lam = float(normal @ (centre - tips[k])) / float(normal @ dirs[k])
         return side @ (tips[k] + lam * dirs[k] - centre)
 
+    ends = h.block_ends[above]
+    np.testing.assert_allclose(qp.lower[r + np.array(above)] - rows[above] @ z, [R - crossing(z, k) for k in ends],
+                               rtol=0, atol=1e-12)
     eps = 0.1
-    for draw in range(5):
+    for draw in range(10):
         du = np.random.default_rng(draw).normal(size=n) * np.tile([2e-4, 2e-4, 2e-4, 0.02, 0.02, 0.1], B)
-        fd = np.array([crossing(z + eps * du, k) - crossing(z - eps * du, k) for k in h.block_ends[above]]) / (2 * eps)
+        fd = np.array([crossing(z + eps * du, k) - crossing(z - eps * du, k) for k in ends]) / (2 * eps)
         assert np.linalg.norm(rows[above] @ du - fd) < 0.15 * np.linalg.norm(fd)
+
+
+def test_past_the_obstacle_only_the_shaft_rows_are_filled(inserted):
+    """A vessel 5 mm above the tip, 2.5 mm beside the shaft: the tip is past it, so there is no look-ahead and
+    no tip row; the shaft at the vessel's depth after each block is (B rows, each on its own block and those
+    before it), inside the fixed sparsity pattern."""
+    st = inserted.state
+    d = st.tip_direction / np.linalg.norm(st.tip_direction)
+    ctrl = PredictiveController(ROBOT, obstacle=Obstacle(tuple(st.tip - 5e-3 * d + 2.5e-3 * np.array([1.0, 0.0, 0.0])),
+                                                         5e-4, 5e-4))
+    qp, _ = ctrl.build_qp(inserted, TARGET, V0)
+    N, B, n = ctrl.horizon.steps, len(ctrl.horizon.blocks), ctrl._n
+    r = ctrl._r_ob
+    assert not np.any(qp.A[r: r + N + B, :n])  # tip rows and look-ahead rows
+    shaft = qp.A[r + N + B: r + N + 2 * B, :n]
+    assert all(np.any(shaft[b, : 6 * (b + 1)]) and not np.any(shaft[b, 6 * (b + 1):]) for b in range(B))
+    assert np.all(np.isfinite(qp.lower[r + N + B: r + N + 2 * B])) and _pattern_holds(ctrl, qp.A)
