@@ -484,16 +484,15 @@ class PredictiveController:
         hi[r: r + 5 * B] = np.minimum(ref + self._trust, self._rate_bound)
         inserted = model.state.inserted_length_m > 1e-4 and model.cut_path.count > 1
         obs_depth = self._obstacle_depth(model, o_ref, correction_m, obstacle_m)
+        past = obs_depth is not None and model.state.inserted_length_m > obs_depth[1] + 1e-4  # the tip is below it
         if inserted:
             depths = station_depths(model, s.stretch_stations)
-            obs_station = obs_depth is not None and model.state.inserted_length_m > obs_depth[1] + 1e-4
-            all_depths = np.r_[depths, obs_depth[1]] if obs_station else depths
+            all_depths = np.r_[depths, obs_depth[1]] if past else depths
             self._stretch_rows(model, A, lo, hi, all_depths, len(depths), stretch_offset_m, Bl, dt)
         if self.obstacle is not None:
             P[n, n] = s.obstacle_weight * w_e
-            self._obstacle_rows(model, lin, A, lo, z0, goals, shifts, obs_depth, Bl,
-                                inserted and obs_depth is not None
-                                and model.state.inserted_length_m > obs_depth[1] + 1e-4, stretch_offset_m, dt)
+            self._obstacle_rows(model, lin, A, lo, z0, goals, shifts, obs_depth, Bl, inserted and past,
+                                stretch_offset_m, dt)
         predicted = float(np.linalg.norm(Bl @ hit))
         return QPData(0.5 * (P + P.T), q, A, lo, hi), predicted
 

@@ -11,7 +11,7 @@ from mpc_needle.errors import ParameterError
 from mpc_needle.model.tissue_stretch import lateral_basis
 
 from ..helpers import ROBOT
-from .helpers import TARGET, V0
+from .helpers import TARGET, V0, fits_pattern
 
 
 @pytest.mark.parametrize("kw, field", [(dict(radius_m=0.0), "radius_m"), (dict(clearance_m=-1e-3), "clearance_m"),
@@ -71,11 +71,6 @@ def test_the_plan_keeps_the_tip_clear_of_an_obstacle_ahead(inserted):
     assert _closest_lateral(inserted, ctrl, centre, ctrl._side) > -0.3e-3
 
 
-def _pattern_holds(ctrl, A):
-    """Whether A has no entry outside the QP's fixed sparsity pattern (OSQP updates the pattern's values only)."""
-    return not np.any(A[~ctrl._A_pattern.toarray().astype(bool)])
-
-
 def test_the_look_ahead_after_each_block_matches_finite_differences(inserted):
     """A vessel 12 mm ahead of the tip: the tip axis after each block whose tip stays more than R above it,
     continued to its depth, is a row of the QP (the plan cannot leave the swing round it to the horizon's end;
@@ -106,7 +101,7 @@ def test_the_look_ahead_after_each_block_matches_finite_differences(inserted):
     r = ctrl._r_ob + N
     rows = qp.A[r: r + B, :n]
     assert [b for b in range(B) if np.any(rows[b])] == above and 1 < len(above) < B
-    assert _pattern_holds(ctrl, qp.A)
+    assert fits_pattern(ctrl, qp.A)
     for b in above:
         assert np.all(rows[b, 6 * (b + 1):] == 0.0)
 
@@ -139,4 +134,4 @@ def test_past_the_obstacle_only_the_shaft_rows_are_filled(inserted):
     assert not np.any(qp.A[r: r + N + B, :n])  # tip rows and look-ahead rows
     shaft = qp.A[r + N + B: r + N + 2 * B, :n]
     assert all(np.any(shaft[b, : 6 * (b + 1)]) and not np.any(shaft[b, 6 * (b + 1):]) for b in range(B))
-    assert np.all(np.isfinite(qp.lower[r + N + B: r + N + 2 * B])) and _pattern_holds(ctrl, qp.A)
+    assert np.all(np.isfinite(qp.lower[r + N + B: r + N + 2 * B])) and fits_pattern(ctrl, qp.A)

@@ -14,7 +14,7 @@ from mpc_needle.control.predictive import PredictiveController, PredictiveSettin
 from mpc_needle.control.reactive import ReactiveController
 from mpc_needle.model.robot_params import RobotParams, load_robot
 
-from .helpers import TARGET
+from .helpers import TARGET, fits_pattern
 
 
 def _kkt_solve(qp, x_ref, tol=1e-7):
@@ -131,8 +131,7 @@ def test_constraint_matrix_fits_the_fixed_sparsity_pattern(inserted, with_obstac
     qp, _ = ctrl.build_qp(inserted, TARGET, np.zeros(6))
     if with_obstacle:
         assert np.count_nonzero(qp.A[ctrl._r_ob:, :ctrl._n]) > 0 and np.all(qp.A[ctrl._r_ob:, ctrl._n] == 1.0)
-    mask = ctrl._A_pattern.toarray() != 0
-    assert not qp.A[~mask].any()  # nothing would be dropped by the in-place update
+    assert fits_pattern(ctrl, qp.A)  # nothing would be dropped by the in-place update
 
 
 def test_the_plan_takes_its_obstacle_stretch_bound_only_with_an_obstacle(inserted):
