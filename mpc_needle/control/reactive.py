@@ -5,6 +5,13 @@ the base rolls about its shaft to keep the bevel toward the target.  J stacks
 the three tip-velocity rows of the model's 6×6 tip Jacobian and the tip's roll
 rate about its own axis; the pseudo-inverse is weighted so that 1 rad/s of
 base rotation costs as much as ``rotation_scale_m`` m/s of translation.
+
+The weighted least-norm solve is written in closed form: with A = J W (W the
+weights), V = W Aᵀ (A Aᵀ)⁻¹ [v_t; ω_roll], the 4 × 4 system solved directly once
+its Cholesky factor shows it well conditioned.  A task whose rows are (nearly) dependent, so that A Aᵀ has
+no factor or one whose diagonal spans more than :data:`MAX_FACTOR_RATIO`, is
+solved by the SVD-based pseudo-inverse (``numpy.linalg.lstsq``, singular
+values below 1e-10 of the largest dropped) instead.
 """
 
 from __future__ import annotations
@@ -53,6 +60,10 @@ class ReactiveSettings:
             check_range(name, getattr(self, name), lo, hi, "reactive controller", unit=unit)
 
 
+#: Largest ratio of the diagonal entries of the Cholesky factor of A Aᵀ for the closed-form solve (the ratio
+#: approximates the spread of A's singular values; beyond 1e5, A Aᵀ's condition passes 1e10 and the solve
+#: loses more than 6 digits): larger goes to the SVD.
+MAX_FACTOR_RATIO = 1e5
 #: Below this distance from the tip (or its axis), m, the direction toward the target is undefined.
 MIN_TARGET_DISTANCE_M = 1e-9
 #: Below this lateral offset of the cutting point from the tip axis, m, the bevel has no side (a symmetric tip).
@@ -82,6 +93,25 @@ def bevel_misalignment(model: NeedleModel, target_m: np.ndarray) -> tuple[float,
     return float(math.atan2(cross @ d, b @ g)), dist
 
 
+def least_norm(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The least-norm solution of A x = b for a wide A of full row rank: x = Aᵀ (A Aᵀ)⁻¹ b.
+
+    A Aᵀ solved directly where its Cholesky factor exists; where it has none, or its diagonal spans more than
+    :data:`MAX_FACTOR_RATIO` (rows nearly dependent), the pseudo-inverse solution of ``numpy.linalg.lstsq``
+    (singular values below 1e-10 of the largest dropped), which is the same x when A has full row rank.
+    """
+    G = A @ A.T
+    try:
+        L = np.linalg.cholesky(G)
+    except np.linalg.LinAlgError:
+        L = None
+    if L is not None:
+        diag = np.diagonal(L)
+        if diag.min() * MAX_FACTOR_RATIO >= diag.max():
+            return A.T @ np.linalg.solve(G, b)
+    return np.linalg.lstsq(A, b, rcond=1e-10)[0]
+
+
 class ReactiveController:
     """Tip velocity toward the target through the pseudo-inverse of the tip Jacobian.
 
@@ -93,7 +123,7 @@ class ReactiveController:
     def __init__(self, settings: ReactiveSettings | None = None) -> None:
         self.settings = settings or ReactiveSettings()
         s = self.settings.rotation_scale_m
-        self._scale = np.diag([1.0, 1.0, 1.0, 1.0 / s, 1.0 / s, 1.0 / s])
+        self._weights = np.array([1.0, 1.0, 1.0, 1.0 / s, 1.0 / s, 1.0 / s])
 
     def roll_rate(self, model: NeedleModel, target_m: np.ndarray) -> float:
         """Commanded roll rate about the shaft to bring the bevel toward the target, rad/s."""
@@ -115,9 +145,14 @@ class ReactiveController:
         dist = float(np.linalg.norm(to_target))
         # toward the target; one closer to the tip than 1 nm has no direction: straight on
         v_t = self.settings.tip_speed_m_s * (to_target / dist if dist >= MIN_TARGET_DISTANCE_M else d)
-        task = np.vstack([J[:3], d @ J[3:]])  # tip velocity and tip roll rate
-        rhs = np.r_[v_t, self.roll_rate(model, target_m)]
-        V = self._scale @ np.linalg.lstsq(task @ self._scale, rhs, rcond=1e-10)[0]
+        A = np.empty((4, 6))
+        A[:3] = J[:3]
+        A[3] = d @ J[3:]  # tip velocity and tip roll rate
+        A *= self._weights
+        rhs = np.empty(4)
+        rhs[:3] = v_t
+        rhs[3] = self.roll_rate(model, target_m)
+        V = self._weights * least_norm(A, rhs)
         if not np.all(np.isfinite(V)):
             raise FloatingPointError("reactive command is not finite")
         return V

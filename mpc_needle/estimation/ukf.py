@@ -1,7 +1,19 @@
 """Tissue-motion estimation from tracked needle points (paper Section II-B, eqs. 9-13).
 
-An unscented Kalman filter (filterpy's ``UnscentedKalmanFilter`` with
-``MerweScaledSigmaPoints``) estimates the translation of the rest cut path.
+An unscented Kalman filter estimates the translation of the rest cut path.
+Its sigma points and weights are filterpy's ``MerweScaledSigmaPoints`` and
+its means and covariances filterpy's ``unscented_transform``, used as
+documented.  The filter's predict and update are written here rather than
+taken from filterpy's ``UnscentedKalmanFilter`` object, because the update
+needs what that object does not offer: the measurement function evaluated
+once for all sigma points (one compiled call), the innovation covariance
+gated per point before the update, and the gain from a Cholesky factor of
+the innovation covariance (``scipy.linalg.cho_factor``) instead of its
+explicit inverse, with the factor's condition estimate (LAPACK ``dpocon``)
+deciding whether it needs regularising.  The update is the one of filterpy's
+filter (sigma points redrawn from the predicted mean and covariance, the
+cross-covariance of the state and measurement sigma points, P − K S Kᵀ),
+written as P − Wᵀ W with W = L⁻¹ Pxzᵀ.
 The measurement function h(x) is the needle model itself: for each sigma
 point the model is solved with the cut path translated by x and the base at
 its odometry pose, and the needle points at the measured arc lengths are
@@ -42,7 +54,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
-from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+from filterpy.kalman import MerweScaledSigmaPoints
 from filterpy.kalman.unscented_transform import unscented_transform
 from scipy.stats import chi2
 
@@ -53,9 +65,10 @@ from .settings import MOTION_MODELS, EstimatorSettings
 __all__ = ["MOTION_MODELS", "EstimatorLog", "EstimatorSettings", "TissueMotionEstimator", "UpdateReport",
            "MAX_INNOVATION_CONDITION", "LOG_MESSAGES", "frame_arrays"]
 
-#: Largest accepted condition number of the innovation covariance S.  Beyond it
-#: the inverse loses more than 6 of float64's 16 digits and the gain can break
-#: P's symmetry and positivity; R is inflated until S is this well conditioned.
+#: Largest accepted condition number of the innovation covariance S (LAPACK's 1-norm estimate from its
+#: Cholesky factor, within a factor of the dimension of the 2-norm one).  Beyond it the solve loses more than
+#: 6 of float64's 16 digits and the gain can break P's symmetry and positivity; R is then inflated until S is
+#: this well conditioned (in the 2-norm).
 MAX_INNOVATION_CONDITION = 1e10
 #: Messages kept in :attr:`EstimatorLog.messages` (counters are kept for all).
 LOG_MESSAGES = 200
@@ -190,6 +203,21 @@ class TissueMotionEstimator:
     settings : EstimatorSettings
     dt : float
         Time between filter steps, s (used by the constant-velocity model).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from mpc_needle import NeedleModel, load_needle, load_tissue
+    >>> from mpc_needle.estimation.ukf import TissueMotionEstimator
+    >>> model = NeedleModel(load_needle("chiba-22g"), load_tissue("gelatin-phantom"))
+    >>> model.update(model.position + 0.04 * model.rotation[:, 2], model.rotation)  # 4 cm into the tissue
+    >>> est = TissueMotionEstimator(model)
+    >>> arcs = np.array([0.10, 0.11, model.needle.length_m])
+    >>> seen = model.points_at(arcs, tissue_offset=np.array([1e-3, 0.0, 0.0]))  # the tissue moved 1 mm in x
+    >>> for _ in range(10):
+    ...     report = est.step(seen, arcs)
+    >>> bool(abs(est.offset[0] - 1e-3) < 2e-4)
+    True
     """
 
     def __init__(self, model: NeedleModel, settings: EstimatorSettings | None = None, dt: float = 1.0 / 30) -> None:
@@ -201,9 +229,9 @@ class TissueMotionEstimator:
         n = s.state_size
         self.log = EstimatorLog()
         self._root_repairs = 0  # sigma-point square roots that needed P repaired (counted by _sqrt)
-        points = MerweScaledSigmaPoints(n, alpha=s.alpha, beta=s.beta, kappa=s.kappa, sqrt_method=self._sqrt)
-        self.ukf = UnscentedKalmanFilter(dim_x=n, dim_z=3, dt=dt, hx=None, fx=self._fx, points=points)
-        self.ukf.x, self.ukf.P = self._initial_state()
+        #: filterpy's scaled sigma points (Van der Merwe), with this filter's repairing square root.
+        self.points = MerweScaledSigmaPoints(n, alpha=s.alpha, beta=s.beta, kappa=s.kappa, sqrt_method=self._sqrt)
+        self.x, self.P = self._initial_state()
         self._gate = float(chi2.ppf(s.gate_probability, 3))
 
     # ------------------------------------------------------------- internals
@@ -237,13 +265,20 @@ class TissueMotionEstimator:
         return np.eye(s.state_size) * q
 
     def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
+        """The motion model: state(s) ``dt`` seconds later (x of shape (n,), or sigma points (m, n))."""
         model = self.settings.motion_model
+        x = np.asarray(x, float)
         if model == "constant-velocity":
-            return np.array([x[0] + dt * x[2], x[1] + dt * x[3], x[2], x[3]])
+            out = x.copy()
+            out[..., :2] += dt * x[..., 2:4]
+            return out
         if model == "periodic":
-            c, sn = math.cos(x[6] * dt), math.sin(x[6] * dt)
-            u, w = x[2:4], x[4:6]
-            return np.r_[x[:2], c * u + sn * w, -sn * u + c * w, x[6]]
+            c, sn = np.cos(x[..., 6] * dt)[..., None], np.sin(x[..., 6] * dt)[..., None]
+            u, w = x[..., 2:4], x[..., 4:6]
+            out = x.copy()
+            out[..., 2:4] = c * u + sn * w
+            out[..., 4:6] = -sn * u + c * w
+            return out
         return x.copy()
 
     def _sqrt(self, P: np.ndarray) -> np.ndarray:
@@ -263,16 +298,28 @@ class TissueMotionEstimator:
             return np.eye(len(P)) * self.settings.initial_std_m ** 2
         w, V = np.linalg.eigh(P)
         floor = 1e-12 * max(float(np.max(np.abs(w))), self.settings.process_variance_m2)
-        return (V * np.maximum(w, floor)) @ V.T
+        fixed = (V * np.maximum(w, floor)) @ V.T
+        return 0.5 * (fixed + fixed.T)  # exactly symmetric (the product is so only to round-off)
+
+    def _predict(self, dt: float) -> None:
+        """The UKF's prediction: the sigma points of (x, P) through the motion model, then the unscented
+        transform with Q (filterpy's ``unscented_transform``)."""
+        sig = self._fx(self.points.sigma_points(self.x, self.P), dt)
+        self.x, self.P = unscented_transform(sig, self.points.Wm, self.points.Wc, self._process_noise(dt))
 
     def offset_of(self, x: np.ndarray) -> np.ndarray:
-        """World translation (m) of the cut path for a state vector."""
+        """World translation (m) of the cut path for a state vector (shape (n,)), or for each of several
+        (shape (m, n): returns (m, 3))."""
+        x = np.asarray(x, float)
+        out = np.zeros(x.shape[:-1] + (3,))
         model = self.settings.motion_model
         if model == "random-walk-3d":
-            return np.asarray(x[:3], float)
-        if model == "periodic":
-            return np.array([x[0] + x[2], x[1] + x[3], 0.0])
-        return np.array([x[0], x[1], 0.0])
+            out[...] = x[..., :3]
+        elif model == "periodic":
+            out[..., :2] = x[..., :2] + x[..., 2:4]
+        else:
+            out[..., :2] = x[..., :2]
+        return out
 
     def predict_points(self, x: np.ndarray, arc_lengths_m: np.ndarray) -> np.ndarray:
         """h(x): needle points (m) at arc lengths from the base, for tissue translation x."""
@@ -282,17 +329,16 @@ class TissueMotionEstimator:
     @property
     def offset(self) -> np.ndarray:
         """Estimated cut-path translation, m (world)."""
-        return self.offset_of(self.ukf.x)
+        return self.offset_of(self.x)
 
     def offset_after(self, seconds: float) -> np.ndarray:
         """Translation (m) the motion model predicts ``seconds`` after the last step, without measurements."""
-        return self.offset_of(self._fx(self.ukf.x, float(seconds)))
+        return self.offset_of(self._fx(self.x, float(seconds)))
 
     def offset_covariance(self) -> np.ndarray:
         """Covariance (m², 3 x 3) of the estimated translation :attr:`offset` (a linear function of the state)."""
-        n = len(self.ukf.x)
-        J = np.column_stack([self.offset_of(e) for e in np.eye(n)])
-        return J @ self.ukf.P @ J.T
+        J = self.offset_of(np.eye(len(self.x))).T
+        return J @ self.P @ J.T
 
     def point_distribution(self, arc_lengths_m: np.ndarray, ahead_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Mean (k, 3), m, and covariance (k, 3, 3), m², of the model's needle points at ``arc_lengths_m``.
@@ -305,22 +351,25 @@ class TissueMotionEstimator:
         arcs = np.atleast_1d(np.asarray(arc_lengths_m, float))
         if not (math.isfinite(ahead_s) and ahead_s >= 0):
             raise ParameterError("ahead_s", ahead_s, "a finite time >= 0 (s)")
-        fn = self.ukf.points_fn
-        x, P = self.ukf.x, self.ukf.P
+        fn = self.points
+        x, P = self.x, self.P
         if ahead_s > 0:
-            sig = np.array([self._fx(s, ahead_s) for s in fn.sigma_points(x, P)])
+            sig = self._fx(fn.sigma_points(x, P), ahead_s)
             x, P = unscented_transform(sig, fn.Wm, fn.Wc, self._process_noise(ahead_s))
-        sig = fn.sigma_points(x, P)
-        offsets = np.array([self.offset_of(s) for s in sig])
-        pts = self.model.points_for_offsets(arcs, offsets)  # (n_sigma, k, 3)
+        pts = self.model.points_for_offsets(arcs, self.offset_of(fn.sigma_points(x, P)))  # (n_sigma, k, 3)
         mean = np.einsum("s,skj->kj", fn.Wm, pts)
         d = pts - mean[None]
         return mean, np.einsum("s,ski,skj->kij", fn.Wc, d, d)
 
     @property
+    def mean(self) -> np.ndarray:
+        """State mean x (m, and m/s or rad/s for the motion models' other states), a copy."""
+        return self.x.copy()
+
+    @property
     def covariance(self) -> np.ndarray:
         """State covariance P (m², and m²/s², m²/s for velocities)."""
-        return self.ukf.P.copy()
+        return self.P.copy()
 
     def step(self, points_m: np.ndarray | None, arc_lengths_m: np.ndarray | None,
              dt: float | None = None) -> UpdateReport:
@@ -340,20 +389,13 @@ class TissueMotionEstimator:
         -------
         UpdateReport
         """
-        ukf = self.ukf
         dt = self.dt if dt is None else float(dt)
         if not (math.isfinite(dt) and dt > 0):
             raise ParameterError("dt", dt, "a finite time step > 0 (s)")
         pts, arcs = frame_arrays(points_m, arc_lengths_m)  # checked before the filter changes
-        ukf.Q = self._process_noise(dt)
         roots = self._root_repairs
-        ukf.predict(dt=dt)
-        if self._keep_spd():  # the sigma points of the update must come from the repaired prior
-            ukf.sigmas_f = ukf.points_fn.sigma_points(ukf.x, ukf.P)
-            ukf.x_prior, ukf.P_prior = ukf.x.copy(), ukf.P.copy()
-            repaired = True
-        else:  # the prediction's square root may still have needed P repaired
-            repaired = self._root_repairs != roots
+        self._predict(dt)
+        repaired = self._keep_spd()
         finite = np.all(np.isfinite(pts), axis=1) & np.isfinite(arcs)
         bad = int((~finite).sum())
         length = self.model.needle.length_m
@@ -361,27 +403,35 @@ class TissueMotionEstimator:
         out = int((finite & ~in_range).sum())
         self.log.rejected_nonfinite += bad
         self.log.rejected_range += out
-        pts, arcs = pts[in_range], np.clip(arcs[in_range], 0.0, length)
+        if not in_range.all():
+            pts, arcs = pts[in_range], np.clip(arcs[in_range], 0.0, length)
+        elif len(arcs) and (arcs.min() < 0.0 or arcs.max() > length):
+            arcs = np.clip(arcs, 0.0, length)
         if len(pts) == 0:
-            return UpdateReport(0, bad, 0, np.zeros(0), repaired, False, out)
-        sig = ukf.sigmas_f
-        offsets = np.array([self.offset_of(x) for x in sig])
+            # the prediction's square root (of the prior) may have needed P repaired
+            return UpdateReport(0, bad, 0, np.zeros(0), repaired or self._root_repairs != roots, False, out)
+        # the update's sigma points, drawn from the predicted (x, P) as filterpy's filter does
+        sig = self.points.sigma_points(self.x, self.P)
+        repaired |= self._root_repairs != roots
+        offsets = self.offset_of(sig)
         s = self.settings
-        R_full = np.eye(3 * len(pts)) * s.measurement_std_m ** 2
+        k = len(pts)
+        R_full = np.eye(3 * k) * s.measurement_std_m ** 2
         zp = S = np.array(np.nan)
         if np.all(np.isfinite(offsets)):  # the model refuses non-finite offsets
             try:
                 H = self.model.points_for_offsets(arcs, offsets).reshape(len(sig), -1)  # (n_sigma, 3k)
-                zp, S = unscented_transform(H, ukf.Wm, ukf.Wc, R_full)
+                zp, S = unscented_transform(H, self.points.Wm, self.points.Wc, R_full)
             except FloatingPointError:  # a shape solve that was not finite
                 pass
         if not (np.all(np.isfinite(zp)) and np.all(np.isfinite(S))):
             # the model's prediction failed (not the data): skip the update, keep the prior
             self.log.add("repair", "predicted measurements not finite; update skipped")
             return UpdateReport(0, bad, 0, np.zeros(0), True, False, out)
-        R_full, S, regularised = self._condition(R_full, S)
+        factor, load = self._factor(S)
+        if load:
+            S = S + np.eye(3 * k) * load
         r = (pts.ravel() - zp).reshape(-1, 3)
-        k = len(pts)
         blocks = S.reshape(k, 3, k, 3)[np.arange(k), :, np.arange(k), :]  # (k, 3, 3) diagonal blocks
         d2 = np.einsum("ki,ki->k", r, np.linalg.solve(blocks, r[:, :, None])[:, :, 0])
         keep = d2 <= self._gate
@@ -396,11 +446,24 @@ class TissueMotionEstimator:
         gated = int((~keep).sum())
         self.log.rejected_gate += gated
         if keep.any():
-            cols = np.repeat(keep, 3)
-            rows = iter(H[:, cols])
-            ukf.update(pts[keep].ravel(), R=R_full[np.ix_(cols, cols)], hx=lambda _x: next(rows))
+            if gated:  # the kept points' rows and columns: a principal submatrix of an SPD S is SPD
+                cols = np.repeat(keep, 3)
+                H, zp, r = H[:, cols], zp[cols], r[keep]
+                factor = scipy.linalg.cho_factor(S[np.ix_(cols, cols)], lower=True, check_finite=False)
+            self._update(sig, H, zp, r.ravel(), factor)
             repaired |= self._keep_spd()
-        return UpdateReport(int(keep.sum()), bad, gated, d2, repaired, bypassed, out, regularised)
+        return UpdateReport(int(keep.sum()), bad, gated, d2, repaired, bypassed, out, load > 0)
+
+    def _update(self, sig: np.ndarray, H: np.ndarray, zp: np.ndarray, residual: np.ndarray, factor) -> None:
+        """The Kalman update from the sigma points ``sig`` (m, n), their predicted measurements ``H`` (m, z), the
+        predicted measurement ``zp`` (z,), the residual z - zp and the lower Cholesky factor of S:
+        K = Pxz S⁻¹ and P - K S Kᵀ = P - Wᵀ W with W = L⁻¹ Pxzᵀ, with no inverse formed."""
+        Wc = self.points.Wc
+        Pxz = ((sig - self.x) * Wc[:, None]).T @ (H - zp)  # (n, z): filterpy's cross_variance
+        L = factor[0]
+        W = scipy.linalg.solve_triangular(L, Pxz.T, lower=True, check_finite=False)  # (z, n)
+        self.x = self.x + W.T @ scipy.linalg.solve_triangular(L, residual, lower=True, check_finite=False)
+        self.P = self.P - W.T @ W
 
     @staticmethod
     def _coherent_jump(residuals: np.ndarray, count: int) -> bool:
@@ -416,44 +479,55 @@ class TissueMotionEstimator:
         mean_norm = float(np.mean(np.linalg.norm(residuals, axis=1)))
         return float(np.linalg.norm(residuals.mean(axis=0))) >= JUMP_COHERENCE * mean_norm
 
-    def _condition(self, R: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Inflate R (and S) when S is near-singular or not positive definite; log it."""
-        w = np.linalg.eigvalsh(0.5 * (S + S.T))  # S is finite here (checked by the caller)
+    def _factor(self, S: np.ndarray) -> tuple[tuple[np.ndarray, bool], float]:
+        """The lower Cholesky factor of the innovation covariance S (``scipy.linalg.cho_factor``'s pair), and the
+        diagonal load added to R (and S) first, m² (0.0 if none was needed).
+
+        S is accepted as it is when its factor exists and LAPACK's estimate of its reciprocal condition number
+        from the factor (``dpocon``, 1-norm) is at least 1 / :data:`MAX_INNOVATION_CONDITION`.  Otherwise (not
+        positive definite, or near-singular) it is loaded so that its smallest eigenvalue becomes its largest
+        divided by :data:`MAX_INNOVATION_CONDITION` (at least 1e-6 of the measurement variance), and the load is
+        logged.
+        """
+        S = 0.5 * (S + S.T)  # S is finite here (checked by the caller)
+        L, info = scipy.linalg.lapack.dpotrf(S, lower=True, clean=True)
+        if info == 0:
+            rcond, info_c = scipy.linalg.lapack.dpocon(L, float(np.max(np.sum(np.abs(S), axis=0))), uplo="L")
+            if info_c == 0 and rcond * MAX_INNOVATION_CONDITION >= 1.0:
+                return (L, True), 0.0
+        # the rare path: the eigenvalues say by how much
+        w = np.linalg.eigvalsh(S)
         top = float(np.max(np.abs(w)))
-        if w.min() > 0 and top / w.min() <= MAX_INNOVATION_CONDITION:
-            return R, S, False
-        # diagonal loading: the smallest eigenvalue becomes top / MAX_INNOVATION_CONDITION
         load = max(top / MAX_INNOVATION_CONDITION - float(w.min()), self.settings.measurement_std_m ** 2 * 1e-6)
-        R = R + np.eye(len(R)) * load
-        S = S + np.eye(len(S)) * load
         self.log.add("regularisation", f"innovation covariance near-singular (eigenvalues {w.min():.3g}.."
                                        f"{top:.3g} m²); R inflated by {load:.3g} m²")
-        return R, S, True
+        S = S + np.eye(len(S)) * load
+        return scipy.linalg.cho_factor(S, lower=True, check_finite=False), load
 
     def _keep_spd(self) -> bool:
         """Symmetrise P, project it onto the SPD matrices if needed, reset a non-finite state; True if repaired."""
-        P = 0.5 * (self.ukf.P + self.ukf.P.T)
+        P = 0.5 * (self.P + self.P.T)
         repaired = False
         try:
             if not np.all(np.isfinite(P)):
                 raise np.linalg.LinAlgError("non-finite P")
             np.linalg.cholesky(P)
-            self.ukf.P = P
+            self.P = P
         except np.linalg.LinAlgError as exc:
-            self.ukf.P = self._nearest_spd(P)
+            self.P = self._nearest_spd(P)
             self.log.add("repair", f"P not positive definite ({exc}); projected onto SPD matrices")
             repaired = True
-        if not np.all(np.isfinite(self.ukf.x)):
-            self.ukf.x, self.ukf.P = self._initial_state()
+        if not np.all(np.isfinite(self.x)):
+            self.x, self.P = self._initial_state()
             self.log.add("repair", "non-finite state reset to the initial estimate")
             repaired = True
         return repaired
 
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """Copies of the filter's state x and covariance P (for :meth:`set_state`)."""
-        return self.ukf.x.copy(), self.ukf.P.copy()
+        return self.x.copy(), self.P.copy()
 
     def set_state(self, x: np.ndarray, P: np.ndarray) -> None:
         """Return the filter to a state saved by :meth:`state`."""
-        self.ukf.x = np.array(x, float)
-        self.ukf.P = np.array(P, float)
+        self.x = np.array(x, float)
+        self.P = np.array(P, float)

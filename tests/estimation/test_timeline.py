@@ -56,8 +56,8 @@ def test_out_of_order_frames_give_the_in_order_estimate_bitwise(make_chiba):
     assert st.rewinds > 10 and st.dropped_late == 0 and st.applied == K
     assert 0.1 <= st.max_delay_s <= 0.3 + 1.0 / FPS
     # the filter is a function of the capture-ordered frames and the model history only
-    assert np.array_equal(in_order.ukf.x, late.ukf.x)
-    assert np.array_equal(in_order.ukf.P, late.ukf.P)
+    assert np.array_equal(in_order.x, late.x)
+    assert np.array_equal(in_order.P, late.P)
 
 
 def test_late_frames_between_sparse_images_use_the_model_of_their_capture(make_chiba):
@@ -66,7 +66,7 @@ def test_late_frames_between_sparse_images_use_the_model_of_their_capture(make_c
     in_order, _ = _timeline_run(make_chiba, np.zeros(8), every=30)
     late, tl = _timeline_run(make_chiba, np.full(8, 0.2), every=30)
     assert tl.stats().rewinds == 0 and tl.stats().applied == 8
-    assert np.array_equal(in_order.ukf.x, late.ukf.x) and np.array_equal(in_order.ukf.P, late.ukf.P)
+    assert np.array_equal(in_order.x, late.x) and np.array_equal(in_order.P, late.P)
 
 
 def test_frames_older_than_the_window_and_duplicates_are_dropped(make_chiba):

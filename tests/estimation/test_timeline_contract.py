@@ -142,14 +142,14 @@ def test_scripted_arrivals_give_the_in_order_filter_and_exact_counters(make_chib
             rep = tl.receive(c * TICK, pts, arcs, arrival_s=t)
             results.setdefault(c, []).append(rep)
         if k == 8:  # all of frames 0-7 are in: the filter is the in-order one, bit for bit
-            assert np.array_equal(est.ukf.x, ref.ukf.x) and np.array_equal(est.ukf.P, ref.ukf.P)
+            assert np.array_equal(est.x, ref.x) and np.array_equal(est.P, ref.P)
     # each applied frame returns the report of its own filter step, also when it made the filter rewind (0, 4);
     # frames 1, 2 and 5 were first applied before an older frame arrived, so their reports are not the in-order ones
     for c in (0, 3, 4, 6, 7):
         assert _same_report(results[c][0], ref_reports[c]), c
     assert results[7][0].used == 0  # no points: predict only
     assert results[5][1] is None and results[6][1] is None and results[7.5] == [None] and results[8] == [None]
-    assert np.array_equal(est.ukf.x, ref.ukf.x) and np.array_equal(est.ukf.P, ref.ukf.P)  # drops change nothing
+    assert np.array_equal(est.x, ref.x) and np.array_equal(est.P, ref.P)  # drops change nothing
     assert tl.time_s == 7 * TICK  # the newest applied capture
     st = tl.stats()
     assert (st.received, st.applied, st.rewinds, st.reapplied, st.dropped_late, st.dropped_duplicate) == \
@@ -210,7 +210,7 @@ def test_a_frame_from_before_the_kept_history_is_dropped_even_if_its_instant_is_
     assert tl.receive(0.95, pts, arcs) is None  # never recorded
     st = tl.stats()
     assert (st.applied, st.dropped_late, st.dropped_duplicate) == (1, 2, 0)
-    assert np.array_equal(est.ukf.x, x) and np.array_equal(est.ukf.P, P)
+    assert np.array_equal(est.x, x) and np.array_equal(est.P, P)
 
 
 def test_arrival_defaults_to_the_last_recorded_instant(make_chiba):
@@ -235,8 +235,8 @@ def test_offset_at_is_the_motion_model_prediction_from_the_newest_frame(make_chi
         path.move(k)
         tl.record_model(k * TICK)
         tl.receive(k * TICK, *frames[k])
-    x = ref.ukf.x
-    assert np.array_equal(est.ukf.x, x)
+    x = ref.x
+    assert np.array_equal(est.x, x)
     assert abs(x[2]) > 1e-5  # a velocity the prediction must use (m/s)
     # constant velocity: position + (t - t_last) * velocity, t_last = 0.2 s, the last capture; the same float
     # operations as the filter's motion model, so within a few ulps of the metre-scale values (1e-15 m)
@@ -255,7 +255,7 @@ def test_the_first_prediction_interval_defaults_to_the_filter_period(make_chiba)
     path.move(0)
     tl.record_model(0.0)
     tl.receive(0.0, *frames[0])
-    assert np.array_equal(est.ukf.P, ref.ukf.P)
+    assert np.array_equal(est.P, ref.P)
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -286,7 +286,7 @@ def test_a_caller_may_reuse_its_frame_buffers(make_chiba, reused, dtype):
             arcs = buf_arcs
         tl.receive(k * TICK, pts, arcs, arrival_s=2 * TICK)
     assert tl.stats().rewinds == 1
-    assert np.array_equal(est.ukf.x, ref.ukf.x) and np.array_equal(est.ukf.P, ref.ukf.P)
+    assert np.array_equal(est.x, ref.x) and np.array_equal(est.P, ref.P)
 
 
 def _two_applied(make_chiba):
@@ -303,7 +303,7 @@ def _two_applied(make_chiba):
 
 
 def _state(path, est, tl):
-    return tl.stats(), tl.time_s, est.ukf.x.copy(), est.ukf.P.copy(), path.model.state.tip.copy()
+    return tl.stats(), tl.time_s, est.x.copy(), est.P.copy(), path.model.state.tip.copy()
 
 
 def _unchanged_but_received(path, est, tl, before):
@@ -312,7 +312,7 @@ def _unchanged_but_received(path, est, tl, before):
     stats, time_s, x, P, tip = before
     seen = {"received": stats.received + 1, "max_delay_s": max(stats.max_delay_s, (200_000 - 0) * 1e-6)}
     return (tl.stats() == TimelineStats(**{**stats.__dict__, **seen})
-            and tl.time_s == time_s and np.array_equal(est.ukf.x, x) and np.array_equal(est.ukf.P, P)
+            and tl.time_s == time_s and np.array_equal(est.x, x) and np.array_equal(est.P, P)
             and np.array_equal(path.model.state.tip, tip))
 
 
@@ -357,4 +357,4 @@ def test_a_failure_while_re_applying_later_frames_restores_the_timeline_and_the_
     tl.receive(0.0, *frames[0], arrival_s=2 * TICK)
     _, ref, ref_tl, _ = _two_applied(make_chiba)
     ref_tl.receive(0.0, *frames[0], arrival_s=2 * TICK)
-    assert tl.stats().rewinds == 1 and np.array_equal(est.ukf.x, ref.ukf.x) and np.array_equal(est.ukf.P, ref.ukf.P)
+    assert tl.stats().rewinds == 1 and np.array_equal(est.x, ref.x) and np.array_equal(est.P, ref.P)

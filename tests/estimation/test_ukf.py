@@ -181,7 +181,7 @@ def test_periodic_model_predicts_a_sinusoid_better_than_the_random_walk(make_chi
     # the frequency is learned from 0.22 Hz (19 % off) to within 1 % of 0.27 Hz: one image fixes the
     # oscillation's phase to SE/amplitude = 0.074/2.24 = 0.03 rad, so 20 s of images fix f to about
     # 0.03 / (2π 20 s) = 3e-4 Hz (0.1 %); measured 0.04 % off
-    assert est.ukf.x[6] / (2 * np.pi) == pytest.approx(f, rel=0.01)
+    assert est.x[6] / (2 * np.pi) == pytest.approx(f, rel=0.01)
 
 
 def test_constant_velocity_model_extrapolates(make_chiba, tracking_functions):
@@ -272,8 +272,8 @@ def test_fast_motion_bypasses_the_gate_instead_of_locking_out(make_chiba, tracki
 def test_non_finite_state_is_recovered_not_raised(make_chiba):
     model, true_pts, arcs = _setup(make_chiba, [0.0, 0.0, 0.0])
     est = TissueMotionEstimator(model)
-    est.ukf.x = np.array([np.nan, 0.0])
-    est.ukf.P = np.full((2, 2), np.inf)
+    est.x = np.array([np.nan, 0.0])
+    est.P = np.full((2, 2), np.inf)
     rep = est.step(true_pts, arcs)
     assert rep.repaired and np.all(np.isfinite(est.offset))
     assert any("non-finite state" in r for r in est.log.repairs)

@@ -448,7 +448,8 @@ def test_failed_square_root_projects_P_onto_the_SPD_matrices():
 
 def test_non_finite_covariance_is_replaced_by_the_initial_one():
     """σ_w² = 1e308 m² over two frames overflows Q, so the predicted P is not finite: it is replaced by σ_0² I
-    (exactly), the finite state is kept, and both repairs (square root, P) are logged and reported."""
+    (exactly), the finite state is kept, and the repair is logged once and reported (the sigma points are drawn
+    only from a repaired P, so no square root fails after it)."""
     s = EstimatorSettings(process_variance_m2=1e308)
     est = TissueMotionEstimator(RigidNeedle(), s, dt=1 / 30)
     est.set_state([1e-3, -1e-3], np.eye(2) * 1e-6)
@@ -458,8 +459,8 @@ def test_non_finite_covariance_is_replaced_by_the_initial_one():
     np.testing.assert_array_equal(P, np.eye(2) * s.initial_std_m ** 2)
     np.testing.assert_allclose(x, [1e-3, -1e-3], rtol=1e-14)
     assert rep.repaired is True
-    assert list(est.log.repairs) == [SQRT_FAILED, "P not positive definite (non-finite P); projected onto SPD matrices"]
-    assert est.log.counters()["repairs"] == 2
+    assert list(est.log.repairs) == ["P not positive definite (non-finite P); projected onto SPD matrices"]
+    assert est.log.counters()["repairs"] == 1
 
 
 def test_non_finite_state_is_reset_to_the_initial_estimate():
@@ -470,7 +471,7 @@ def test_non_finite_state_is_reset_to_the_initial_estimate():
     np.testing.assert_array_equal(x, [0.0, 0.0])
     np.testing.assert_array_equal(P, np.eye(2) * DEFAULT.initial_std_m ** 2)
     assert rep.repaired is True
-    assert list(est.log.repairs) == [SQRT_FAILED, "P not positive definite (non-finite P); projected onto SPD matrices",
+    assert list(est.log.repairs) == ["P not positive definite (non-finite P); projected onto SPD matrices",
                                      "non-finite state reset to the initial estimate"]
 
 
@@ -486,13 +487,13 @@ def test_every_failed_square_root_is_reported_not_only_the_first():
 def _perturbed_prediction(est, perturb):
     """Make the filter's prediction return a state the repair must catch (as round-off or a model failure
     could), leaving its sigma-point square root untouched."""
-    predict = est.ukf.predict
+    predict = est._predict
 
-    def wrapped(**kwargs):
-        predict(**kwargs)
-        perturb(est.ukf)
+    def wrapped(dt):
+        predict(dt)
+        perturb(est)
 
-    est.ukf.predict = wrapped
+    est._predict = wrapped
 
 
 def test_a_predicted_P_that_lost_definiteness_is_repaired_and_reported():
@@ -500,8 +501,8 @@ def test_a_predicted_P_that_lost_definiteness_is_repaired_and_reported():
     onto the SPD matrices and the report says so."""
     est = TissueMotionEstimator(RigidNeedle())
 
-    def negative(ukf):
-        ukf.P = np.diag([1e-6, -1e-9])
+    def negative(f):
+        f.P = np.diag([1e-6, -1e-9])
 
     _perturbed_prediction(est, negative)
     rep = est.step(None, None)
@@ -513,8 +514,8 @@ def test_a_predicted_P_that_lost_definiteness_is_repaired_and_reported():
 def test_a_non_finite_predicted_state_with_a_finite_P_is_reset_and_reported():
     est = TissueMotionEstimator(RigidNeedle())
 
-    def nan_state(ukf):
-        ukf.x = np.array([np.nan, 0.0])
+    def nan_state(f):
+        f.x = np.array([np.nan, 0.0])
 
     _perturbed_prediction(est, nan_state)
     rep = est.step(None, None)

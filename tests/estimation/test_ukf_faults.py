@@ -25,7 +25,7 @@ def test_five_second_dropout_predicts_then_recovers(make_chiba):
     std_before = math.sqrt(np.max(np.linalg.eigvalsh(est.offset_covariance())))
     for _ in range(150):  # 5 s without a point, while the tissue moves by 2 mm
         rep = est.step(np.zeros((0, 3)), np.zeros(0))
-        assert rep.used == 0 and _spd(est.ukf.P)
+        assert rep.used == 0 and _spd(est.P)
     std_after = math.sqrt(np.max(np.linalg.eigvalsh(est.offset_covariance())))
     # the random walk's variance grows by 150 sigma_w^2: std from ~0.05 mm to ~1.2 mm
     assert std_after > 10 * std_before
@@ -81,7 +81,7 @@ def test_non_finite_coordinates_are_dropped(make_chiba, bad):
     pts[3, 1] = bad
     rep = est.step(pts, arcs)
     assert rep.rejected_nonfinite == 1 and rep.used == len(arcs) - 1
-    assert np.all(np.isfinite(est.offset)) and _spd(est.ukf.P)
+    assert np.all(np.isfinite(est.offset)) and _spd(est.P)
 
 
 def test_points_beyond_the_tip_and_outside_the_tissue_are_rejected(make_chiba):
@@ -117,28 +117,28 @@ def test_near_singular_innovation_covariance_is_regularised(make_chiba):
     rep = est.step(dup_pts, dup_arcs)
     assert rep.regularised and est.log.regularisations == 1
     assert any("near-singular" in m for m in est.log.repairs)
-    assert _spd(est.ukf.P) and np.all(np.isfinite(est.offset))
+    assert _spd(est.P) and np.all(np.isfinite(est.offset))
     assert np.linalg.norm(est.offset[:2] - [5e-4, 0.0]) < 1e-5  # noiseless data: exact to 10 um
     for _ in range(20):
         est.step(dup_pts, dup_arcs)
-    assert _spd(est.ukf.P)
+    assert _spd(est.P)
 
 
 def test_failed_sigma_point_square_root_is_repaired_and_logged(make_chiba):
     model, arcs = inserted_model(make_chiba)
     est = TissueMotionEstimator(model)
-    est.ukf.P = np.array([[1e-6, 2e-6], [2e-6, 1e-6]])  # indefinite: eigenvalues 3e-6 and -1e-6
+    est.P = np.array([[1e-6, 2e-6], [2e-6, 1e-6]])  # indefinite: eigenvalues 3e-6 and -1e-6
     rep = est.step(noisy_frame(model, arcs, [0, 0, 0], np.random.default_rng(0)), arcs)
     assert any("square root failed" in m for m in est.log.repairs)
     assert est.log.repair_count >= 1 and rep.used == len(arcs)
-    assert _spd(est.ukf.P) and np.all(np.isfinite(est.offset))
+    assert _spd(est.P) and np.all(np.isfinite(est.offset))
 
 
 def test_log_keeps_counters_and_a_bounded_number_of_messages(make_chiba):
     model, arcs = inserted_model(make_chiba)
     est = TissueMotionEstimator(model)
     for _ in range(LOG_MESSAGES + 50):
-        est.ukf.P = np.array([[1e-6, 2e-6], [2e-6, 1e-6]])
+        est.P = np.array([[1e-6, 2e-6], [2e-6, 1e-6]])
         est.step(np.zeros((0, 3)), np.zeros(0))
     assert est.log.repair_count >= LOG_MESSAGES + 50
     assert len(est.log.repairs) == LOG_MESSAGES

@@ -53,7 +53,9 @@ def _check_fig5(res, tracking_functions):
         assert (ax.get_xlabel(), ax.get_ylabel()) == ("tip depth (mm)", "tip axis – target (mm)")
         assert ax.get_title() == (f"reactive, UKF {'on' if ukf else 'off'}, 30 Hz\n"
                                   f"error {errors[ukf]:.2f} ± 0.00 mm (1 seeds)")
-        assert ax.get_ylim() == (0.0, top)
+        # the plot takes 1.1 × (max × 1e3), this 1.1e3 × max: the same product in another order, a few roundings
+        # (≤ 5e-16 relative, fl(1.1) included) apart; 1e-14 relative.  The lower limit is set to 0: exact
+        assert ax.get_ylim() == pytest.approx((0.0, top), rel=1e-14, abs=0.0)
         measured, model = ax.lines  # the measured curve first (thin), then the model's (same colour)
         ser = res.series[("", "still", "reactive", ukf, 30.0, 0)]
         assert measured.get_color() == model.get_color() and measured.get_linewidth() < model.get_linewidth()

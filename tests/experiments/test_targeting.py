@@ -248,7 +248,9 @@ def test_tissue_points_are_averaged_in_the_estimated_tissue_frame_over_their_win
     for _ in range(45):  # 1.5 s: captures every 0.1 s, the last arrived captured at 1.2 s; 6 in each window
         loop.step()
         aims.append(loop.target_m.copy())
-    t_now = loop.time_s - loop.period_s  # the period just run
+    # the period just run, as the loop computes its time (periods × period_s; loop.time_s - period_s is another
+    # expression of it, equal only to rounding)
+    t_now = (loop.periods - 1) * loop.period_s
     for name, value in (("target", loop.target_m), ("obstacle", loop.obstacle_m)):
         kept = [d - o for c, d, o in seen[name] if c >= seen[name][-1][0] - 0.5 - 1e-9]
         assert len(seen[name]) == 13 and len(kept) == 6

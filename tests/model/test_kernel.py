@@ -131,8 +131,9 @@ def test_points_for_offsets_agree(chiba, gelatin, chiba_functions):
     offs = np.random.default_rng(1).normal(0, 1e-3, (15, 3)) * [1, 1, 0]
     before = a.inputs
     pa, pb = a.points_for_offsets(s, offs), b.points_for_offsets(s, offs)
-    # the same solves, then the same B @ control: to the bit
-    np.testing.assert_array_equal(pa, pb)
+    # the same solves, then the same B @ control, but the solves' inputs are filled by the C kernel in one and by
+    # numpy (whose BLAS may fuse or reorder) in the other: bitwise here, allowed the module's 1e-12 relative
+    np.testing.assert_allclose(pa, pb, rtol=1e-12, atol=1e-15)
     np.testing.assert_array_equal(a.inputs, before)  # the model is unchanged
     _assert_same(a, b, "after points_for_offsets")
 
@@ -149,6 +150,8 @@ def test_rollout_agrees(chiba, gelatin, chiba_functions, forecast):
     state = a.inputs
     ra, rb = a.rollout(plan, 0.25, offsets), b.rollout(plan, 0.25, offsets)
     for x, y, name in zip(ra, rb, ("tips", "directions", "jacobians")):
-        np.testing.assert_array_equal(x, y, err_msg=name)  # the same operations in the same order
+        # the same operations in the same order, in C and in numpy (whose BLAS may fuse or reorder them): bitwise
+        # here, allowed the module's 1e-12 relative (as _assert_same)
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-15, err_msg=name)
     np.testing.assert_array_equal(a.inputs, state)  # the model is left as it was
     _assert_same(a, b, "after the rollouts")

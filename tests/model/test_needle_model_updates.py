@@ -37,7 +37,10 @@ def test_refresh_equals_peek_and_keeps_the_cut_path(make_chiba):
     expected = model.peek(tissue_offset=off)
     model.tissue_offset = off
     got = model.refresh()
-    np.testing.assert_array_equal(got.control, expected.control)
+    # refresh runs in the compiled kernel, peek in Python (numpy): the same operations, bitwise here, but BLAS may
+    # fuse or reorder them elsewhere; the kernel's bound against the Python reference, 1e-12 relative
+    # (tests/model/test_kernel.py)
+    np.testing.assert_allclose(got.control, expected.control, rtol=1e-12, atol=1e-15)
     assert model.cut_path.count == nodes
 
 

@@ -15,6 +15,7 @@ length from the needle base (m) and h = L / n the segment length (m).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -55,10 +56,8 @@ class SplineBasis:
     def monomials(self, u: np.ndarray, derivative: int = 0) -> np.ndarray:
         """Monomial row vectors [1, u, ..., u^r] (or their derivative) at local u in [0, 1]."""
         u = np.asarray(u, dtype=float)
-        powers = np.arange(self.order + 1)
         out = np.zeros(u.shape + (self.order + 1,))
-        for p in powers[derivative:]:
-            coef = np.prod(np.arange(p - derivative + 1, p + 1)) if derivative else 1.0
+        for p, coef in _derivative_factors(self.order, derivative):
             out[..., p] = coef * u ** (p - derivative)
         return out
 
@@ -81,15 +80,16 @@ class SplineBasis:
         ndarray, shape (k, 3)
         """
         seg, weights, h = self._weights(s, length_m, derivative)
-        idx = self.start[seg][:, None] + np.arange(self.order + 1)  # (k, r+1)
-        return np.einsum("kj,kjc->kc", weights, control[idx]) / h ** derivative
+        idx = self.start[seg][:, None] + _OFFSETS[self.order]  # (k, r+1)
+        out = (weights[:, None, :] @ control[idx])[:, 0, :]
+        return out / h ** derivative if derivative else out
 
     def matrix(self, s: np.ndarray, length_m: float, derivative: int = 0) -> np.ndarray:
         """Dense evaluation matrix B, shape (k, N): ``B @ control`` equals :meth:`evaluate`."""
         seg, weights, h = self._weights(np.atleast_1d(s), length_m, derivative)
         B = np.zeros((len(seg), self.size))
         rows = np.arange(len(seg))[:, None]
-        B[rows, self.start[seg][:, None] + np.arange(self.order + 1)] = weights
+        B[rows, self.start[seg][:, None] + _OFFSETS[self.order]] = weights
         return B / h ** derivative
 
     def _weights(self, s: np.ndarray, length_m: float, derivative: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -97,7 +97,26 @@ class SplineBasis:
         x = np.clip(np.asarray(s, dtype=float) / h, 0.0, self.segments)
         seg = np.minimum(np.floor(x).astype(int), self.segments - 1)
         mono = self.monomials(x - seg, derivative)                  # (k, r+1)
-        return seg, np.einsum("kp,kpj->kj", mono, self.local[seg]), h
+        return seg, (mono[:, None, :] @ self.local[seg])[:, 0, :], h
+
+
+@lru_cache(maxsize=None)
+def _derivative_factors(order: int, derivative: int) -> tuple[tuple[int, float], ...]:
+    """(p, p! / (p - d)!) for the powers p >= d of the monomials u^p differentiated d times."""
+    return tuple((p, float(math.prod(range(p - derivative + 1, p + 1)))) for p in range(derivative, order + 1))
+
+
+class _Offsets(dict):
+    """0..r as a read-only index row, per order r (the control points of a segment after its first)."""
+
+    def __missing__(self, order: int) -> np.ndarray:
+        row = np.arange(order + 1)
+        row.flags.writeable = False
+        self[order] = row
+        return row
+
+
+_OFFSETS = _Offsets()
 
 
 def knot_vector(segments: int, order: int) -> np.ndarray:
