@@ -18,7 +18,7 @@ import scipy.sparse as sps
 from ..errors import check_positive
 from ..model.geometry import exp_so3
 from ..model.needle_model import NeedleModel, ShapeState
-from ..model.tissue_stretch import lateral_basis, station_depths, stretch_jacobian, stretch_vectors
+from ..model.tissue_stretch import lateral_basis, rest_points, station_depths, stretch_jacobian, stretch_vectors
 
 #: Slack (m) on "not increased" where the stretch is already at or beyond the bound: 0.1 µm, far below
 #: the stretch change of one control period of motion (~0.1 mm at 2 mm/s and 30 Hz) and far above the
@@ -115,6 +115,10 @@ class StretchGuard:
         self.stations = int(stations)
         self._basis_key: tuple | None = None
         self._basis_rows = np.zeros((2, 3))
+        self._kept_for: tuple | None = None
+        self._kept_key: tuple | None = None
+        self._kept_rest: np.ndarray | None = None
+        self._kept_now: np.ndarray | None = None
 
     def stations_for(self, model: NeedleModel) -> np.ndarray:
         """Depths (m) where the stretch is checked: ``stations`` from the surface to just above the tip, or
@@ -124,13 +128,34 @@ class StretchGuard:
     def _vectors(self, model: NeedleModel, l_m: np.ndarray, state: ShapeState | None = None,
                  tissue_offset: np.ndarray | None = None) -> np.ndarray:
         """Lateral stretch vectors (k, 2) at ``l_m``, zero while the needle is out of the tissue, m
-        (``tissue_offset``: see :meth:`step`; ``state`` must then be a shape there)."""
-        if state is None and tissue_offset is not None:
+        (``tissue_offset``: see :meth:`step`; ``state`` must then be a shape there, None: the model's own,
+        peeked at ``tissue_offset`` if given).
+
+        What does not depend on the look-ahead's shape is computed once per model state, translations and
+        depths, and reused: the rest path at ``l_m``, and the vectors of the model's own shape (the recorder
+        asks for them before :meth:`step` does)."""
+        # the cut path changes only in a solve, which makes a new state: the state's identity stands for it
+        key = (model.cut_path.count, model.tissue_offset.tobytes(),
+               None if tissue_offset is None else np.asarray(tissue_offset, float).tobytes(), l_m.tobytes())
+        of = self._kept_for
+        if of is None or of[0] is not model or of[1] is not model.state or self._kept_key != key:
+            self._kept_for, self._kept_key, self._kept_rest, self._kept_now = (model, model.state), key, None, None
+        if state is None and self._kept_now is not None:
+            return self._kept_now
+        own = state is None
+        if own and tissue_offset is not None:
             state = model.peek(tissue_offset=tissue_offset)
         st = model.state if state is None else state
         if st.inserted_length_m <= 0.0 or model.cut_path.count == 0:
-            return np.zeros((len(l_m), 2))
-        return stretch_vectors(model, l_m, st, tissue_offset) @ self._basis(model).T
+            out = np.zeros((len(l_m), 2))
+        else:
+            if self._kept_rest is None:
+                self._kept_rest = rest_points(model, l_m, tissue_offset)
+            out = stretch_vectors(model, l_m, st, tissue_offset, self._kept_rest) @ self._basis(model).T
+        if own:
+            out.flags.writeable = False
+            self._kept_now = out
+        return out
 
     def _basis(self, model: NeedleModel) -> np.ndarray:
         """:func:`lateral_basis` of the model's surface normal (kept: it is the same every step)."""

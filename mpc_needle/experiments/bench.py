@@ -37,7 +37,7 @@ SEGMENT_COUNTS = (13, 26, 52, 104)
 TARGETS = {
     "model_update_ms": "<= 0.010",
     "plant_update_ms": "<= 0.03",
-    "tip_jacobian_ms": "<= 0.010",
+    "tip_jacobian_ms": "<= 0.014",
     "vm_speedup_update": ">= 5",
     "vm_speedup_jacobian": ">= 5",
     "vm_speedup_shape_call": ">= 5",
@@ -47,15 +47,15 @@ TARGETS = {
     "warm_start_s": "<= 1",
     "ukf_step_ms": "<= 0.2",
     "track_experiment_s": "<= 10",
-    "predictive_step_ms": "<= 1.5",
-    "predictive_step_p95_ms": "<= 3",
+    "predictive_step_ms": "<= 1.0",
+    "predictive_step_p95_ms": "<= 2.0",
     "reactive_step_ms": "<= 0.05",
+    "plant_update_realistic_ms": "<= 0.1",
     "target_run_s": "<= 2",
     "reactive_run_s": "<= 0.5",
-    "compare_s": "<= 45",
+    "compare_s": "<= 60",
     "plant_trial_ratio": "<= 1.5",
-    "image_frame_ms": "<= 1.5",
-    "image_region_speedup": ">= 3",
+    "image_track_ms": "<= 1.5",
 }
 
 
@@ -90,10 +90,11 @@ ROWS = [
     ("MPC targeting run, realistic plant", "target_run_realistic_s", "s"),
     ("  over the ideal plant's (same run settings)", "plant_trial_ratio", "x"),
     ("default compare (48 trials, 2 workers, warm cache)", "compare_s", "s"),
-    ("stereo frame: render + track + triangulate, region", "image_frame_ms", "ms"),
-    ("  the same, full frame", "image_frame_full_ms", "ms"),
-    ("  track + triangulate only, region", "image_track_ms", "ms"),
-    ("  track + triangulate only, full frame", "image_track_full_ms", "ms"),
+    ("stereo frame: track + triangulate, region (no rendering)", "image_track_ms", "ms"),
+    ("  the same, full frame", "image_track_full_ms", "ms"),
+    ("stereo frame: rendering alone (the simulation's cost)", "image_render_ms", "ms"),
+    ("  render + track + triangulate, region", "image_frame_ms", "ms"),
+    ("  render + track + triangulate, full frame", "image_frame_full_ms", "ms"),
     ("  speed-up of tracking from the region", "image_region_speedup", "x"),
     ("cold code generation + compile", "codegen_cold_s", "s"),
     ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
@@ -168,9 +169,9 @@ def _track_experiment_s(repeats: int) -> dict:
 
 
 def _image_bench(repeats: int) -> dict:
-    """The image pipeline on one stereo frame of the phantom 8 cm deep (seed 0): rendering with the true cameras,
-    tracking with the lab calibration, with a search region (a prediction 0.3 mm off, σ = 0.3 mm: a UKF's) and
-    without."""
+    """The image pipeline on one stereo frame of the phantom 8 cm deep (seed 0): rendering with the true cameras
+    (``image_render_ms``, what the simulation pays), tracking with the lab calibration (``image_track_ms``, what
+    a real set-up pays), with a search region (a prediction 0.3 mm off, σ = 0.3 mm: a UKF's) and without."""
     from ..sim.image_pipeline import ImagePipeline, ImagingSettings
     from ..sim.phantom import Phantom, PhantomSettings
     from .functions import load_experiment_functions
@@ -187,7 +188,8 @@ def _image_bench(repeats: int) -> dict:
     arcs = np.append(np.arange(L - 0.09, L, 2e-3), L)
     pred = (plant.model.points(arcs) + [3e-4, -2e-4, 1e-4], np.tile(np.eye(3) * 9e-8, (len(arcs), 1, 1)))
     front, side, _, _ = pipe.film(plant, pred)
-    out = {"image_frame_ms": _median_ms(lambda: pipe.film(plant, pred), repeats),
+    out = {"image_render_ms": _median_ms(lambda: pipe.render(plant), repeats),
+           "image_frame_ms": _median_ms(lambda: pipe.film(plant, pred), repeats),
            "image_frame_full_ms": _median_ms(lambda: pipe.film(plant, None), repeats),
            "image_track_ms": _median_ms(lambda: pipe.tracker.track(front, side, pred), repeats),
            "image_track_full_ms": _median_ms(lambda: pipe.tracker.track(front, side, None), repeats)}

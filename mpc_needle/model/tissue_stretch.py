@@ -45,13 +45,14 @@ def station_depths(model: NeedleModel, count: int) -> np.ndarray:
 
 
 def stretch_vectors(model: NeedleModel, l_m: np.ndarray, state: ShapeState | None = None,
-                    tissue_offset: np.ndarray | None = None) -> np.ndarray:
+                    tissue_offset: np.ndarray | None = None, rest_m: np.ndarray | None = None) -> np.ndarray:
     """Needle minus rest cut path at depths ``l_m`` (m), world frame, shape (k, 3), m.
 
     ``tissue_offset`` (m, world): evaluate with the model's tissue translated there instead of by its own
     :attr:`~NeedleModel.tissue_offset` -- the rest path moves with it, and the needle, if ``state`` is not
     given, is the model's shape there (:meth:`NeedleModel.peek`).  ``state`` must then be a shape at that
-    translation.
+    translation.  ``rest_m``: the rest path at ``l_m`` for that translation, shape (k, 3), m, if a caller has it
+    already (:func:`rest_points`; it does not depend on the needle's shape).
     """
     if state is None and tissue_offset is not None:
         state = model.peek(tissue_offset=tissue_offset)
@@ -60,10 +61,16 @@ def stretch_vectors(model: NeedleModel, l_m: np.ndarray, state: ShapeState | Non
     needle = model.basis.evaluate(st.control, st.free_length_m + l, model.needle.length_m)
     if model.cut_path.count == 0:
         return np.zeros((len(l), 3))
-    rest = model.rest_path_world(l)
+    return needle - (rest_points(model, l, tissue_offset) if rest_m is None else rest_m)
+
+
+def rest_points(model: NeedleModel, l_m: np.ndarray, tissue_offset: np.ndarray | None = None) -> np.ndarray:
+    """The rest cut path at depths ``l_m`` (m) in the world, shape (k, 3), m: with the model's tissue translated
+    to ``tissue_offset`` (m, world) if given, else by its own (what :func:`stretch_vectors` subtracts)."""
+    rest = model.rest_path_world(np.asarray(l_m, float))
     if tissue_offset is not None:  # the estimator's model is translated as a whole by its tissue offset
         rest = rest + (np.asarray(tissue_offset, float) - model.tissue_offset)
-    return needle - rest
+    return rest
 
 
 def lateral_stretch(model: NeedleModel, l_m: np.ndarray, state: ShapeState | None = None) -> np.ndarray:

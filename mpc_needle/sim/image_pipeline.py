@@ -174,12 +174,15 @@ class ImagePipeline:
         self._since_blind: int | None = None  # frames taken since the last dropout ended, until found
         self._refound: list[int] = []
 
+    def render(self, phantom) -> tuple[np.ndarray, np.ndarray]:
+        """The front and side images of the phantom's needle (the simulation's cost, not a tracker's)."""
+        s = np.linspace(0.0, self.length_m, int(round(self.length_m / RENDER_STEP_M)) + 1)
+        return self.renderer.render(phantom.model.points(s), self.diameter_m)
+
     def film(self, phantom, prediction: tuple[np.ndarray, np.ndarray] | None = None):
         """Render the phantom and track it: (front, side images, TrackResult, render + track time in s)."""
         t0 = time.perf_counter()
-        m = phantom.model
-        s = np.linspace(0.0, self.length_m, int(round(self.length_m / RENDER_STEP_M)) + 1)
-        front, side = self.renderer.render(m.points(s), self.diameter_m)
+        front, side = self.render(phantom)
         res = self.tracker.track(front, side, prediction)
         return front, side, res, time.perf_counter() - t0
 

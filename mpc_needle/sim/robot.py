@@ -1,27 +1,36 @@
 """The robot holding the needle base: limits from a parameter file, jerk-limited motion from ruckig.
 
 The controller commands a velocity screw V_b = (v, ω) of the needle base (world
-frame, ω about the base point).  Every command goes through ruckig's online
-trajectory generation (velocity control interface) at the servo rate, with
-per-axis velocity, acceleration and jerk limits; the base pose is integrated
-from ruckig's output, never from the raw command.
+frame, ω about the base point).  Every command goes through ruckig (velocity
+control interface) with per-axis velocity, acceleration and jerk limits: at
+each :meth:`Robot.step` (once per control period, so once per command) ruckig
+computes the whole time-optimal ``Trajectory`` from the present velocity and
+acceleration to the commanded velocity, and the servo loop samples it at the
+servo rate (1 kHz).  That is the trajectory ruckig's online generator follows
+tick by tick, computed once instead of once per tick.  The base pose is
+integrated from the samples, never from the raw command: per tick, the
+translation by the midpoint velocity, the rotation by the exponential of the
+midpoint angular velocity (composed on a unit quaternion).  The recorded peaks
+are those of the samples.
 
-Faults: a non-finite command is replaced by a stop.  When ruckig fails on a
-servo tick (an error result, or the ``RuckigError`` its Python binding raises
-on invalid input, e.g. a non-finite target that slipped into its input), the
-target becomes zero velocity (the robot decelerates and holds until the next
-command) and ruckig is asked again; if it fails again, that tick is computed by
+Faults: a non-finite command is replaced by a stop.  When ruckig fails to plan
+(an error result, or the ``RuckigError`` its Python binding raises on invalid
+input, e.g. a non-finite target that slipped into its input), the target
+becomes zero velocity (the robot decelerates and holds until the next command)
+and ruckig is asked again; if it fails again, the next tick is computed by
 :func:`brake_tick`, a jerk-limited stop within the same limits, from the
-robot's own last velocity and acceleration (which also repairs ruckig's input).
+robot's own last velocity and acceleration (which also repairs ruckig's
+input), and ruckig is asked again from there.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Trajectory
+from ruckig import ControlInterface, InputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from ..model.robot_params import AXES, RobotParams
 
@@ -70,6 +79,23 @@ def quaternion_to_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _compose(q: tuple[float, float, float, float], turns: np.ndarray) -> tuple[tuple[float, float, float, float],
+                                                                                float]:
+    """The unit quaternion (w, x, y, z) ``q`` turned by each world-frame rotation vector of ``turns`` (n, 3), rad,
+    in order (q <- exp(turn) q), and the sum of their angles, rad."""
+    qw, qx, qy, qz = q
+    angle = 0.0
+    for wx, wy, wz in turns.tolist():
+        th = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if th > 0.0:
+            angle += th
+            c, sn = math.cos(0.5 * th), math.sin(0.5 * th) / th
+            ax, ay, az = wx * sn, wy * sn, wz * sn
+            qw, qx, qy, qz = (c * qw - ax * qx - ay * qy - az * qz, c * qx + ax * qw + ay * qz - az * qy,
+                              c * qy - ax * qz + ay * qw + az * qx, c * qz + ax * qy - ay * qx + az * qw)
+    return (qw, qx, qy, qz), angle
 
 
 def brake_tick(velocity: float, acceleration: float, max_acceleration: float, max_jerk: float,
@@ -158,11 +184,11 @@ class Robot:
     def __init__(self, params: RobotParams, position: np.ndarray, rotation: np.ndarray) -> None:
         self.params = params
         self.dt = 1.0 / params.servo_rate_hz
-        #: ruckig's online trajectory generator of the servo loop (``update(input, output)`` per tick).
-        self.generator = Ruckig(6, self.dt)
-        #: Its input (current and target state, limits); the servo loop passes each output back into it.
+        #: ruckig's trajectory calculator of the servo loop (``calculate(input, trajectory)`` once per step).
+        self.generator = Ruckig(6)
+        #: Its input (current and target state, limits); each step leaves the state it ends in there.
         self.servo_input = InputParameter(6)
-        self._out = OutputParameter(6)
+        self._servo_trajectory = Trajectory(6)
         inp = self.servo_input
         inp.control_interface = ControlInterface.Velocity
         inp.current_position = [0.0] * 6
@@ -280,72 +306,72 @@ class Robot:
     def step(self, duration_s: float) -> None:
         """Run the servo loop for ``duration_s`` (rounded to whole ticks) and integrate the base pose.
 
-        Per tick: ruckig's new velocity, the pose integrated with the midpoint
-        velocity (translation) and the exponential of the midpoint angular
-        velocity (rotation, composed on a unit quaternion).
+        ruckig's trajectory from the present state to the command, sampled every tick; per tick the pose is
+        integrated with the midpoint velocity (translation) and the exponential of the midpoint angular
+        velocity (rotation, composed on a unit quaternion; world frame).
         """
         # whole ticks up to the requested time, so that rounding does not accumulate
         self._goal_s += duration_s
         ticks = int(round((self._goal_s - self.time_s) / self.dt))
-        inp, out, dt = self.servo_input, self._out, self.dt
-        px, py, pz = self.position.tolist()
-        qw, qx, qy, qz = matrix_to_quaternion(self.rotation)
-        vel = self._vel.tolist()
-        acc = self._acc.tolist()
-        pv, pa, pj = self._peak_v.tolist(), self._peak_a.tolist(), self._peak_j.tolist()
+        if ticks <= 0:
+            return
+        inp, dt = self.servo_input, self.dt
+        traj = self._servo_trajectory
+        position = self.position.copy()
+        q = matrix_to_quaternion(self.rotation)
+        pv, pa, pj = self._peak_v.copy(), self._peak_a.copy(), self._peak_j.copy()
         path, angle = self._path, self._angle
-        for _ in range(ticks):
-            braked = False
-            if not self._ruckig_tick():
+        vel, acc = self._vel, self._acc
+        done = 0
+        while done < ticks:
+            inp.current_position = [0.0] * 6
+            planned = self._plan(traj)
+            if not planned:
                 self._errors += 1
                 self.command = np.zeros(6)
                 inp.target_velocity = [0.0] * 6  # decelerate within the limits and hold
-                braked = not self._ruckig_tick()
-            if braked:  # ruckig cannot stop it either: stop without ruckig, from the robot's own state
+                planned = self._plan(traj)
+            if planned:  # the rest of the period along ruckig's trajectory: (n, 3, 6) positions, velocities, accs
+                n = ticks - done
+                flat = chain.from_iterable(chain.from_iterable(traj.at_time(k * dt) for k in range(1, n + 1)))
+                samples = np.fromiter(flat, float, count=18 * n).reshape(n, 3, 6)
+                v_new, a_new = samples[:, 1], samples[:, 2]
+            else:  # ruckig cannot stop it either: one tick without ruckig, from the robot's own state, then again
                 self._braked += 1
-                v_new, a_new = [0.0] * 6, [0.0] * 6
-                for i in range(6):
-                    v_new[i], a_new[i] = brake_tick(vel[i], acc[i], self._amax[i], self._jmax[i], dt)
-            else:
-                v_new = out.new_velocity
-                a_new = out.new_acceleration
-            for i in range(6):
-                j = abs(a_new[i] - acc[i]) / dt
-                if j > pj[i]:
-                    pj[i] = j
-                if abs(v_new[i]) > pv[i]:
-                    pv[i] = abs(v_new[i])
-                if abs(a_new[i]) > pa[i]:
-                    pa[i] = abs(a_new[i])
-            mx, my, mz = 0.5 * (vel[0] + v_new[0]) * dt, 0.5 * (vel[1] + v_new[1]) * dt, 0.5 * (vel[2] + v_new[2]) * dt
-            px, py, pz = px + mx, py + my, pz + mz
-            path += math.sqrt(mx * mx + my * my + mz * mz)
-            wx, wy, wz = (0.5 * (vel[3] + v_new[3]) * dt, 0.5 * (vel[4] + v_new[4]) * dt,
-                          0.5 * (vel[5] + v_new[5]) * dt)
-            th = math.sqrt(wx * wx + wy * wy + wz * wz)
-            if th > 0.0:
-                angle += th
-                c, sn = math.cos(0.5 * th), math.sin(0.5 * th) / th
-                ax, ay, az = wx * sn, wy * sn, wz * sn  # world-frame rotation: q <- dq * q
-                qw, qx, qy, qz = (c * qw - ax * qx - ay * qy - az * qz, c * qx + ax * qw + ay * qz - az * qy,
-                                  c * qy - ax * qz + ay * qw + az * qx, c * qz + ax * qy - ay * qx + az * qw)
-            if braked:
-                inp.current_velocity, inp.current_acceleration = list(v_new), list(a_new)  # repair ruckig's input
-            else:
-                out.pass_to_input(inp)
-            vel, acc = list(v_new), list(a_new)
-            self.time_s += dt
+                n = 1
+                tick = [brake_tick(vel[i], acc[i], self._amax[i], self._jmax[i], dt) for i in range(6)]
+                v_new, a_new = np.array([[v for v, _ in tick]]), np.array([[a for _, a in tick]])
+            # the displacement over each tick: the midpoint velocity times the tick (translation, and the
+            # rotation vector whose exponential turns the base)
+            moves = 0.5 * (np.concatenate([vel[None], v_new[:-1]]) + v_new) * dt
+            np.maximum(pv, np.abs(v_new).max(axis=0), out=pv)
+            np.maximum(pa, np.abs(a_new).max(axis=0), out=pa)
+            np.maximum(pj, (np.abs(np.diff(a_new, axis=0, prepend=acc[None])) / dt).max(axis=0), out=pj)
+            px, py, pz = position.tolist()
+            for mx, my, mz in moves[:, :3].tolist():  # tick by tick, as the pose was always integrated
+                px, py, pz = px + mx, py + my, pz + mz
+                path += math.sqrt(mx * mx + my * my + mz * mz)
+            position = np.array([px, py, pz])
+            q, turned = _compose(q, moves[:, 3:])
+            angle += turned
+            vel, acc = v_new[-1].copy(), a_new[-1].copy()
+            for _ in range(n):  # tick by tick: the clock's rounding is that of the ticks
+                self.time_s += dt
+            done += n
+            inp.current_velocity, inp.current_acceleration = vel.tolist(), acc.tolist()  # where the next starts
+        qw, qx, qy, qz = q
         norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        self.position = np.array([px, py, pz])
+        self.position = position
         self.rotation = quaternion_to_matrix(qw / norm, qx / norm, qy / norm, qz / norm)
-        self._vel, self._acc = np.array(vel), np.array(acc)
-        self._peak_v, self._peak_a, self._peak_j = np.array(pv), np.array(pa), np.array(pj)
+        self._vel, self._acc = vel, acc
+        self._peak_v, self._peak_a, self._peak_j = pv, pa, pj
         self._path, self._angle = path, angle
 
-    def _ruckig_tick(self) -> bool:
-        """One ruckig update into the output parameter; False if it failed (error result or ``RuckigError``)."""
+    def _plan(self, traj: Trajectory) -> bool:
+        """ruckig's trajectory from the servo input into ``traj``; False if it failed (error result or
+        ``RuckigError``)."""
         try:
-            res = self.generator.update(self.servo_input, self._out)
+            res = self.generator.calculate(self.servo_input, traj)
         except RuckigError:  # the Python binding raises on invalid input (e.g. a non-finite target)
             return False
         return res in (Result.Working, Result.Finished)

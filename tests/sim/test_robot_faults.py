@@ -68,9 +68,9 @@ def test_corrupted_ruckig_state_is_braked_without_ruckig_then_repaired():
 
 
 class _Failing:
-    """A trajectory generator that always returns ``ErrorInvalidInput``."""
+    """A trajectory calculator that always returns ``ErrorInvalidInput``."""
 
-    def update(self, inp, out):
+    def calculate(self, inp, trajectory):
         return Result.ErrorInvalidInput
 
 
