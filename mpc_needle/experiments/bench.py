@@ -26,6 +26,7 @@ from ..model.needle_model import NeedleModel
 from ..model.params import Discretisation, load_needle, load_tissue
 from ..model.reference_kkt import solve_kkt
 from ..sim.plant_settings import PLANT_PRESETS
+from .blas import one_blas_thread
 
 NEEDLE = "chiba-22g"
 TISSUE = "gelatin-phantom"
@@ -286,6 +287,7 @@ def _compare_s() -> float:
 QUICK_SKIPS = frozenset({"compare_s"})
 
 
+@one_blas_thread
 def run_bench(quick: bool = False) -> dict:
     """Run all benchmarks and return the ``--json`` object."""
     reps = 200 if quick else 2000

@@ -21,6 +21,7 @@ from ..sim.frames import Frame, FrameQueue
 from ..sim.phantom import PhantomSettings
 from ..vision.image_tracker import ImageTracker
 from ..vision.recording import load_points, load_recording
+from .blas import one_blas_thread
 from .functions import load_experiment_functions
 from .image_guidance import predicted_needle, tracker_guide
 from .tracking import carry_tips, run_case
@@ -34,6 +35,7 @@ __all__ = ["replay_points", "replay_recording"]
 MAX_ROTATION_RAD = 1e-6
 
 
+@one_blas_thread
 def replay_recording(root: str | Path, settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5),
                      functions: tuple[ModelFunctions, ModelFunctions] | None = None) -> TrackingResult:
     """Track a recording's images and run the update cases on them.
@@ -95,6 +97,7 @@ def replay_recording(root: str | Path, settings: TrackingSettings | None = None,
     return TrackingResult(s, None, recording, runs, time.perf_counter() - t0, tracker_stats)
 
 
+@one_blas_thread
 def replay_points(path: str | Path, settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5),
                   functions: tuple[ModelFunctions, ModelFunctions] | None = None) -> TrackingResult:
     """The update cases on needle points tracked by another system (:func:`~mpc_needle.vision.recording.load_points`:

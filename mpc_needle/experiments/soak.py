@@ -40,6 +40,7 @@ from ..sim.motion_profiles import PROFILES
 from ..sim.phantom import Phantom, PhantomSettings
 from ..sim.scripted_base import ScriptedInsertion
 from ..sim.tracker import StereoTracker
+from .blas import one_blas_thread
 from .closed_loop import ClosedLoop, Recorder
 from .functions import load_experiment_functions
 
@@ -247,6 +248,7 @@ class _Windows(Recorder):
                 self.on_window(self.done, self.n_windows)
 
 
+@one_blas_thread
 def run_soak(settings: SoakSettings | None = None,
              functions: tuple[ModelFunctions, ModelFunctions] | None = None,
              on_window: Callable[[int, int], None] | None = None) -> SoakResult:

@@ -38,6 +38,7 @@ from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom
 from ..sim.random_streams import stream
 from ..sim.robot import Robot
+from .blas import one_blas_thread
 from .closed_loop import ClosedLoop, ControlStep, Supervisor
 from .functions import load_experiment_functions
 from .image_guidance import predicted_needle
@@ -176,6 +177,7 @@ def build_targeting_loop(settings: TargetingSettings,
     return loop, supervisor, recorder
 
 
+@one_blas_thread
 def run_targeting(settings: TargetingSettings | None = None,
                   functions: tuple[ModelFunctions, ModelFunctions] | None = None) -> TargetingResult:
     """One seeded closed-loop targeting run.

@@ -49,6 +49,7 @@ from ..sim.frames import Frame, FrameQueue
 from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom, PhantomDraw
 from ..vision.recording import RecordingWriter
+from .blas import one_blas_thread
 from .functions import load_experiment_functions
 from .image_guidance import predicted_needle, tracker_guide
 from .tracking_result import CASES, CaseRun, Recording, TrackingResult
@@ -274,6 +275,7 @@ def _finish(case, rate_hz, rec, tips, offsets, pred_frames, pred_err, cuts, reje
                    int(rejected_frames.sum()), int(repairs), time.perf_counter() - t_start, timeline or {})
 
 
+@one_blas_thread
 def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5),
                  functions: tuple[ModelFunctions, ModelFunctions] | None = None,
                  save_recording: str | Path | None = None, keep_frames_every: int = 0) -> TrackingResult:
