@@ -43,21 +43,34 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import osqp
-import scipy.sparse as sps
 
 from ..errors import ParameterError, check_finite, check_positive, check_range
 from ..model.needle_model import NeedleModel
 from ..model.robot_params import RobotParams
 from ..model.tissue_stretch import lateral_basis, station_depths, stretch_jacobian, stretch_vectors
 from .horizon import BlockedHorizon, Linearisation, RollSensitivity, linearise, roll_sensitivity, rollout
-from .obstacle import Obstacle, choose_side, required_lateral
+from .obstacle import Obstacle
 from .protocol import StepRecord
+from .qp_assembly import QPAssembler, QPData, QPTerm
+from .qp_terms import (
+    AccelerationRows,
+    EffortCost,
+    InsertionRows,
+    ObstacleRows,
+    PlanContext,
+    StretchRows,
+    TrackingCost,
+    TrustRegionRows,
+    axis_at_depth,
+)
 from .reactive import ReactiveController
+
+__all__ = ["PredictiveController", "PredictiveSettings", "QPData"]
 
 #: A stretch row of the QP within this distance (m) of its bound is active: 2 × the default OSQP eps_abs.
 STRETCH_ACTIVE_M = 2e-5
@@ -67,10 +80,6 @@ SLACK_SCALE_M = 1e-4
 
 #: Time step of the finite difference of the target forecast (its velocity at the crossing), s.
 FORECAST_DIFF_S = 0.05
-
-#: Unit directions 0°, 45°, 90°, 135° in the lateral plane (rows, in lateral-basis coordinates).
-_OCTAGON = np.array([[1.0, 0.0], [math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0], [-math.sqrt(0.5), math.sqrt(0.5)]])
-
 
 def _memoised(offset_at: Callable[[float], np.ndarray] | None) -> Callable[[float], np.ndarray] | None:
     """``offset_at`` evaluated once per time asked (the forecast is a pure function of the time ahead)."""
@@ -84,19 +93,6 @@ def _memoised(offset_at: Callable[[float], np.ndarray] | None) -> Callable[[floa
         return cache[tau_s]
 
     return cached
-
-
-def _axis_at_depth(t: np.ndarray, d: np.ndarray, T: np.ndarray, D: np.ndarray, normal: np.ndarray,
-                   point: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-    """Where the tip axis (tip t, unit direction d; their Jacobians T, D in z) crosses the depth of ``point``.
-
-    Returns the distance along the axis λ (m), the projection Q = I − d nᵀ/(n·d), the crossing p = t + λ d (m)
-    and its Jacobian Q T + λ Q D (3, 6 B).  The caller checks that n·d is not small.
-    """
-    nd = float(normal @ d)
-    lam = float(normal @ (point - t)) / nd
-    Q = np.eye(3) - np.outer(d, normal) / nd
-    return lam, Q, t + lam * d, Q @ T + lam * Q @ D
 
 
 @dataclass(frozen=True)
@@ -241,20 +237,6 @@ class PredictiveSettings:
         return self.horizon.step_s
 
 
-@dataclass(frozen=True)
-class QPData:
-    """One linearised QP, ½ xᵀPx + qᵀx subject to l <= Ax <= u (dense copies, for checks).
-
-    x = (z, s): the blocked screws (6 B, m/s and rad/s) and, with an obstacle, its slack (m).
-    """
-
-    P: np.ndarray
-    q: np.ndarray
-    A: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
-
-
 class PredictiveController:
     """Linear time-varying MPC on the needle model, solved by OSQP.
 
@@ -269,11 +251,22 @@ class PredictiveController:
         An obstacle to keep clear of (its centre moves with the tissue translation).
     target_moves : bool
         The target is a point of the tissue: the rollout moves it with the forecast tissue translation.
+    extra_terms : sequence of QPTerm
+        Costs and constraints added to the QP after the controller's own
+        (:mod:`~mpc_needle.control.qp_assembly`): each reads the period's
+        :class:`~mpc_needle.control.qp_terms.PlanContext` and writes its own rows and cost only.
+
+    Attributes
+    ----------
+    qp : QPAssembler
+        The QP's terms and their layout: ``tracking``, ``effort``, ``acceleration``, ``insertion``, ``trust``,
+        ``stretch``, ``obstacle`` (with an obstacle), then the extra terms (:meth:`QPAssembler.rows` gives a
+        term's rows).
     """
 
     def __init__(self, robot: RobotParams, settings: PredictiveSettings | None = None,
                  fallback: ReactiveController | None = None, obstacle: Obstacle | None = None,
-                 target_moves: bool = False) -> None:
+                 target_moves: bool = False, extra_terms: Sequence[QPTerm] = ()) -> None:
         self.settings = s = settings or PredictiveSettings()
         self.robot = robot
         self.fallback = fallback or ReactiveController()
@@ -282,95 +275,39 @@ class PredictiveController:
         self.horizon = h = s.horizon
         B = len(h.blocks)
         self._n = n = h.variables
-        self._nx = n + (1 if obstacle is not None else 0)
         #: The last solved blocked plan z = (V_0 … V_{B-1}), m/s and rad/s (None: the next step starts from
         #: nominal insertion).
         self.plan: np.ndarray | None = None
         #: The OSQP solver, set up on the first step and updated in place (None: set up afresh next step).
         self.solver: osqp.OSQP | None = None
-        self._vmax = np.array(robot.max_velocity)
-        self._amax = np.array(robot.max_acceleration)
-        scale = np.r_[[s.speed_scale_m_s] * 3, [s.rate_scale_rad_s] * 3]
-        self._w_u = 1.0 / scale ** 2
-        self._S = np.r_[np.tile(scale, B), [SLACK_SCALE_M] * (self._nx - n)]
-        lengths = np.asarray(h.blocks, float)
-        self._Dm = np.eye(n) - np.eye(n, k=-6)
-        self._P_smooth = s.smoothness_weight * self._Dm.T @ np.diag(np.tile(self._w_u, B)) @ self._Dm
-        self._L = h.steps_before()
-        gaps = np.r_[1.0, 0.5 * (lengths[1:] + lengths[:-1])] * h.step_s  # time between blocks, s
-        self._da = np.repeat(gaps, 6) * np.tile(self._amax, B)
-        self._build_patterns()
-        self._lengths = lengths
-        self._trust = np.tile([s.trust_speed_m_s] * 2 + [s.trust_rate_rad_s] * 2 + [s.trust_roll_rad_s], B)
-        self._rate_bound = np.tile([s.max_lateral_speed_m_s] * 2 + [s.max_tilt_rate_rad_s] * 2
-                                   + [s.max_roll_rate_rad_s], B)
-        self._w_tiled = np.tile(self._w_u, B)
-        self._inf = osqp.constant("OSQP_INFTY")
-        bd = np.arange(n).reshape(B, 6)
-        self._bd_rows = np.repeat(bd[:, :, None], 6, axis=2)  # (B, 6, 6) row and column indices of the blocks
-        self._bd_cols = np.repeat(bd[:, None, :], 6, axis=1)
-        # the constraint rows that do not change: velocity bounds (and the slack's), the block differences,
-        # the insertion-speed bounds
-        self._A0 = np.zeros((self._rows, self._nx))
-        self._A0[: self._nx, : self._nx] = np.eye(self._nx)
-        self._A0[self._nx: self._nx + n, :n] = self._Dm
-        self._lo0, self._hi0 = np.full(self._rows, -np.inf), np.full(self._rows, np.inf)
-        self._lo0[:n], self._hi0[:n] = -np.tile(self._vmax, B), np.tile(self._vmax, B)
-        self._lo0[self._r_ins: self._r_ins + B] = s.min_insertion_speed_m_s
-        self._hi0[self._r_ins: self._r_ins + B] = s.max_insertion_speed_m_s
+        vmax = np.tile(np.array(robot.max_velocity, float), B)
+        terms: list[QPTerm] = [
+            TrackingCost(s.axis_error_scale_m, s.stage_weight, s.terminal_weight, s.insertion_speed_m_s),
+            EffortCost(h, s.speed_scale_m_s, s.rate_scale_rad_s, s.effort_weight, s.insertion_weight, s.roll_weight,
+                       s.smoothness_weight),
+            AccelerationRows(h, np.array(robot.max_acceleration, float)),
+            InsertionRows(h, s.min_insertion_speed_m_s, s.max_insertion_speed_m_s),
+            TrustRegionRows(h, [s.max_lateral_speed_m_s] * 2 + [s.max_tilt_rate_rad_s] * 2 + [s.max_roll_rate_rad_s],
+                            [s.trust_speed_m_s] * 2 + [s.trust_rate_rad_s] * 2 + [s.trust_roll_rad_s]),
+            StretchRows(h, s.stretch_stations, self.planning_bound_m - s.stretch_margin_m),
+        ]
         if obstacle is not None:
-            self._A0[self._r_ob:, n] = 1.0
-            self._lo0[n] = 0.0
+            terms.append(ObstacleRows(obstacle, h, s.obstacle_margin_m,
+                                      s.obstacle_weight / s.axis_error_scale_m ** 2))
+        self.qp = QPAssembler(n, -vmax, vmax, [*terms, *extra_terms])
+        self._nx = self.qp.nx
+        scale = np.r_[[s.speed_scale_m_s] * 3, [s.rate_scale_rad_s] * 3]
+        # the variables' scales in the QP OSQP solves: the speed and rate scales, the obstacle's slack's; others 1
+        self._S = np.ones(self._nx)
+        self._S[:n] = np.tile(scale, B)
+        if obstacle is not None:
+            self._S[self.qp.columns("obstacle")] = SLACK_SCALE_M
+        self._inf = osqp.constant("OSQP_INFTY")
         self.last_qp: QPData | None = None
         self._Js: np.ndarray | None = None  # stretch Jacobian (k, 3, 6), and the obstacle station's last
         self._Js_age = 0
         self._roll: RollSensitivity | None = None
         self._roll_age = 0
-        self._side: np.ndarray | None = None
-
-    # ------------------------------------------------------------ structure
-    def _build_patterns(self) -> None:
-        s, h = self.settings, self.horizon
-        n, nx, B, N = self._n, self._nx, len(h.blocks), h.steps
-        m_st = 4 * s.stretch_stations
-        self._r_acc = nx
-        self._r_ins = nx + n
-        self._r_tr = self._r_ins + B  # lateral speed, tilt and roll rates in the base frame: 5 per block
-        self._r_st = self._r_tr + 5 * B
-        self._r_ob = self._r_st + m_st * B
-        rows = self._r_ob + ((N + 2 * B) if self.obstacle is not None else 0)
-        mask = np.zeros((rows, nx), bool)
-        mask[:nx, :nx] = np.eye(nx, dtype=bool)
-        mask[self._r_acc: self._r_acc + n, :n] = self._Dm != 0
-        for b in range(B):
-            mask[self._r_ins + b, 6 * b: 6 * b + 3] = True
-            mask[self._r_tr + 5 * b: self._r_tr + 5 * b + 2, 6 * b: 6 * b + 3] = True
-            mask[self._r_tr + 5 * b + 2: self._r_tr + 5 * b + 5, 6 * b + 3: 6 * b + 6] = True
-            mask[self._r_st + m_st * b: self._r_st + m_st * (b + 1), : 6 * (b + 1)] = True
-        if self.obstacle is not None:
-            blocks = h.block_of_step
-            for k in range(N):  # the tip after step k+1 depends on the blocks up to that step's
-                mask[self._r_ob + k, : 6 * (blocks[k] + 1)] = True
-            for b in range(B):  # the look-ahead after block b, and the shaft after it
-                mask[self._r_ob + N + b, : 6 * (b + 1)] = True
-                mask[self._r_ob + N + B + b, : 6 * (b + 1)] = True
-            mask[self._r_ob:, n] = True
-        self._rows = rows
-        self._A_pattern = sps.csc_matrix(mask.astype(float))
-        self._A_idx = self._pattern_index(self._A_pattern)
-        self._P_pattern = sps.csc_matrix(np.triu(np.ones((nx, nx))))
-        self._P_idx = self._pattern_index(self._P_pattern)
-
-    def _block_diagonal(self, M: np.ndarray) -> np.ndarray:
-        """The (6 B, 6 B) block-diagonal matrix of M (6, 6) times each block's length."""
-        out = np.zeros((self._n, self._n))
-        out[self._bd_rows, self._bd_cols] = self._lengths[:, None, None] * M
-        return out
-
-    @staticmethod
-    def _pattern_index(pattern: sps.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
-        cols = np.repeat(np.arange(pattern.shape[1]), np.diff(pattern.indptr))
-        return pattern.indices.copy(), cols
 
     def nominal(self, model: NeedleModel) -> np.ndarray:
         """The blocked plan of nominal insertion along the shaft, m/s."""
@@ -396,22 +333,21 @@ class PredictiveController:
         return linearise(model, self.horizon, plan, offset_at, roll, nominal)
 
     # ------------------------------------------------------------------ QP
-    def build_qp(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
-                 offset_at: Callable[[float], np.ndarray] | None = None,
-                 stretch_offset_m: np.ndarray | None = None, correction_m: np.ndarray | None = None,
-                 obstacle_m: np.ndarray | None = None) -> tuple[QPData, float]:
-        """Linearise along the rollout and assemble the QP (dense); also returns the predicted end error, m
-        (the arguments: as for :meth:`step`)."""
+    def context(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
+                offset_at: Callable[[float], np.ndarray] | None = None,
+                stretch_offset_m: np.ndarray | None = None, correction_m: np.ndarray | None = None,
+                obstacle_m: np.ndarray | None = None) -> PlanContext:
+        """This period's quantities for the QP's terms: the rollout along the plan (nominal insertion if there is
+        none) and its linearisation, the goals, the target depth's crossing, the stretch at the stations and its
+        Jacobian, the obstacle's place (the arguments: as for :meth:`step`)."""
         s, h = self.settings, self.horizon
-        N, n, nx, dt, B = h.steps, self._n, self._nx, h.step_s, len(h.blocks)
+        N, dt = h.steps, h.step_s
         normal = model.surface_normal
         Bl = lateral_basis(normal)
-        d_b = model.rotation[:, 2]
         nominal = self.nominal(model)
         z0 = nominal.copy() if self.plan is None else self.plan
         offset_at = _memoised(offset_at)  # both rollouts, the shifts and the crossing ask for the same times
         lin = self.linearise(model, z0, offset_at)
-        tips, dirs, T, D = lin.tips, lin.dirs, lin.T, lin.D
         times = dt * np.arange(N + 1)
         # the tissue translation along the horizon (forecast, or held) and what moves with it
         o_ref = np.asarray(stretch_offset_m if stretch_offset_m is not None else model.tissue_offset, float)
@@ -422,79 +358,38 @@ class PredictiveController:
             shifts = np.zeros((N + 1, 3))
         g0 = np.asarray(target_m, float)
         goals = g0 + shifts if self.target_moves else np.broadcast_to(g0, (N + 1, 3))
-
-        # transversal distance e_k = (I - d dᵀ)(g - t): e ≈ ē + Me δz, steps 1..N
-        d, r = dirs[1:], goals[1:] - tips[1:]
-        Pk = np.eye(3) - d[:, :, None] * d[:, None, :]
-        Ed = -np.einsum("ki,ki->k", d, r)[:, None, None] * np.eye(3) - d[:, :, None] * r[:, None, :]
-        Me = -np.einsum("kij,kjn->kin", Pk, T) + np.einsum("kij,kjn->kin", Ed, D)
-        ce = np.einsum("kij,kj->ki", Pk, r) - Me @ z0
         # free arrival: the tip axis's crossing of the target depth from the last step above it
-        depth = (tips - model.surface_point) @ normal
+        depth = (lin.tips - model.surface_point) @ normal
         g_depth = (goals - model.surface_point) @ normal
         below = np.nonzero(depth[1:] >= g_depth[1:])[0]
         k_c = int(below[0]) if len(below) else N  # the last step above the target depth (0 .. N)
         stage = np.arange(1, N + 1) <= max(k_c, 1)  # no tracking cost once past the target depth
         hit, M_hit = self._crossing(k_c, lin, goals, normal, Bl, offset_at, dt)
-        c_hit = Bl @ hit - M_hit @ z0
-
-        w_e = 1.0 / s.axis_error_scale_m ** 2
-        # each step's transversal distance weighs in proportion to the depth it advances (a cost per unit of
-        # insertion, not per unit of time: summed over the steps before the crossing, a cost per unit of time
-        # would pay the plan for arriving early)
-        w_k = np.sqrt(np.clip(lin.speeds, 0.0, None) / s.insertion_speed_m_s)[stage]
-        Me_s, ce_s = (Me[stage] * w_k[:, None, None]).reshape(-1, n), (ce[stage] * w_k[:, None]).ravel()
-        P = np.zeros((nx, nx))
-        q = np.zeros(nx)
-        w_s = s.stage_weight
-        P[:n, :n] = w_e * (w_s * Me_s.T @ Me_s + s.terminal_weight * M_hit.T @ M_hit)
-        q[:n] = w_e * (w_s * Me_s.T @ ce_s + s.terminal_weight * M_hit.T @ c_hit)
-        # effort: deviation from nominal insertion (the insertion speed itself weighs insertion_weight),
-        # per block in proportion to its length; and the roll rate about the shaft, weakly toward the
-        # reactive law's
-        ddT = np.outer(d_b, d_b)
-        Wb = np.zeros((6, 6))
-        Wb[:3, :3] = self._w_u[0] * (s.effort_weight * (np.eye(3) - ddT) + s.insertion_weight * ddT)
-        Wb[3:, 3:] = self._w_u[3] * (s.effort_weight * np.eye(3) + s.roll_weight * ddT)
-        P_eff = self._block_diagonal(Wb)
-        P[:n, :n] += P_eff + self._P_smooth
-        u_prev = np.zeros(n)
+        u_prev = np.zeros(self._n)
         u_prev[:6] = robot_velocity
-        roll_des = self.fallback.roll_rate(model, g0) if s.roll_weight > 0 else 0.0
-        ref = nominal.reshape(-1, 6)
-        q_eff = (self._lengths[:, None] * (ref @ Wb)).ravel()
-        q_eff.reshape(-1, 6)[:, 3:] += self._lengths[:, None] * (self._w_u[3] * s.roll_weight * roll_des * d_b)
-        q[:n] += -q_eff - s.smoothness_weight * self._Dm.T @ (self._w_tiled * u_prev)
-
-        # constraints
-        A, lo, hi = self._A0.copy(), self._lo0.copy(), self._hi0.copy()
-        r = self._r_acc
-        lo[r: r + n], hi[r: r + n] = u_prev - self._da, u_prev + self._da
-        A[self._r_ins + np.arange(B)[:, None], 6 * np.arange(B)[:, None] + np.arange(3)] = d_b
-        # lateral speed, tilt and roll rates (base frame): within the settings' bounds and a trust region around
-        # the plan the linearisation is taken along
-        Rt = model.rotation.T  # rows: the base's x, y, z axes (world)
-        r = self._r_tr
-        for b in range(B):
-            A[r + 5 * b: r + 5 * b + 2, 6 * b: 6 * b + 3] = Rt[:2]
-            A[r + 5 * b + 2: r + 5 * b + 5, 6 * b + 3: 6 * b + 6] = Rt
-        zb = z0.reshape(B, 2, 3)
-        ref = np.concatenate([zb[:, 0] @ Rt[:2].T, zb[:, 1] @ Rt.T], axis=1).ravel()  # the rows' order
-        lo[r: r + 5 * B] = np.maximum(ref - self._trust, -self._rate_bound)
-        hi[r: r + 5 * B] = np.minimum(ref + self._trust, self._rate_bound)
+        roll_rate = self.fallback.roll_rate(model, g0) if s.roll_weight > 0 else 0.0
         inserted = model.state.inserted_length_m > 1e-4 and model.cut_path.count > 1
-        obs_depth = self._obstacle_depth(model, o_ref, correction_m, obstacle_m)
-        past = obs_depth is not None and model.state.inserted_length_m > obs_depth[1] + 1e-4  # the tip is below it
+        obs = self._obstacle_depth(model, o_ref, correction_m, obstacle_m)
+        past = obs is not None and model.state.inserted_length_m > obs[1] + 1e-4  # the tip is below it
+        now = Js = None
+        stations = 0
         if inserted:
             depths = station_depths(model, s.stretch_stations)
-            all_depths = np.r_[depths, obs_depth[1]] if past else depths
-            self._stretch_rows(model, A, lo, hi, all_depths, len(depths), stretch_offset_m, Bl, dt)
-        if self.obstacle is not None:
-            P[n, n] = s.obstacle_weight * w_e
-            self._obstacle_rows(model, lin, A, lo, z0, goals, shifts, obs_depth, Bl, inserted and past,
-                                stretch_offset_m, dt)
-        predicted = float(np.linalg.norm(Bl @ hit))
-        return QPData(0.5 * (P + P.T), q, A, lo, hi), predicted
+            now, Js = self._stretch_at(model, np.r_[depths, obs[1]] if past else depths, stretch_offset_m)
+            stations = len(depths)
+        return PlanContext(model, lin, z0, nominal, u_prev, normal, model.rotation[:, 2], Bl, dt, goals, shifts, k_c,
+                           stage, hit, M_hit, roll_rate, inserted, now, Js, stations,
+                           None if obs is None else obs[0], math.nan if obs is None else obs[1], past,
+                           stretch_offset_m, offset_at)
+
+    def build_qp(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
+                 offset_at: Callable[[float], np.ndarray] | None = None,
+                 stretch_offset_m: np.ndarray | None = None, correction_m: np.ndarray | None = None,
+                 obstacle_m: np.ndarray | None = None) -> tuple[QPData, float]:
+        """Linearise along the rollout (:meth:`context`) and assemble the QP from its terms (dense); also returns
+        the predicted end error, m (the arguments: as for :meth:`step`)."""
+        ctx = self.context(model, target_m, robot_velocity, offset_at, stretch_offset_m, correction_m, obstacle_m)
+        return self.qp.assemble(ctx), float(np.linalg.norm(ctx.Bl @ ctx.hit))
 
     def _crossing(self, k_c: int, lin: Linearisation, goals: np.ndarray, normal: np.ndarray, Bl: np.ndarray,
                   offset_at, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -511,7 +406,7 @@ class PredictiveController:
             # tip error after the first step is the targeting error
             k = max(k_c, 1)
             return goals[k] - lin.tips[k], Bl @ (-lin.T[k - 1])
-        lam, Q, p, dp = _axis_at_depth(t, d, Tk, Dk, normal, g)
+        lam, Q, p, dp = axis_at_depth(t, d, Tk, Dk, normal, g)
         hit = g - p
         M = -dp
         if self.target_moves and offset_at is not None:
@@ -533,13 +428,13 @@ class PredictiveController:
             return s.obstacle_stretch_bound_m
         return s.stretch_bound_m
 
-    def _stretch_rows(self, model, A, lo, hi, depths, k_stretch: int, stretch_offset_m, Bl, dt) -> None:
-        """The stretch rows after every block (octagon), and the stretch Jacobian at ``depths`` (the stations,
-        then the obstacle's depth if the tip is past it) kept for the obstacle's shaft rows."""
-        s, h = self.settings, self.horizon
+    def _stretch_at(self, model: NeedleModel, depths: np.ndarray,
+                    stretch_offset_m: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The lateral stretch at ``depths`` (the stations, then the obstacle's depth if the tip is past it), m,
+        and its Jacobian (k, 3, 6), the latter recomputed every ``stretch_jacobian_every`` periods."""
+        s = self.settings
         o = stretch_offset_m
-        O = _OCTAGON @ Bl  # four directions in the lateral plane, 45° apart
-        self._now = stretch_vectors(model, depths, None, o)
+        now = stretch_vectors(model, depths, None, o)
         # a recomputation that falls due on a step that recomputed the bevel's effect waits one step (never more,
         # also where the bevel's is recomputed every step): steps paying for both set the step time's 95th
         # percentile (they were 1 in 10)
@@ -552,17 +447,7 @@ class PredictiveController:
             self._Js = stretch_jacobian(model, depths, tissue_offset=o)
             self._Js_age = 0
         self._Js_age += 1
-        now = (self._now[:k_stretch] @ O.T).ravel()  # (4k,)
-        Js = np.einsum("ij,kjl->kil", O, self._Js[:k_stretch]).reshape(-1, 6)  # (4k, 6)
-        # |o·r| <= b cos(22.5°) in four directions: an octagon inside the circle of radius b;
-        # where the stretch is already beyond it, it may not grow
-        bound = np.maximum((self.planning_bound_m - s.stretch_margin_m) * math.cos(math.pi / 8), np.abs(now))
-        m_st = len(now)
-        r = self._r_st
-        B = len(h.blocks)
-        A[r: r + m_st * B, : self._n] = ((self._L * dt)[:, None, :, None] * Js[None, :, None, :]).reshape(m_st * B, -1)
-        lo[r: r + m_st * len(h.blocks)] = np.tile(-bound - now, len(h.blocks))
-        hi[r: r + m_st * len(h.blocks)] = np.tile(bound - now, len(h.blocks))
+        return now, self._Js
 
     def _obstacle_depth(self, model, o_ref, correction_m, obstacle_m) -> tuple[np.ndarray, float] | None:
         """The obstacle's centre now in the model's frame (m, world) and its depth below the surface, m: as measured
@@ -574,61 +459,6 @@ class PredictiveController:
         if correction_m is not None:
             c = c - np.asarray(correction_m, float)
         return c, float(model.surface_normal @ (c - (model.surface_point)))
-
-    def _obstacle_rows(self, model, lin: Linearisation, A, lo, z0, goals, shifts, obs_depth, Bl,
-                       shaft: bool, stretch_offset_m, dt) -> None:
-        """The obstacle's rows (:mod:`mpc_needle.control.obstacle`), each ``a·z + slack >= b``."""
-        s, h = self.settings, self.horizon
-        N, n, B = h.steps, self._n, len(h.blocks)
-        normal = model.surface_normal
-        c0, c_depth = obs_depth
-        R = self.obstacle.keep_out_m(0.5 * model.needle.outer_diameter_m, s.obstacle_margin_m)
-        centres = c0 + shifts  # the obstacle moves with the forecast tissue translation
-        tips = lin.tips
-        depth = (tips - model.surface_point) @ normal
-        margin = 0.5 * np.abs(lin.speeds) * dt  # the nominal depth of a step is uncertain by this much
-        gap = depth[1:] - (centres[1:] - model.surface_point) @ normal
-        near = np.abs(gap) < R + margin
-        # the tip axis after each block, continued to the obstacle's depth while the tip is above it: where it
-        # crosses that depth and the crossing's Jacobian, by block
-        ends = h.block_ends
-        crossings = {}
-        for b, k in enumerate(ends):
-            if gap[k - 1] < -R and float(normal @ lin.dirs[k]) > 0.1:
-                crossings[b] = _axis_at_depth(tips[k], lin.dirs[k], lin.T[k - 1], lin.D[k - 1], normal,
-                                              centres[k])[2:]
-        ahead = bool(crossings)
-        if self._side is None and (near.any() or ahead or shaft):
-            if near.any():  # the nominal tip where its depth is closest to the obstacle's
-                k = int(np.argmin(np.abs(gap)))
-                closest = tips[k + 1] - centres[k + 1]
-            elif ahead:  # the latest crossing
-                b = max(crossings)
-                closest = crossings[b][0] - centres[ends[b]]
-            else:
-                closest = tips[0] - c0
-            self._side = choose_side(Bl.T @ (Bl @ closest), Bl.T @ (Bl @ (goals[0] - c0)), R, Bl[0])
-        if self._side is None:
-            return
-        a_side = self._side @ Bl.T @ Bl  # the side, in the lateral plane (world)
-        r = self._r_ob
-        need = required_lateral(R, np.maximum(np.abs(gap) - margin, 0.0))
-        for k in np.nonzero(near)[0]:
-            a = a_side @ lin.T[k]
-            A[r + k, :n] = a
-            lo[r + k] = need[k] - a_side @ (tips[k + 1] - centres[k + 1]) + a @ z0
-        for b, (p_axis, M_axis) in crossings.items():
-            a = a_side @ M_axis
-            A[r + N + b, :n] = a
-            lo[r + N + b] = R - a_side @ (p_axis - centres[ends[b]]) + a @ z0
-        if shaft:  # the needle at the obstacle's depth, after every block (the stretch Jacobian's last station)
-            point = model.rest_path_world(np.array([c_depth]))[0] + self._now[-1]
-            if stretch_offset_m is not None:
-                point = point + (np.asarray(stretch_offset_m, float) - model.tissue_offset)
-            a = a_side @ self._Js[-1]  # (6,)
-            rows = slice(r + N + B, r + N + 2 * B)
-            A[rows, :n] = ((self._L * dt)[:, :, None] * a).reshape(B, -1)
-            lo[rows] = R - a_side @ (point - c0)
 
     def step(self, model: NeedleModel, target_m: np.ndarray, robot_velocity: np.ndarray,
              offset_at: Callable[[float], np.ndarray] | None = None,
@@ -667,9 +497,7 @@ class PredictiveController:
         self.last_qp = qp
         # solve in scaled variables x / S (S: the speed and rate scales, the slack's), so that they are O(1)
         S = self._S
-        Px = (qp.P * np.outer(S, S))[self._P_idx]
-        Ax = (qp.A * S)[self._A_idx]
-        qz = qp.q * S
+        Px, Ax, qz = self.qp.values(qp, S)
         if not (np.all(np.isfinite(Px)) and np.all(np.isfinite(Ax)) and np.all(np.isfinite(qz))):
             return self._fallback(model, target_m, "fallback: non-finite QP data", 0, 0.0, t0, predicted)
         inf = self._inf
@@ -678,9 +506,9 @@ class PredictiveController:
         try:
             if self.solver is None:
                 solver = osqp.OSQP()
-                P0 = self._P_pattern.copy()
+                P0 = self.qp.P_pattern.copy()
                 P0.data = Px
-                A0 = self._A_pattern.copy()
+                A0 = self.qp.A_pattern.copy()
                 A0.data = Ax
                 solver.setup(P=P0, q=qz, A=A0, l=lo, u=hi, verbose=False, eps_abs=s.eps_abs, eps_rel=s.eps_rel,
                              max_iter=s.max_iter, warm_starting=True, polishing=False, eps_prim_inf=1e-7)
@@ -694,8 +522,8 @@ class PredictiveController:
             if str(res.info.status).startswith("primal infeasible"):
                 # the trust region can conflict with the stretch rows (a forced insertion growing the stretch that
                 # the lateral motion the region allows cannot relieve): solve once more without it
-                r, m = self._r_tr, 5 * len(self.horizon.blocks)
-                lo[r: r + m], hi[r: r + m] = -self._rate_bound, self._rate_bound
+                rows, bound = self.qp.rows("trust"), self.qp.term("trust").rate_bound
+                lo[rows], hi[rows] = -bound, bound
                 self.solver.update(l=lo, u=hi)
                 res = self.solver.solve(raise_error=False)
                 iters, solve_ms, retried = iters + int(res.info.iter), solve_ms + 1e3 * float(res.info.solve_time), True
@@ -722,7 +550,7 @@ class PredictiveController:
         OSQP's absolute tolerance (the stretch rows are in metres, not scaled,
         and OSQP meets each row to about eps_abs = 1e-5 m).
         """
-        rows = slice(self._r_st, self._r_ob)
+        rows = self.qp.rows("stretch")
         lo, hi = qp.lower[rows], qp.upper[rows]
         Ax = qp.A[rows] @ x
         gap = np.minimum(np.where(np.isfinite(hi), hi - Ax, np.inf), np.where(np.isfinite(lo), Ax - lo, np.inf))
@@ -741,4 +569,4 @@ class PredictiveController:
         self.plan = None
         self._Js = None
         self._roll = None
-        self._side = None
+        self.qp.reset()

@@ -8,6 +8,7 @@ from ..control.safety_guard import StretchGuard
 from ..model.needle_model import NeedleModel
 from ..model.tissue_stretch import max_lateral_stretch
 from .closed_loop import ClosedLoop, ControlStep, Recorder
+from .series_buffer import SeriesBuffer
 
 __all__ = ["SERIES", "TargetingRecorder", "axis_distance", "measured_direction", "CUT_PATH_EVERY",
            "NEEDLE_POINTS"]
@@ -70,7 +71,8 @@ class TargetingRecorder(Recorder):
         self.target_m = np.asarray(target_m, float)
         self.surface_point = np.asarray(surface_point, float)
         self.normal = np.asarray(surface_normal, float)
-        self.series: dict[str, list] = {k: [] for k in SERIES}
+        #: The series, written in place (:meth:`arrays` returns them).
+        self.series = SeriesBuffer(SERIES)
         self.statuses: list[str] = []
         self.cut_paths: list = []
         self._moved: float | None = None
@@ -96,30 +98,30 @@ class TargetingRecorder(Recorder):
         pts = feed.clean.points_m
         if self._shape_s is None:
             self._shape_s = np.linspace(0.0, plant.needle.length_m, NEEDLE_POINTS)
-        rec["times_s"].append(t)
-        rec["base_positions_m"].append(loop.base.position.copy())
-        rec["base_velocity"].append(loop.base.velocity)
-        rec["true_tips_m"].append(pst.tip.copy())
-        rec["model_tips_m"].append(mst.tip.copy())
+        rec.append("times_s", t)
+        rec.append("base_positions_m", loop.base.position)
+        rec.append("base_velocity", loop.base.velocity)
+        rec.append("true_tips_m", pst.tip)
+        rec.append("model_tips_m", mst.tip)
         if len(pts):
-            rec["measured_tips_m"].append(pts[0].copy())
+            rec.append("measured_tips_m", pts[0])
         else:  # the tracker lost the needle in this frame: no measurement (NaN, left out of the summaries)
-            rec["measured_tips_m"].append(np.full(3, np.nan))
-        rec["true_offsets_m"].append(plant.offset)
-        rec["estimated_offsets_m"].append(model.tissue_offset)
+            rec.append("measured_tips_m", np.full(3, np.nan))
+        rec.append("true_offsets_m", plant.offset)
+        rec.append("estimated_offsets_m", model.tissue_offset)
         target = loop.true_target_m()  # this recorder's target_m, unless the target moves with the tissue
-        rec["axis_distance_measured_m"].append(
+        rec.append("axis_distance_measured_m",
             axis_distance(pts[0], measured_direction(pts, loop.base.rotation[:, 2]), target) if len(pts) else np.nan)
-        rec["axis_distance_model_m"].append(axis_distance(mst.tip, mst.tip_direction, target))
-        rec["depth_m"].append(self.depth(model))
-        rec["stretch_m"].append(max_lateral_stretch(plant.model))
-        rec["needle_points_m"].append(plant.model.points(self._shape_s))
-        rec["obstacle_clearance_m"].append(self._clearance(loop, t))
+        rec.append("axis_distance_model_m", axis_distance(mst.tip, mst.tip_direction, target))
+        rec.append("depth_m", self.depth(model))
+        rec.append("stretch_m", max_lateral_stretch(plant.model))
+        rec.append("needle_points_m", plant.model.points(self._shape_s))
+        rec.append("obstacle_clearance_m", self._clearance(loop, t))
         if loop.periods % CUT_PATH_EVERY == 0:
             self.cut_paths.append((t, plant.model.cut_path_points()[1]))
         stretch = self.guard.stretch(model, loop.stretch_offset_m)  # what the guard bounds
-        rec["model_stretch_m"].append(stretch)
-        rec["model_stretch_moved_m"].append(stretch if self._moved is None else self._moved)
+        rec.append("model_stretch_m", stretch)
+        rec.append("model_stretch_moved_m", stretch if self._moved is None else self._moved)
         self._moved = None
 
     def _clearance(self, loop: ClosedLoop, t: float) -> float:
@@ -138,26 +140,26 @@ class TargetingRecorder(Recorder):
 
     def record_stop(self, loop: ClosedLoop) -> None:
         rec = self.series
-        rec["command"].append(np.zeros(6))
-        rec["controller_ms"].append(0.0)
-        rec["qp_iterations"].append(0)
-        rec["qp_solve_ms"].append(0.0)
-        rec["stretch_lookahead_m"].append(rec["model_stretch_m"][-1])
-        rec["stretch_limited"].append(False)
-        rec["stretch_bound_active"].append(False)
+        rec.append("command", np.zeros(6))
+        rec.append("controller_ms", 0.0)
+        rec.append("qp_iterations", 0)
+        rec.append("qp_solve_ms", 0.0)
+        rec.append("stretch_lookahead_m", rec.last("model_stretch_m"))
+        rec.append("stretch_limited", False)
+        rec.append("stretch_bound_active", False)
         self.statuses.append("stopped")
 
     def record_control(self, loop: ClosedLoop, control: ControlStep) -> None:
         rec, step, safe = self.series, control.record, control.limit
-        rec["controller_ms"].append(control.controller_ms)
-        rec["command"].append(control.command)
-        rec["qp_iterations"].append(step.iterations)
-        rec["qp_solve_ms"].append(step.solve_ms)
-        rec["stretch_lookahead_m"].append(safe.predicted_m)
-        rec["stretch_limited"].append(safe.limited)
-        rec["stretch_bound_active"].append(control.bound_active)
+        rec.append("controller_ms", control.controller_ms)
+        rec.append("command", control.command)
+        rec.append("qp_iterations", step.iterations)
+        rec.append("qp_solve_ms", step.solve_ms)
+        rec.append("stretch_lookahead_m", safe.predicted_m)
+        rec.append("stretch_limited", safe.limited)
+        rec.append("stretch_bound_active", control.bound_active)
         self.statuses.append(step.status if not safe.reason else f"{step.status}; stretch guard {safe.reason}")
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The series as arrays, one row per control period."""
-        return {key: np.array(v) for key, v in self.series.items()}
+        return self.series.arrays()

@@ -18,7 +18,7 @@ import numpy as np
 
 #: Keys whose values are timings, provenance or identifiers, not results.
 TIMING = {"seconds", "controller_ms", "qp_solve_ms", "controller_ms_median", "created_utc", "git_revision",
-          "provenance", "step_ms", "wall_s", "runs", "trial_ids"}
+          "provenance", "step_ms", "wall_s", "runs", "trial_ids", "frame_ms", "full_frame_ms"}
 #: Grid columns of a sweep's results.csv (its rows are matched on them, not on the trial id).
 GRID = ("needle", "tissue", "phantom_stiffness_n_per_m2", "motion", "rate_hz", "controller", "ukf", "motion_model",
         "seed")

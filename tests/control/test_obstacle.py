@@ -11,7 +11,7 @@ from mpc_needle.errors import ParameterError
 from mpc_needle.model.tissue_stretch import lateral_basis
 
 from ..helpers import ROBOT
-from .helpers import TARGET, V0, fits_pattern
+from .helpers import TARGET, V0
 
 
 @pytest.mark.parametrize("kw, field", [(dict(radius_m=0.0), "radius_m"), (dict(clearance_m=-1e-3), "clearance_m"),
@@ -67,8 +67,9 @@ def test_the_plan_keeps_the_tip_clear_of_an_obstacle_ahead(inserted):
     ctrl = PredictiveController(ROBOT, obstacle=obstacle)
     for _ in range(3):  # real-time iterations from nominal insertion (the linearisation moves with the plan)
         assert ctrl.step(inserted, TARGET, V0).status == "solved"
-    assert ctrl._side @ toward > 0.8  # the target's side (the target is not exactly along +x from the centre)
-    assert _closest_lateral(inserted, ctrl, centre, ctrl._side) > -0.3e-3
+    side = ctrl.qp.term("obstacle").side
+    assert side @ toward > 0.8  # the target's side (the target is not exactly along +x from the centre)
+    assert _closest_lateral(inserted, ctrl, centre, side) > -0.3e-3
 
 
 def test_the_look_ahead_after_each_block_matches_finite_differences(inserted):
@@ -93,15 +94,15 @@ def test_the_look_ahead_after_each_block_matches_finite_differences(inserted):
     N, B, n = h.steps, len(h.blocks), ctrl._n
     normal = inserted.surface_normal
     Bl = lateral_basis(normal)
-    side = ctrl._side @ Bl.T @ Bl
+    side = ctrl.qp.term("obstacle").side @ Bl.T @ Bl
     centre = ctrl._obstacle_depth(inserted, inserted.tissue_offset, None, None)[0]  # moved with the tissue
     R = ctrl.obstacle.keep_out_m(0.5 * inserted.needle.outer_diameter_m, ctrl.settings.obstacle_margin_m)
     tips, dirs, _ = rollout(inserted, h, z)
     above = [b for b, k in enumerate(h.block_ends) if normal @ (centre - tips[k]) > R]
-    r = ctrl._r_ob + N
+    r = ctrl.qp.rows("obstacle").start + N
     rows = qp.A[r: r + B, :n]
     assert [b for b in range(B) if np.any(rows[b])] == above and 1 < len(above) < B
-    assert fits_pattern(ctrl, qp.A)
+    assert ctrl.qp.fits_pattern(qp.A)
     for b in above:
         assert np.all(rows[b, 6 * (b + 1):] == 0.0)
 
@@ -130,8 +131,8 @@ def test_past_the_obstacle_only_the_shaft_rows_are_filled(inserted):
                                                          5e-4, 5e-4))
     qp, _ = ctrl.build_qp(inserted, TARGET, V0)
     N, B, n = ctrl.horizon.steps, len(ctrl.horizon.blocks), ctrl._n
-    r = ctrl._r_ob
+    r = ctrl.qp.rows("obstacle").start
     assert not np.any(qp.A[r: r + N + B, :n])  # tip rows and look-ahead rows
     shaft = qp.A[r + N + B: r + N + 2 * B, :n]
     assert all(np.any(shaft[b, : 6 * (b + 1)]) and not np.any(shaft[b, 6 * (b + 1):]) for b in range(B))
-    assert np.all(np.isfinite(qp.lower[r + N + B: r + N + 2 * B])) and fits_pattern(ctrl, qp.A)
+    assert np.all(np.isfinite(qp.lower[r + N + B: r + N + 2 * B])) and ctrl.qp.fits_pattern(qp.A)

@@ -14,7 +14,7 @@ from mpc_needle.control.predictive import PredictiveController, PredictiveSettin
 from mpc_needle.control.reactive import ReactiveController
 from mpc_needle.model.robot_params import RobotParams, load_robot
 
-from .helpers import TARGET, fits_pattern
+from .helpers import TARGET
 
 
 def _kkt_solve(qp, x_ref, tol=1e-7):
@@ -130,8 +130,9 @@ def test_constraint_matrix_fits_the_fixed_sparsity_pattern(inserted, with_obstac
     ctrl = PredictiveController(load_robot("needle-holder-6dof"), obstacle=obstacle)
     qp, _ = ctrl.build_qp(inserted, TARGET, np.zeros(6))
     if with_obstacle:
-        assert np.count_nonzero(qp.A[ctrl._r_ob:, :ctrl._n]) > 0 and np.all(qp.A[ctrl._r_ob:, ctrl._n] == 1.0)
-    assert fits_pattern(ctrl, qp.A)  # nothing would be dropped by the in-place update
+        rows, slack = ctrl.qp.rows("obstacle"), ctrl.qp.columns("obstacle")
+        assert np.count_nonzero(qp.A[rows, :ctrl._n]) > 0 and np.all(qp.A[rows, slack] == 1.0)
+    assert ctrl.qp.fits_pattern(qp.A)  # nothing would be dropped by the in-place update
 
 
 def test_the_plan_takes_its_obstacle_stretch_bound_only_with_an_obstacle(inserted):
@@ -153,7 +154,7 @@ def test_the_plan_takes_its_obstacle_stretch_bound_only_with_an_obstacle(inserte
     def rows(settings, obstacle):
         ctrl = PredictiveController(robot, settings, obstacle=obstacle)
         qp, _ = ctrl.build_qp(inserted, TARGET, np.zeros(6))
-        r = slice(ctrl._r_st, ctrl._r_ob)
+        r = ctrl.qp.rows("stretch")
         return qp.upper[r] - qp.lower[r], -(qp.upper[r] + qp.lower[r]) / 2, ctrl
 
     plain, _, c0 = rows(replace(d, obstacle_stretch_bound_m=None), None)

@@ -117,6 +117,6 @@ def test_primal_infeasible_is_solved_again_without_the_trust_region(inserted, mo
     monkeypatch.setattr(ctrl.solver, "solve", first_infeasible)
     step = ctrl.step(inserted, TARGET, V0)
     assert step.status == "solved without trust region" and step.iterations == sum(calls) and len(calls) == 2
-    rows = slice(ctrl._r_tr, ctrl._r_st)
-    np.testing.assert_array_equal(ctrl.last_qp.lower[rows], -ctrl._rate_bound)
-    np.testing.assert_array_equal(ctrl.last_qp.upper[rows], ctrl._rate_bound)
+    rows, bound = ctrl.qp.rows("trust"), ctrl.qp.term("trust").rate_bound
+    np.testing.assert_array_equal(ctrl.last_qp.lower[rows], -bound)
+    np.testing.assert_array_equal(ctrl.last_qp.upper[rows], bound)

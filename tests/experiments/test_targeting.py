@@ -163,7 +163,7 @@ def test_a_target_in_the_tissue_moves_with_it_and_the_error_is_taken_where_it_is
     rest = loop.target_m.copy()
     while not loop.done:
         loop.step()
-    t_end = loop.recorder.series["times_s"][-1]
+    t_end = loop.recorder.series.last("times_s")
     truth = loop.plant.displace(rest, t_end)
     assert np.linalg.norm(truth - rest) > 1e-4  # breathing moved it (measured 0.97 mm at the end)
     # the aim is a measurement of a recent true position: within 5 sigma of the noise (0.25 mm) plus the
@@ -297,9 +297,9 @@ def test_a_frame_without_points_records_no_measured_tip(tracking_functions):
     loop.step()
     lost = Frame(loop.time_s, loop.time_s, np.zeros((0, 3)), np.zeros(0))
     recorder.record_state(loop, FeedStep(lost, None, ()), ModelUpdate((), ()))
-    assert np.isnan(recorder.series["measured_tips_m"][-1]).all()
-    assert np.isnan(recorder.series["axis_distance_measured_m"][-1])
-    assert np.isfinite(recorder.series["model_tips_m"][-1]).all()
+    assert np.isnan(recorder.series.last("measured_tips_m")).all()
+    assert np.isnan(recorder.series.last("axis_distance_measured_m"))
+    assert np.isfinite(recorder.series.last("model_tips_m")).all()
 
 
 def test_frames_the_renderer_cannot_draw_are_skipped_and_counted(tracking_functions, monkeypatch):
