@@ -396,7 +396,10 @@ def target_settings(args: argparse.Namespace):
              "seed": args.seed, "motion_model": args.motion_model, "robot": args.robot,
              "faults": faults_from_names(args.faults) if args.faults is not None else None,
              "tracker_kind": args.tracker}
-    base = dataclasses.replace(base, phantom=_with_plant(base.phantom, args.plant))
+    # without a scenario file the plant is compare's default, the realistic one (the estimator's own model class,
+    # ``ideal``, only on request)
+    plant = args.plant if args.plant is not None or args.scenario else "realistic"
+    base = dataclasses.replace(base, phantom=_with_plant(base.phantom, plant))
     return dataclasses.replace(base, **{k: v for k, v in given.items() if v is not None})
 
 
@@ -624,7 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracker", choices=TRACKER_KINDS,
                    help="points, or images: rendered stereo images tracked with OpenCV in the UKF's predicted "
                         "region [points]")
-    _add_plant_arg(p, None, "the scenario's, or ideal")
+    _add_plant_arg(p, None, "the scenario's, or realistic as for compare")
     p.add_argument("--out", metavar="DIR", help="write Fig. 5, paths, velocity figures, .npz and JSON")
     p.add_argument("--animate", metavar="FILE.gif", help="save an animation of the insertion (two views)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

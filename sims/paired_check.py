@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mpc_needle.experiments.comparison import trial_success
+
 #: The smallest mean paired difference, mm, that counts against the new code whatever its standard error.
 MIN_MARGIN_MM = 0.05
 
@@ -56,7 +58,7 @@ def violates_clearance(row: dict) -> bool:
 
 def success(row: dict) -> bool:
     """The target reached within 1 mm, no clearance violation, the phantom's stretch within its bound."""
-    return bool(row["reached"]) and not violates_clearance(row) and not past_bound(row)
+    return trial_success(row)
 
 
 def check(old: dict[tuple, dict[int, dict]], new: dict[tuple, dict[int, dict]]) -> list[dict]:

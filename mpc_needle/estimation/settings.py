@@ -8,9 +8,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..errors import ParameterError, check_positive
+from ..errors import ParameterError, check_positive, check_range
 
-MOTION_MODELS = ("random-walk", "constant-velocity", "random-walk-3d", "periodic")
+MOTION_MODELS = ("random-walk", "constant-velocity", "random-walk-3d", "periodic", "harmonic")
 #: Paper's process noise σ_w² (m²) per filter step at 30 Hz and at 1 Hz.
 PAPER_PROCESS_VARIANCE = {30.0: 1e-8, 1.0: 3e-6}
 
@@ -30,7 +30,7 @@ class EstimatorSettings:
 
     Attributes
     ----------
-    motion_model : {"random-walk", "constant-velocity", "random-walk-3d", "periodic"}
+    motion_model : {"random-walk", "constant-velocity", "random-walk-3d", "periodic", "harmonic"}
         Process model:
 
         * ``random-walk``: eq. 9 on (x, y);
@@ -39,7 +39,13 @@ class EstimatorSettings:
         * ``periodic`` (breathing-like): the translation is a slowly drifting
           centre plus a harmonic oscillation whose angular frequency is part
           of the state, (cx, cy, ux, uy, wx, wy, ω) with translation c + u and
-          (u, w) rotating by ω dt each step.
+          (u, w) rotating by ω dt each step;
+        * ``harmonic`` (breathing of any shape): as ``periodic`` with ``harmonics`` harmonics of the one
+          frequency, (cx, cy, u₁, w₁, …, u_H, w_H, ω) with translation c + Σ u_k and (u_k, w_k) rotating by
+          k ω dt (a cos⁴ breath, Lujan's, is not one sinusoid: its second harmonic is 1/4 of its first).  The
+          process noise lets the centre drift, the amplitudes and phases vary from cycle to cycle and the
+          frequency wander; with no oscillation in the measurements the amplitudes stay near zero and the
+          centre follows a random walk.
     process_variance_m2 : float
         σ_w² per filter step of ``dt``, m² (paper: 1e-8 at 30 Hz, 3e-6 at
         1 Hz); scaled by the elapsed time when a step is longer or shorter.
@@ -65,6 +71,11 @@ class EstimatorSettings:
         Periodic model: initial standard deviation of the oscillation, m.
     frequency_drift_hz : float
         Periodic model: standard deviation of the frequency change per second, Hz.
+    harmonics : int
+        Harmonic model: harmonics of the frequency in the state (1 to 4; 1 is the periodic model).
+    harmonic_variance_m2 : float
+        Harmonic model: variance per second added to each harmonic's coefficients (u_k, w_k), m² (the cycle-to-cycle
+        variation of the breath's amplitude and shape).
     """
 
     motion_model: str = "random-walk"
@@ -80,6 +91,8 @@ class EstimatorSettings:
     frequency_std_hz: float = 0.05
     oscillation_std_m: float = 2e-3
     frequency_drift_hz: float = 0.005
+    harmonics: int = 2
+    harmonic_variance_m2: float = 1e-8
 
     def __post_init__(self) -> None:
         src = "estimator"
@@ -88,15 +101,19 @@ class EstimatorSettings:
         for name in ("process_variance_m2", "measurement_std_m", "initial_std_m", "alpha", "acceleration_psd_m2_s3",
                      "frequency_hz", "frequency_std_hz", "oscillation_std_m", "frequency_drift_hz"):
             check_positive(name, getattr(self, name), src)
+        check_range("harmonics", self.harmonics, 1, 4, src, integer=True)
+        check_range("harmonic_variance_m2", self.harmonic_variance_m2, 0.0, None, src, unit="m²")
         if not 0.0 < self.gate_probability < 1.0:
             raise ParameterError("gate_probability", self.gate_probability, "0 < p < 1", src)
 
     @property
     def predicts_motion(self) -> bool:
         """True if the process model moves the translation between measurements (constant velocity, periodic)."""
-        return self.motion_model in ("constant-velocity", "periodic")
+        return self.motion_model in ("constant-velocity", "periodic", "harmonic")
 
     @property
     def state_size(self) -> int:
         """Length of the filter state."""
+        if self.motion_model == "harmonic":
+            return 3 + 4 * self.harmonics
         return {"random-walk": 2, "constant-velocity": 4, "random-walk-3d": 3, "periodic": 7}[self.motion_model]

@@ -246,6 +246,11 @@ class TissueMotionEstimator:
             x[6] = 2 * math.pi * s.frequency_hz
             P[2:6, 2:6] = np.eye(4) * s.oscillation_std_m ** 2
             P[6, 6] = (2 * math.pi * s.frequency_std_hz) ** 2
+        elif s.motion_model == "harmonic":
+            x[-1] = 2 * math.pi * s.frequency_hz
+            for k in range(1, s.harmonics + 1):  # harmonic k's prior amplitude falls as 1/k
+                P[4 * k - 2: 4 * k + 2, 4 * k - 2: 4 * k + 2] = np.eye(4) * (s.oscillation_std_m / k) ** 2
+            P[-1, -1] = (2 * math.pi * s.frequency_std_hz) ** 2
         return x, P
 
     def _process_noise(self, dt: float) -> np.ndarray:
@@ -262,6 +267,9 @@ class TissueMotionEstimator:
             return Q
         if s.motion_model == "periodic":
             return np.diag([q] * 6 + [(2 * math.pi * s.frequency_drift_hz) ** 2 * dt])
+        if s.motion_model == "harmonic":
+            return np.diag([q] * 2 + [s.harmonic_variance_m2 * dt] * (4 * s.harmonics)
+                           + [(2 * math.pi * s.frequency_drift_hz) ** 2 * dt])
         return np.eye(s.state_size) * q
 
     def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
@@ -278,6 +286,14 @@ class TissueMotionEstimator:
             out = x.copy()
             out[..., 2:4] = c * u + sn * w
             out[..., 4:6] = -sn * u + c * w
+            return out
+        if model == "harmonic":
+            out = x.copy()
+            for k in range(1, self.settings.harmonics + 1):  # (u_k, w_k) rotate by k ω dt
+                c, sn = np.cos(k * x[..., -1] * dt)[..., None], np.sin(k * x[..., -1] * dt)[..., None]
+                u, w = x[..., 4 * k - 2: 4 * k], x[..., 4 * k: 4 * k + 2]
+                out[..., 4 * k - 2: 4 * k] = c * u + sn * w
+                out[..., 4 * k: 4 * k + 2] = -sn * u + c * w
             return out
         return x.copy()
 
@@ -317,6 +333,8 @@ class TissueMotionEstimator:
             out[...] = x[..., :3]
         elif model == "periodic":
             out[..., :2] = x[..., :2] + x[..., 2:4]
+        elif model == "harmonic":
+            out[..., :2] = x[..., :2] + sum(x[..., 4 * k - 2: 4 * k] for k in range(1, self.settings.harmonics + 1))
         else:
             out[..., :2] = x[..., :2]
         return out

@@ -57,6 +57,8 @@ TARGETS = {
     "compare_s": "<= 60",
     "plant_trial_ratio": "<= 1.5",
     "image_track_ms": "<= 1.5",
+    "forecast_nrms_0.3s": "<= 0.3",
+    "forecast_nrms_1s": "<= 0.5",
 }
 
 
@@ -97,6 +99,12 @@ ROWS = [
     ("  render + track + triangulate, region", "image_frame_ms", "ms"),
     ("  render + track + triangulate, full frame", "image_frame_full_ms", "ms"),
     ("  speed-up of tracking from the region", "image_region_speedup", "x"),
+    ("forecast nRMS 0.3 s ahead, breathing, 1 Hz feedback, default motion model", "forecast_nrms_0.3s", ""),
+    ("  1 s ahead", "forecast_nrms_1s", ""),
+    ("  0.3 s ahead, 30 Hz feedback", "forecast_nrms_0.3s_30hz", ""),
+    ("  1 s ahead, 30 Hz feedback", "forecast_nrms_1s_30hz", ""),
+    ("  0.3 s ahead, 1 Hz, periodic motion model", "forecast_periodic_nrms_0.3s", ""),
+    ("  1 s ahead, 1 Hz, periodic motion model", "forecast_periodic_nrms_1s", ""),
     ("cold code generation + compile", "codegen_cold_s", "s"),
     ("warm start (fresh process incl. imports)", "warm_start_s", "s"),
     ("  of which loading the model in process", "warm_start_in_process_s", "s"),
@@ -274,6 +282,27 @@ def _plant_step_ms(plant_name: str, repeats: int) -> float:
     return _median_ms(one, repeats)
 
 
+def _forecast_bench(quick: bool = False) -> dict:
+    """The motion model's forecast accuracy (:mod:`mpc_needle.experiments.forecast`): compare's breathing trial
+    (realistic plant, reactive control, seed 0), at 1 Hz feedback with the default motion model, and (not with
+    ``quick``) at 30 Hz with it and at 1 Hz with the periodic one."""
+    from .comparison import ComparisonSettings
+    from .forecast import forecast_accuracy
+
+    base = replace(ComparisonSettings().base, motion="breathing", controller="reactive", seed=0)
+    out = {}
+    runs = [("", replace(base, rate_hz=1.0))]
+    if not quick:
+        runs += [("periodic", replace(base, rate_hz=1.0, motion_model="periodic")),
+                 ("_30hz", replace(base, rate_hz=30.0))]
+    for suffix, settings in runs:
+        acc = forecast_accuracy(settings, (0.3, 1.0))
+        prefix = "forecast_periodic" if suffix == "periodic" else "forecast"
+        tail = "" if suffix == "periodic" else suffix
+        out[f"{prefix}_nrms_0.3s{tail}"], out[f"{prefix}_nrms_1s{tail}"] = acc.nrms
+    return out
+
+
 def _compare_s() -> float:
     """Wall time of the README's main job, ``compare`` on its defaults (48 trials, 2 workers), code cached."""
     from .comparison import ComparisonSettings, run_comparison
@@ -284,7 +313,8 @@ def _compare_s() -> float:
 
 
 #: Keys ``--quick`` leaves out (the table says "not run" for them).
-QUICK_SKIPS = frozenset({"compare_s"})
+QUICK_SKIPS = frozenset({"compare_s", "forecast_nrms_0.3s_30hz", "forecast_nrms_1s_30hz", "forecast_periodic_nrms_0.3s",
+                         "forecast_periodic_nrms_1s"})
 
 
 @one_blas_thread
@@ -366,6 +396,7 @@ def run_bench(quick: bool = False) -> dict:
     out.update(_track_experiment_s(1 if quick else 3))
     out.update(_control_bench(1 if quick else PLANT_PAIRS))
     out.update(_image_bench(50 if quick else 300))
+    out.update(_forecast_bench(quick))
     if not quick:
         out["compare_s"] = _compare_s()
     out["quick"] = quick

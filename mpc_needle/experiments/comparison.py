@@ -29,7 +29,7 @@ from .sweep_spec import Trial
 from .targeting_settings import CONTROLLERS, TargetingSettings
 
 __all__ = ["ComparisonSettings", "ComparisonResult", "run_comparison", "format_markdown", "paired_differences",
-           "verdict", "config_key", "FIG5_SERIES"]
+           "verdict", "config_key", "trial_success", "FIG5_SERIES"]
 
 #: Series kept from every trial, for Fig. 5 (one panel per configuration, a curve pair per seed).
 FIG5_SERIES = ("depth_m", "axis_distance_model_m", "axis_distance_measured_m")
@@ -130,7 +130,7 @@ def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int,
         "seeds": len(g),
         "targeting_error_mm": {"mean": float(err.mean()), "std": float(err.std()), "median": float(np.median(err)),
                                "max": float(err.max())},
-        "success_rate": float(np.mean([r["reached"] for r in g])),
+        "success_rate": float(np.mean([trial_success(r) for r in g])),
         "failed_trials": failed,
         "reached_depth": int(sum(r["end_reason"] == "target depth reached" for r in g)),
         "max_tissue_stretch_mm": {"mean": float(stretch.mean()), "max": float(stretch.max())},
@@ -149,6 +149,18 @@ def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int,
         **_clearance(g),
         **_sensing(g),
     }
+
+
+def trial_success(row: dict) -> bool:
+    """Whether a trial's summary is a success: the target reached within 1 mm, no period inside the obstacle's
+    clearance, the phantom's stretch within its bound (the summary's ``success``; summaries of earlier versions
+    have none, and it is computed from their ``reached``, ``clearance_violation_steps``,
+    ``max_tissue_stretch_mm`` and ``stretch_bound_mm``)."""
+    if "success" in row:
+        return bool(row["success"])
+    bound, stretch = row.get("stretch_bound_mm"), row.get("max_tissue_stretch_mm")
+    past = bound is not None and stretch is not None and stretch > bound
+    return bool(row["reached"]) and not (row.get("clearance_violation_steps") or 0) and not past
 
 
 def _past_bound(rows: list[dict]) -> dict:
@@ -391,7 +403,7 @@ def paired_differences(trials: list[dict]) -> dict[tuple, np.ndarray]:
 
 
 def _table(configs: list[dict]) -> list[str]:
-    lines = ["| motion | controller | UKF | imaging | error (mm) mean ± std | median | max | success < 1 mm | "
+    lines = ["| motion | controller | UKF | imaging | error (mm) mean ± std | median | max | success | "
              "max stretch (mm) | base path (mm) | peak v / a / j (of limit) | model tip error (mm) | "
              "controller ms median / p95 |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -436,7 +448,7 @@ def verdict(configs: list[dict], paired: dict) -> str:
         if pr is None or re is None:
             continue
         head = (f"UKF {'on' if u else 'off'} at {r:g} Hz: predictive {pr['targeting_error_mm']['mean']:.2f} mm "
-                f"({100 * pr['success_rate']:.0f} % < 1 mm) against reactive "
+                f"({100 * pr['success_rate']:.0f} % success) against reactive "
                 f"{re['targeting_error_mm']['mean']:.2f} mm ({100 * re['success_rate']:.0f} %)")
         if len(d) < 2:  # one seed: no spread, no verdict
             parts.append(f"{head}, one seed: no verdict")
@@ -495,7 +507,8 @@ def format_markdown(result: ComparisonResult) -> str:
     first = settings.get("first_seed", 0)
     lines.append(f"Plant: {', '.join(plants)} (docs/plant.md); tracker: {', '.join(trackers)}. "
                  f"{seeds} seeds per configuration ({first}–{first + seeds - 1}); targeting error = transversal "
-                 "distance true tip – target at the target depth; success = depth reached with an error below 1 mm; "
+                 "distance true tip – target at the target depth; success = depth reached with an error below 1 mm, no "
+                 "period inside the obstacle's clearance and the phantom's stretch within its bound; "
                  "stretch measured on the phantom; peaks are the largest over axes and trials of peak / limit "
                  "(ruckig output).")
     if result.failed_trials:

@@ -111,8 +111,19 @@ class TargetingResult:
         return {"min_obstacle_clearance_mm": round(float(c.min()) * 1e3, 4),
                 "clearance_violation_steps": int(np.sum(c < s.obstacle_clearance_m))}
 
+    @property
+    def success(self) -> bool:
+        """Success as the suite counts it: all three of the target depth reached with an error below
+        :data:`REACH_TOLERANCE_M` (:attr:`reached`), no control period inside the obstacle's clearance, and the
+        plant's (true) lateral tissue stretch within the run's bound in every period."""
+        if not self.reached:
+            return False
+        violations = self._obstacle()["clearance_violation_steps"]
+        stretch = np.asarray(self.series["stretch_m"], float)
+        return not violations and bool(np.all(stretch <= self.settings.max_stretch_m))
+
     def summary(self) -> dict:
-        """The ``--json`` object of ``mpc-needle target``."""
+        """The ``--json`` object of ``mpc-needle target`` (``success``: see :attr:`success`)."""
         s = self.series
         ms = s["controller_ms"]
         counts: dict = {}
@@ -123,6 +134,7 @@ class TargetingResult:
         out = {
             "targeting_error_mm": round(self.targeting_error_m * 1e3, 4),
             "reached": bool(self.reached),
+            "success": self.success,
             "end_reason": self.end_reason,
             "max_tissue_stretch_mm": round(float(np.max(s["stretch_m"])) * 1e3, 4),
             "max_model_stretch_mm": round(float(np.max(s["model_stretch_m"])) * 1e3, 4),

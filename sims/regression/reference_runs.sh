@@ -15,11 +15,11 @@ $mn shape --steps insert:0.02,shift-y:-0.002,insert:0.08 --json > shape3.json
 $mn shape --tip symmetric --steps insert:0.02,shift-y:0.002,insert:0.08 --json > shape2s.json
 $mn track --seed 0 --json --out track0 > track0.json
 $mn track --seed 1 --json --out track1 > track1.json
-$mn target --seed 3 --rate 1 --json --out target3 > target3.json
+$mn target --plant ideal --seed 3 --rate 1 --json --out target3 > target3.json
 for s in 0 1; do for c in reactive predictive; do
-  $mn target --seed $s --rate 1 --controller $c --json --out target-$c-$s > target-$c-$s.json
+  $mn target --plant ideal --seed $s --rate 1 --controller $c --json --out target-$c-$s > target-$c-$s.json
 done; done
-$mn target --seed 0 --rate 30 --motion breathing --controller predictive --motion-model periodic --json \
+$mn target --plant ideal --seed 0 --rate 30 --motion breathing --controller predictive --motion-model periodic --json \
   > target-breath-0.json
 if [ "${2:-}" = "--all" ]; then
   $mn compare --seeds 2 --json --out compare > compare.json

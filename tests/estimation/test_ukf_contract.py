@@ -92,13 +92,15 @@ def test_one_arc_length_per_point():
 # ------------------------------------------------------------------------ initial state and process noise
 #: Settings whose standard deviations differ from one another and from 1, so that σ² is neither 2σ nor σ³.
 ODD = dict(initial_std_m=2e-3, oscillation_std_m=3e-3, frequency_hz=0.3, frequency_std_hz=0.04,
-           process_variance_m2=2e-8, acceleration_psd_m2_s3=7e-5, frequency_drift_hz=0.006)
+           process_variance_m2=2e-8, acceleration_psd_m2_s3=7e-5, frequency_drift_hz=0.006, harmonics=2,
+           harmonic_variance_m2=3e-9)
 
 
 @pytest.mark.parametrize("motion_model", MOTION_MODELS)
 def test_initial_state_of_each_motion_model(motion_model):
     """Zero translation with the settings' standard deviations (settings docstring): σ_0 per position axis,
-    σ_0 per second on each velocity, σ_osc on each of u, w and the angular frequency 2π f ± 2π σ_f.
+    σ_0 per second on each velocity, σ_osc on each of u, w (σ_osc / k on harmonic k's) and the angular frequency
+    2π f ± 2π σ_f.
 
     Exact formulas: compared to 1e-14 relative (the same products, possibly rounded in another order)."""
     s = EstimatorSettings(motion_model=motion_model, **ODD)
@@ -106,15 +108,18 @@ def test_initial_state_of_each_motion_model(motion_model):
     x, P = est.state()
     var0, osc = s.initial_std_m ** 2, s.oscillation_std_m ** 2
     diag = {"random-walk": [var0] * 2, "constant-velocity": [var0] * 4, "random-walk-3d": [var0] * 3,
-            "periodic": [var0] * 2 + [osc] * 4 + [(2 * math.pi * s.frequency_std_hz) ** 2]}[motion_model]
+            "periodic": [var0] * 2 + [osc] * 4 + [(2 * math.pi * s.frequency_std_hz) ** 2],
+            "harmonic": [var0] * 2 + [osc] * 4 + [osc / 4] * 4 + [(2 * math.pi * s.frequency_std_hz) ** 2]
+            }[motion_model]
     x_ref = np.zeros(len(diag))
-    if motion_model == "periodic":
-        x_ref[6] = 2 * math.pi * s.frequency_hz
+    if motion_model in ("periodic", "harmonic"):
+        x_ref[-1] = 2 * math.pi * s.frequency_hz
     np.testing.assert_allclose(x, x_ref, rtol=1e-14, atol=0)
     np.testing.assert_allclose(P, np.diag(diag), rtol=1e-14, atol=0)
     np.testing.assert_array_equal(est.covariance, P)
-    # the translation's covariance is the position's (plus the oscillation's for the periodic model)
-    lateral = var0 + (osc if motion_model == "periodic" else 0.0)
+    # the translation's covariance is the position's (plus the oscillation's for the periodic model, each
+    # harmonic's for the harmonic one)
+    lateral = var0 + {"periodic": osc, "harmonic": osc + osc / 4}.get(motion_model, 0.0)
     cov_ref = np.diag([lateral, lateral, var0 if motion_model == "random-walk-3d" else 0.0])
     np.testing.assert_allclose(est.offset_covariance(), cov_ref, rtol=1e-14, atol=0)
 
@@ -145,6 +150,9 @@ def test_process_noise_of_each_motion_model(motion_model):
         x_ref, P_ref = F @ x0, F @ P0 @ F.T + Q
     elif motion_model == "periodic":
         x_ref, P_ref = x0, P0 + np.diag([q] * 6 + [(2 * math.pi * s.frequency_drift_hz) ** 2 * dt])
+    elif motion_model == "harmonic":  # the centre σ_w² dt/dt_0, each harmonic's coefficients σ_h² dt
+        x_ref, P_ref = x0, P0 + np.diag([q] * 2 + [s.harmonic_variance_m2 * dt] * 8
+                                        + [(2 * math.pi * s.frequency_drift_hz) ** 2 * dt])
     else:
         x_ref, P_ref = x0, P0 + q * np.eye(len(x0))
     rep = est.step(None, None, dt=dt)
@@ -165,7 +173,8 @@ def test_constant_velocity_prediction_extrapolates_each_axis():
 # ------------------------------------------------------------------------------ state <-> translation
 @pytest.mark.parametrize("motion_model, expected", [
     ("random-walk", [1, 2, 0]), ("constant-velocity", [1, 2, 0]), ("random-walk-3d", [1, 2, 3]),
-    ("periodic", [1 + 3, 2 + 4, 0])])  # centre + oscillation u for the periodic model; velocities are not offsets
+    ("periodic", [1 + 3, 2 + 4, 0]),  # centre + oscillation u for the periodic model; velocities are not offsets
+    ("harmonic", [1 + 3 + 7, 2 + 4 + 8, 0])])  # centre + u_1 + u_2
 def test_offset_of_each_motion_model(motion_model, expected):
     est = TissueMotionEstimator(RigidNeedle(), EstimatorSettings(motion_model=motion_model))
     n = est.settings.state_size

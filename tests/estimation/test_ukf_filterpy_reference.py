@@ -48,7 +48,7 @@ def _agree(est, ref):
     np.testing.assert_allclose(est.P, ref.P, rtol=0, atol=RTOL * np.max(np.abs(ref.P)))
 
 
-@pytest.mark.parametrize("motion_model", ["random-walk", "constant-velocity", "random-walk-3d", "periodic"])
+@pytest.mark.parametrize("motion_model", ["random-walk", "constant-velocity", "random-walk-3d", "periodic", "harmonic"])
 def test_the_estimator_is_filterpys_filter_on_random_frames(make_chiba, motion_model):
     """40 frames of 1-6 points at random arc lengths on the inserted part, noisy around a translation that moves
     1 mm over the run, with random time steps (1/30-1/5 s) and some frames without points (predict only)."""

@@ -64,12 +64,16 @@ def test_reactive_closed_loop_converges_on_a_still_straight_case(tracking_functi
 
 
 def test_target_cli_json(capsys):
+    """``target`` on its defaults runs in compare's default plant, the realistic one; ``success`` is reached, no
+    clearance violation (no obstacle here) and the phantom's stretch within the bound."""
     assert main(["target", "--controller", "reactive", "--motion", "still", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out) >= {"targeting_error_mm", "reached", "max_tissue_stretch_mm", "controller_ms",
+    assert set(out) >= {"targeting_error_mm", "reached", "success", "max_tissue_stretch_mm", "controller_ms",
                         "qp_status_counts", "limits_respected", "max_model_stretch_mm", "stretch_bound_mm",
                         "stretch_limited_steps", "braked_ticks"}
     assert out["reached"] and out["limits_respected"]
+    assert out["success"] == (out["max_tissue_stretch_mm"] <= out["stretch_bound_mm"])
+    assert out["phantom"]["plant"]["preset"] == "realistic"
 
 
 def test_target_cli_rejects_a_rate_that_does_not_divide_30(capsys):
