@@ -385,8 +385,15 @@ def target_settings(argv):
 
 
 def test_target_scenario_and_command_line_overrides():
+    """Without a scenario file ``target`` runs the defaults in compare's plant, the realistic one; with one, the
+    file's settings (its plant too), then the options given."""
+    from mpc_needle.experiments.comparison import ComparisonSettings
+
     breathing = str(SIMS / "breathing-1hz.toml")
-    assert target_settings([]) == TargetingSettings()
+    assert target_settings([]) == ComparisonSettings().base
+    assert target_settings([]) == replace(TargetingSettings(),
+                                          phantom=replace(TargetingSettings().phantom, plant=plant_preset("realistic")))
+    assert target_settings(["--plant", "ideal"]) == TargetingSettings()
     s = target_settings(["--scenario", breathing])
     assert s == load_scenario(breathing)
     s = target_settings(["--scenario", breathing, "--seed", "4", "--no-ukf", "--controller", "reactive"])
