@@ -3,7 +3,7 @@
 No timing is asserted (the machines are shared and noisy): the benchmark's
 figures are read off its output.  It takes about two minutes (it compiles the
 generated code of four discretisations and runs whole experiments), so it is
-marked ``slow``; ``.ci/run`` runs it explicitly after the default test run.
+marked ``slow``; run it before changing the bench (``.ci/run`` leaves it out for time).
 """
 
 from __future__ import annotations
