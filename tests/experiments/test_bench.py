@@ -1,8 +1,9 @@
 """``mpc-needle bench --quick --json`` runs and reports every documented key, each finite.
 
 No timing is asserted (the machines are shared and noisy): the benchmark's
-figures are read off its output.  It takes about two minutes (it compiles the
-generated code of four discretisations and runs whole experiments), so it is
+figures are read off its output.  It takes 44 s with a warm code cache and 5 min
+with an empty one on 2 cores (it compiles the generated code of four
+discretisations and runs whole experiments), so it is
 marked ``slow``; run it before changing the bench (``.ci/run`` leaves it out for time).
 """
 
