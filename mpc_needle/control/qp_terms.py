@@ -39,10 +39,16 @@ from .obstacle import Obstacle, choose_side, required_lateral
 from .qp_assembly import QPColumns, QPRows, QPTerm
 
 __all__ = ["AccelerationRows", "EffortCost", "InsertionRows", "ObstacleRows", "PlanContext", "StretchRows",
-           "TrackingCost", "TrustRegionRows", "axis_at_depth"]
+           "TrackingCost", "TrustRegionRows", "axis_at_depth", "block_differences"]
 
 #: Unit directions 0°, 45°, 90°, 135° in the lateral plane (rows, in lateral-basis coordinates).
 OCTAGON = np.array([[1.0, 0.0], [math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0], [-math.sqrt(0.5), math.sqrt(0.5)]])
+
+
+def block_differences(horizon: BlockedHorizon) -> np.ndarray:
+    """D (6 B, 6 B) with (D z)_b = V_b − V_{b−1} (V_{−1} = 0): the change of the command between blocks."""
+    n = horizon.variables
+    return np.eye(n) - np.eye(n, k=-6)
 
 
 def axis_at_depth(t: np.ndarray, d: np.ndarray, T: np.ndarray, D: np.ndarray, normal: np.ndarray,
@@ -109,6 +115,9 @@ class PlanContext:
         The tip is below the obstacle's depth (its shaft rows apply).
     stretch_offset_m : ndarray or None
         The tissue translation the stretch is evaluated at (None: the model's own), m.
+    offset_at : callable or None
+        ``tau -> forecast tissue translation (m) tau seconds ahead`` (memoised; None: no forecast), for terms
+        that need the forecast beyond ``shifts``.
     """
 
     model: NeedleModel
@@ -188,7 +197,7 @@ class EffortCost(QPTerm):
         self.effort_weight, self.insertion_weight, self.roll_weight = effort_weight, insertion_weight, roll_weight
         self.smoothness_weight = smoothness_weight
         self.lengths = np.asarray(horizon.blocks, float)
-        self.Dm = np.eye(n) - np.eye(n, k=-6)
+        self.Dm = block_differences(horizon)
         self.w_tiled = np.tile(self.w_u, B)
         self.P_smooth = smoothness_weight * self.Dm.T @ np.diag(self.w_tiled) @ self.Dm
         bd = np.arange(n).reshape(B, 6)
@@ -222,8 +231,8 @@ class AccelerationRows(QPTerm):
 
     def __init__(self, horizon: BlockedHorizon, max_acceleration: np.ndarray) -> None:
         B = len(horizon.blocks)
-        self.rows = n = 6 * B
-        self.Dm = np.eye(n) - np.eye(n, k=-6)
+        self.rows = 6 * B
+        self.Dm = block_differences(horizon)
         lengths = np.asarray(horizon.blocks, float)
         gaps = np.r_[1.0, 0.5 * (lengths[1:] + lengths[:-1])] * horizon.step_s  # time between blocks, s
         self.da = np.repeat(gaps, 6) * np.tile(np.asarray(max_acceleration, float), B)

@@ -53,9 +53,6 @@ class SeriesBuffer:
             raise IndexError(f"series {name!r} has no rows yet")
         return self._data[name][k - 1].copy()
 
-    def __len__(self) -> int:
-        return len(self._names)
-
     def rows(self, name: str) -> int:
         """Rows written to ``name``."""
         return self._count[name]
