@@ -169,7 +169,7 @@ class NeedleModel:
     layer_splits : int
         Split the tissue quadrature at the tissue's first ``layer_splits`` layer boundaries, so that no Gauss
         rule straddles a jump in K_T (0: no splits, the default; a layout with splits has its own generated
-        code and runs the Python mechanics).
+        code and kernel).
 
     Notes
     -----
@@ -411,9 +411,13 @@ class NeedleModel:
         self._constants[-1] = cp.capacity
         bufs = (self._z, self._out, self._jac, self._pose, self._scalars, self._constants, cut_l, cut_p, cut_slope,
                 self._layer_bounds_c, self._layer_k_c, self._kernel.w, self._kernel.iw)
-        self._kstruct = K.KernelModel(*(b.ctypes.data for b in bufs))
+        self._kstruct = K.KernelModel(*(b.ctypes.data for b in bufs), *self._kernel_plant())
         self._kref = K.ctypes.byref(self._kstruct)
         self._kbound = (id(cp), cp.generation)
+
+    def _kernel_plant(self) -> tuple[int | None, int | None]:
+        """The kernel's plant and creep pointers: none for this model (a plant needle overrides it)."""
+        return None, None
 
     def _kernel_update(self) -> int:
         return self._kernel_call(self._kernel.update, self._kernel_pose)
@@ -557,6 +561,16 @@ class NeedleModel:
         try:
             if tissue_offset is not None:
                 self.tissue_offset = tissue_offset
+            if self._kernel is not None:
+                new = self._new_pose
+                new[:3] = p
+                new[3:] = R.reshape(9)
+                rc = self._kernel_call(self._kernel.peek, self._kernel_pose)
+                if rc == K.OK:
+                    return self._state_from_out()
+                if rc == K.E_NONFINITE:
+                    raise FloatingPointError("shape solve returned non-finite values")
+                # E_SURFACE / E_BELOW, returned before anything changed: the Python below raises the error
             self._z[self._sl["open_node"]] += self._tissue_offset - self._filled_offset
             self._fill(p, R, self.free_length(p, R), float(self._z[self._sl["open_start"]][0]))
             return self._evaluate()

@@ -16,7 +16,11 @@ has none of them):
   ``iterations`` times, each solve with the stiffnesses of the shape before, starting from the last update's.
   The open stations (the piece being cut, where the needle lies on its path) keep K_T.
 
-The mechanics run in Python (the compiled kernel knows only translations).
+The mechanics run in the compiled kernel (:mod:`mpc_needle.model.codegen.kernel`) where the functions have one,
+as the estimator's model's do: the placement, the creep of the rest path, the per-station stiffnesses and their
+fixed-point iterations are in C, and one update is one call.  The Python implementation here is the reference
+(``mechanics="python"``), tested against the kernel, and what runs with CasADi's VM.  The creep's own step
+(:meth:`PlantNeedle.relax`, every 0.1 s of a trial) stays in Python.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import math
 
 import numpy as np
 
+from ..model.codegen import kernel as K
 from ..model.needle_model import NeedleModel, ShapeState
 
 __all__ = ["PlantNeedle"]
@@ -36,7 +41,8 @@ class PlantNeedle(NeedleModel):
     Parameters
     ----------
     *args, **kwargs
-        As for :class:`~mpc_needle.model.needle_model.NeedleModel` (``mechanics`` is always ``"python"``).
+        As for :class:`~mpc_needle.model.needle_model.NeedleModel` (``mechanics="python"`` runs the reference
+        mechanics of this module instead of the kernel).
     cut_offset_m : float, optional
         The bevel's cutting offset, m (default: the needle's OD/2).
     stiffening_d0_m : float
@@ -50,20 +56,18 @@ class PlantNeedle(NeedleModel):
     def __init__(self, *args, cut_offset_m: float | None = None, stiffening_d0_m: float = 0.0,
                  iterations: int = 3, relaxation_time_s: float = 0.0, relaxed_fraction: float = 0.0,
                  **kwargs) -> None:
-        self._M = np.eye(3)
-        self._b = np.zeros(3)
-        self._Minv = np.eye(3)
-        self._creep = np.zeros((0, 3))
-        self._factors: np.ndarray | None = None
         self.d0 = float(stiffening_d0_m)
         self.iterations = int(iterations) if self.d0 > 0 else 1
         self.tau = float(relaxation_time_s)
         self.fraction = float(relaxed_fraction)
-        kwargs["mechanics"] = "python"
+        self._plant: np.ndarray | None = None  # the state the kernel shares (kernel.PLANT), made by reset()
+        self._creep = np.zeros((256, 3))  # creep per cut-path node (rest frame), as many rows as the path holds
         super().__init__(*args, **kwargs)
         if cut_offset_m is not None:
             self._offset_local = float(cut_offset_m) * self._bevel
             self._z[self._sl["cut_offset"]] = self._offset_local
+            i = K.CONSTANTS.index("offset_local_x")
+            self._constants[i:i + 3] = self._offset_local
             self.reset()
 
     # -------------------------------------------------------------- the field
@@ -77,10 +81,18 @@ class PlantNeedle(NeedleModel):
         b : array_like, shape (3,)
             Translation, m.
         """
-        self._M = np.asarray(M, float)
-        self._b = np.asarray(b, float)
-        self._Minv = np.linalg.inv(self._M)
+        self._M[:] = np.asarray(M, float)
+        self._b[:] = np.asarray(b, float)
+        self._Minv[:] = np.linalg.inv(self._M)
+        self._place_surface()
         self.tissue_offset = self._b + (self._M - np.eye(3)) @ self.surface_point  # the entry point's displacement
+
+    def _place_surface(self) -> None:
+        """The surface plane where the placement carries it (world point, unit normal), kept for the kernel."""
+        o = self._po
+        self._plant[o["surface"]:o["surface"] + 3] = self._to_world(self.surface_point)
+        normal = self._Minv.T @ self.surface_normal
+        self._plant[o["normal"]:o["normal"] + 3] = normal / np.linalg.norm(normal)
 
     def rest_point(self, world_m: np.ndarray) -> np.ndarray:
         """The rest-frame point (m) that the tissue has carried to ``world_m`` (m)."""
@@ -96,11 +108,12 @@ class PlantNeedle(NeedleModel):
         return rest @ self._M.T
 
     def _surface_plane(self) -> tuple[np.ndarray, np.ndarray]:
-        normal = self._Minv.T @ self.surface_normal
-        return self._to_world(self.surface_point), normal / np.linalg.norm(normal)
+        o = self._po
+        return self._plant[o["surface"]:o["surface"] + 3].copy(), self._plant[o["normal"]:o["normal"] + 3].copy()
 
     def _fill(self, p: np.ndarray, R: np.ndarray, L_free: float, l_open: float) -> None:
         super()._fill(p, R, L_free, l_open)
+        self._s_regular[:] = self._stations.s_regular.ravel()
         point, normal = self._surface_plane()
         self._z[self._sl["surface_point"]] = point
         self._z[self._sl["surface_normal"]] = normal
@@ -110,9 +123,49 @@ class PlantNeedle(NeedleModel):
 
     def reset(self, position: np.ndarray | None = None, rotation: np.ndarray | None = None):
         """As :meth:`NeedleModel.reset`, forgetting the creep and the springs' stiffening too."""
-        self._creep = np.zeros((0, 3))
-        self._factors = None
+        if self._plant is None:  # the first reset (the layout is known from here): at rest, x_world = x_rest
+            self._po = o = K.plant_offsets()
+            self._plant = np.zeros(K.plant_buffer_size(self.layout))
+            self._M = self._plant[o["m"]:o["m"] + 9].reshape(3, 3)
+            self._Minv = self._plant[o["minv"]:o["minv"] + 9].reshape(3, 3)
+            self._b = self._plant[o["b"]:o["b"] + 3]
+            self._M[:] = np.eye(3)
+            self._Minv[:] = np.eye(3)
+            n = self.layout.n_regular
+            self._factors = self._plant[o["factors"]:o["factors"] + n]
+            self._s_regular = self._plant[o["factors"] + n:o["factors"] + 2 * n]
+            self._plant[[o["d0"], o["iterations"], o["tau"], o["fraction"]]] = (self.d0, self.iterations, self.tau,
+                                                                                 self.fraction)
+            self._place_surface()
+        self._creep[:] = 0.0
+        self._plant[self._po["has_factors"]] = 0.0
         return super().reset(position, rotation)
+
+    @property
+    def regular_stations_m(self) -> np.ndarray:
+        """Arc lengths s (m, from the base) of the regular quadrature stations of the last solve, where the
+        springs' stiffnesses (``stiffness_regular`` of the inputs) apply; shape (n_regular,)."""
+        return self._s_regular.copy()
+
+    def _kernel_plant(self) -> tuple[int | None, int | None]:
+        self._creep_rows(self.cut_path.capacity)
+        return self._plant.ctypes.data, self._creep.ctypes.data
+
+    def _creep_rows(self, rows: int) -> None:
+        """Room for the creep of ``rows`` nodes (new nodes creep from zero)."""
+        if len(self._creep) < rows:
+            grown = np.zeros((max(rows, 2 * len(self._creep)), 3))
+            grown[:len(self._creep)] = self._creep
+            self._creep = grown
+            self._kbound = None  # the kernel holds the old rows: bind again before its next call
+
+    def points_for_offsets(self, s_m: np.ndarray, offsets_m: np.ndarray) -> np.ndarray:
+        """Not for the plant: its tissue moves by an affine field (:meth:`move_tissue`), not by translations."""
+        raise NotImplementedError("PlantNeedle: the tissue moves by move_tissue(M, b), not by translations")
+
+    def rollout_poses(self, poses: np.ndarray, offsets_m: np.ndarray | None = None):
+        """Not for the plant (see :meth:`points_for_offsets`)."""
+        raise NotImplementedError("PlantNeedle: the tissue moves by move_tissue(M, b), not by translations")
 
     # -------------------------------------------------------------- creep
     def _last_node(self) -> tuple[float, np.ndarray]:
@@ -122,8 +175,7 @@ class PlantNeedle(NeedleModel):
 
     def _creep_at_nodes(self) -> np.ndarray:
         k = self.cut_path.count
-        if len(self._creep) < k:
-            self._creep = np.vstack([self._creep, np.zeros((k - len(self._creep), 3))])
+        self._creep_rows(k)
         return self._creep[:k]
 
     def _rest_path(self, l_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -155,15 +207,17 @@ class PlantNeedle(NeedleModel):
             return super()._evaluate()
         sl = self._sl
         k_lin = self._z[sl["stiffness_regular"]].copy()
-        if self._factors is not None and len(self._factors) == len(k_lin):
+        has = self._po["has_factors"]
+        if self._plant[has]:
             self._z[sl["stiffness_regular"]] = k_lin * self._factors
         state = super()._evaluate()
-        s = np.clip(self._stations.s_regular.ravel(), 0.0, self.needle.length_m)
+        s = np.clip(self._s_regular, 0.0, self.needle.length_m)
         target = self._z[sl["cut_points"]].reshape(-1, 3)
         tan = _unit_rows(self._z[sl["cut_tangents"]].reshape(-1, 3))
         for _ in range(self.iterations - 1):
             d = _normal_part(self.basis.evaluate(state.control, s, self.needle.length_m) - target, tan)
-            self._factors = 1.0 + np.sum(d * d, axis=1) / self.d0 ** 2
+            self._factors[:] = 1.0 + np.sum(d * d, axis=1) / self.d0 ** 2
+            self._plant[has] = 1.0
             self._z[sl["stiffness_regular"]] = k_lin * self._factors
             state = super()._evaluate()
         return state

@@ -50,9 +50,13 @@ class TissueField:
 
     def phase(self, t_s: float) -> float:
         """φ(t) = |a(t)| / max |a| at time ``t_s`` (s): in [0, 1], 0 for still tissue."""
+        return self._phase_of(self.profile.at(t_s))
+
+    def _phase_of(self, a: np.ndarray) -> float:
+        """φ of the lateral translation ``a`` (m)."""
         if self._amax <= 0.0:
             return 0.0
-        return float(np.linalg.norm(self.profile.at(t_s))) / self._amax
+        return float(np.linalg.norm(a)) / self._amax
 
     def affine(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """The map x' = M x + b at time ``t_s`` (s).
@@ -65,7 +69,7 @@ class TissueField:
             Translation, m.
         """
         a = self.profile.at(t_s)
-        phi = self.phase(t_s)
+        phi = self._phase_of(a)
         R = exp_so3(self.rot_n * phi * self.n) @ exp_so3(self.rot_l * phi * self.lateral_axis)
         M = R + self.g * np.outer(a, self.n)
         b = self.s0 - R @ self.s0 + a + self.axial * phi * self.n - self.g * a * (self.n @ self.s0)

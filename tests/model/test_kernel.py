@@ -122,6 +122,34 @@ def test_invalid_poses_raise_the_same_errors(chiba, gelatin, chiba_functions):
     _assert_same(a, b, "after the errors")
 
 
+def test_peeks_agree_and_change_nothing(chiba, gelatin, chiba_functions):
+    """peek (the stretch guard's look-ahead and the stretch Jacobian) in the kernel against the Python, mid-cut
+    and after a finished cut, with and without a tissue translation; errors as the Python words them."""
+    from mpc_needle.errors import ParameterError
+
+    a, b = _pair(chiba, gelatin, chiba_functions)
+    rng = np.random.default_rng(3)
+    for steps in ("insert:0.06,shift-x:0.0005,insert:0.0005", "insert:0.0004"):
+        for m in (a, b):
+            run_steps(m, steps)
+        before = a.inputs
+        for _ in range(20):
+            p = a.position + rng.normal(0, 3e-4, 3)
+            R = exp_so3(rng.normal(0, 2e-3, 3)) @ a.rotation
+            off = rng.normal(0, 1e-3, 3) * [1, 1, 0] if rng.uniform() < 0.5 else None
+            sa, sb = a.peek(p, R, tissue_offset=off), b.peek(p, R, tissue_offset=off)
+            for name in ("control", "tip", "tip_direction", "cut_point"):
+                np.testing.assert_allclose(getattr(sa, name), getattr(sb, name), rtol=1e-12, atol=1e-15)
+        np.testing.assert_array_equal(a.inputs, before)  # the model is unchanged
+        _assert_same(a, b, f"after peeks ({steps})")
+    with pytest.raises(ParameterError) as ea:
+        a.peek(a.position + [0, 0, 0.2], a.rotation)
+    with pytest.raises(ParameterError) as eb:
+        b.peek(b.position + [0, 0, 0.2], b.rotation)
+    assert str(ea.value) == str(eb.value)
+    _assert_same(a, b, "after the errors")
+
+
 def test_points_for_offsets_agree(chiba, gelatin, chiba_functions):
     """The UKF's measurement function over all sigma points in one call, against the Python loop."""
     a, b = _pair(chiba, gelatin, chiba_functions)

@@ -25,7 +25,7 @@ def test_a_split_quadrature_gives_the_exact_two_layer_solution(boundary_m):
     exact = tip_deflection(needle.bending_stiffness_nm2, needle.length_m, needle.length_m - depth, boundary_m,
                            2000.0, 8000.0, delta)
     errors = []
-    for splits in (1, 0):
+    for splits in (2, 0):  # two splits, the second unused: the phantom's plant layout (compiled by compare)
         m = NeedleModel(needle, tissue, PLANT, layer_splits=splits)
         p0, R = m.initial_pose()
         for k in range(1, 81):
@@ -43,12 +43,15 @@ def test_unused_splits_change_nothing():
     needle = load_needle("chiba-22g")
     tissue = TissueParams.uniform(3202.0)
     shapes = []
-    for splits in (0, 2):
-        m = NeedleModel(needle, tissue, PLANT, layer_splits=splits)
+    for splits, mechanics in ((0, "auto"), (2, "auto"), (2, "python")):
+        m = NeedleModel(needle, tissue, PLANT, layer_splits=splits, mechanics=mechanics)
         p0, R = m.initial_pose()
         for k in range(1, 41):
             m.update(p0 + 0.04 * k / 40 * R[:, 2] + [0.0, 5e-5 * k, 0.0], R)
         shapes.append(m.state.control)
-    assert m.functions.kernel is None  # a split layout runs the Python mechanics
     # the sums of the unsplit rule reordered by the extra zero terms: 1e-12 m on a 0.1 m needle
     assert abs(shapes[0] - shapes[1]).max() < 1e-12
+    # a split layout's compiled kernel does the Python mechanics' operations in their order (kernel.py): the
+    # same shape to 1e-15 m (rounding of the last bit, were an operation to differ)
+    assert m.functions.kernel is not None
+    assert abs(shapes[1] - shapes[2]).max() < 1e-15

@@ -131,7 +131,7 @@ def test_the_creep_reaches_its_fixed_point_and_relieves_the_tissue(chiba, gelati
 
 def _station_offsets(model):
     z, sl = model._z, model._sl
-    s = model._stations.s_regular.ravel()
+    s = model.regular_stations_m
     x = model.basis.evaluate(model.state.control, np.clip(s, 0.0, model.needle.length_m), model.needle.length_m)
     target = z[sl["cut_points"]].reshape(-1, 3)
     tan = z[sl["cut_tangents"]].reshape(-1, 3)

@@ -291,6 +291,7 @@ class Kernel:
     library: ctypes.CDLL
     update: Callable
     refresh: Callable
+    peek: Callable
     tip_jacobian: Callable
     controls: Callable
     rollout: Callable
@@ -302,6 +303,7 @@ class Kernel:
 _KERNEL_ARGS = {
     "update": [ctypes.c_void_p, ctypes.c_void_p],
     "refresh": [ctypes.c_void_p],
+    "peek": [ctypes.c_void_p, ctypes.c_void_p],
     "tip_jacobian": [ctypes.c_void_p],
     "controls": [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p,
                  ctypes.c_void_p],
@@ -311,10 +313,7 @@ _KERNEL_ARGS = {
 
 
 def _kernel(lib: Path, layout: ShapeLayout) -> Kernel | None:
-    """The kernel of a built library (AttributeError/OSError if the library does not hold it); None for a layout
-    with layer splits, which has none."""
-    if layout.layer_splits:
-        return None
+    """The kernel of a built library (AttributeError/OSError if the library does not hold it)."""
     key = layout.key()
     dll = ctypes.CDLL(str(lib))
     work = getattr(dll, f"shape_{key}_work")
@@ -486,9 +485,8 @@ def _build(entry: Path, layout: ShapeLayout, compiler: str) -> None:
             gen.add(funs["shape"])
             gen.add(funs["tip_jacobian"])
             gen.generate(str(tmp) + os.sep)
-            if not layout.layer_splits:  # the kernel's mechanics know no layer splits: those run in Python
-                with src.open("a") as fh:  # the model's update mechanics, calling the generated solve
-                    fh.write(kernel_source(layout))
+            with src.open("a") as fh:  # the model's update mechanics, calling the generated solve
+                fh.write(kernel_source(layout))
         except RuntimeError as exc:
             raise _BuildFailed(f"CasADi's code generator failed: {str(exc).strip()[-300:]}") from exc
         try:

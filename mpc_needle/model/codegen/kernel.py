@@ -13,8 +13,13 @@ from Python into C, which calls the generated solve directly.
 The C follows the Python implementation of
 :class:`~mpc_needle.model.needle_model.NeedleModel` operation by operation (the
 same floating-point operations in the same order), and is tested against it on
-recorded pose sequences.  The Python implementation stays the reference, and
-is what runs when no compiler is available (CasADi's VM).
+recorded pose sequences.  With a plant buffer (``plant``, ``creep``: :data:`PLANT`)
+it runs the mechanics of :class:`~mpc_needle.sim.plant_needle.PlantNeedle` instead:
+the affine placement of the rest frame, the creep of the rest path and the
+stiffening springs' fixed-point solves (tested against that class's Python, to
+a stated tolerance: numpy's small matrix products there may sum in another order).
+The Python implementation stays the reference, and is what runs when no
+compiler is available (CasADi's VM).
 
 Entry points (all take a :class:`KernelModel` of pointers into the model's own
 numpy buffers, see :data:`SCALARS` and :data:`CONSTANTS`):
@@ -22,6 +27,8 @@ numpy buffers, see :data:`SCALARS` and :data:`CONSTANTS`):
 * ``mpcn_update(model, pose)`` -- validate the pose, move the base there
   (subdividing a large advance with a fixed rotation), solve;
 * ``mpcn_refresh(model)`` -- solve again at the present pose (no cut);
+* ``mpcn_peek(model, pose)`` -- the shape at another base pose, nothing cut (the caller saves and restores
+  the inputs and outputs);
 * ``mpcn_controls(model, offsets, m, controls, ...)`` -- the solved control
   points for several tissue translations (the UKF's measurement function
   over all sigma points at once);
@@ -42,8 +49,10 @@ import numpy as np
 
 from .layout import ShapeLayout
 from .quadrature import gauss_legendre
+from .spline_basis import spline_basis
 
-__all__ = ["kernel_source", "KernelModel", "SCALARS", "CONSTANTS", "OK", "E_POSE", "E_SURFACE", "E_BELOW",
+__all__ = ["kernel_source", "KernelModel", "SCALARS", "CONSTANTS", "PLANT", "plant_offsets", "plant_buffer_size",
+           "OK", "E_POSE", "E_SURFACE", "E_BELOW",
            "E_OPEN", "E_NONFINITE", "E_CAPACITY", "E_ROTATION", "E_JACOBIAN"]
 
 OK = 0
@@ -80,7 +89,31 @@ class KernelModel(ctypes.Structure):
                 ("pose", ctypes.c_void_p), ("scalars", ctypes.c_void_p), ("constants", ctypes.c_void_p),
                 ("cut_l", ctypes.c_void_p), ("cut_p", ctypes.c_void_p), ("cut_slope", ctypes.c_void_p),
                 ("layer_bounds", ctypes.c_void_p), ("layer_k", ctypes.c_void_p), ("w", ctypes.c_void_p),
-                ("iw", ctypes.c_void_p)]
+                ("iw", ctypes.c_void_p), ("plant", ctypes.c_void_p), ("creep", ctypes.c_void_p)]
+
+
+#: Layout of a plant needle's buffer (``PlantNeedle``'s, :mod:`mpc_needle.sim.plant_needle`; NULL for the
+#: estimator's model): the affine placement x_world = M x_rest + b (M and its inverse row-major), the surface
+#: plane in the world, the stiffening (d₀, solves per update, whether factors are held), the relaxation (τ, f),
+#: then per regular station the stiffening factors and the arc lengths s of the last fill.
+PLANT = (("m", 9), ("minv", 9), ("b", 3), ("surface", 3), ("normal", 3), ("d0", 1), ("iterations", 1),
+         ("has_factors", 1), ("tau", 1), ("fraction", 1))
+
+
+def plant_offsets() -> dict[str, int]:
+    """Name -> first index in a plant buffer of the fields of :data:`PLANT` (``factors`` and ``s_regular``
+    follow, one value per regular station each)."""
+    out, i = {}, 0
+    for name, size in PLANT:
+        out[name] = i
+        i += size
+    out["factors"] = i
+    return out
+
+
+def plant_buffer_size(layout: ShapeLayout) -> int:
+    """Length of a plant buffer for ``layout``: the fields of :data:`PLANT`, then two per regular station."""
+    return plant_offsets()["factors"] + 2 * layout.n_regular
 
 
 def _array(name: str, values: np.ndarray) -> str:
@@ -94,10 +127,14 @@ def kernel_source(layout: ShapeLayout) -> str:
     zi, zo = layout.inputs, layout.outputs
     xr, _ = gauss_legendre(layout.regular_points)
     xo, _ = gauss_legendre(layout.open_points)
+    basis = spline_basis(layout.segments, layout.order)
+    po = plant_offsets()
     defines = {
         "NSEG": layout.segments, "NOPEN": layout.open_segments, "QREG": layout.regular_points,
         "QOPEN": layout.open_points, "NREG": layout.n_regular, "NOPENPTS": layout.n_open, "NCTRL": layout.size,
         "ORDER": layout.order, "ZSIZE": layout.input_size, "OSIZE": layout.output_size,
+        "SPLITS": layout.layer_splits, "RSTAT": layout.regular_stations,
+        **{f"P_{k.upper()}": v for k, v in po.items()}, "P_SREG": po["factors"] + layout.n_regular,
         **{f"Z_{k.upper()}": s.start for k, s in zi.items()}, **{f"O_{k.upper()}": s.start for k, s in zo.items()},
         **{f"S_{k.upper()}": i for i, k in enumerate(SCALARS)},
         **{f"K_{k.upper()}": i for i, k in enumerate(CONSTANTS)},
@@ -105,7 +142,10 @@ def kernel_source(layout: ShapeLayout) -> str:
         "E_CAPACITY": E_CAPACITY, "E_ROTATION": E_ROTATION, "E_JACOBIAN": E_JACOBIAN,
     }
     head = "\n".join(f"#define MPCN_{k} {v}" for k, v in defines.items())
-    consts = "\n".join([_array("mpcn_xreg", xr), _array("mpcn_xopen", xo)])
+    consts = "\n".join([_array("mpcn_xreg", xr), _array("mpcn_xopen", xo),
+                        _array("mpcn_blocal", basis.local.ravel()),
+                        f"static const int mpcn_bstart[{layout.segments}] = "
+                        f"{{{', '.join(str(int(v)) for v in basis.start)}}};"])
     return _TEMPLATE.replace("@DEFINES@", head).replace("@CONSTS@", consts).replace("@KEY@", key)
 
 
@@ -122,6 +162,7 @@ _TEMPLATE = r"""
 typedef struct {
   casadi_real *z, *out, *jac, *pose, *sc, *k, *cut_l, *cut_p, *cut_slope, *layer_bounds, *layer_k, *w;
   casadi_int *iw;
+  casadi_real *plant, *creep; /* a plant needle's placement, stiffening and creep (PlantNeedle); NULL otherwise */
 } mpcn_model;
 
 typedef int (*mpcn_generated)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
@@ -149,15 +190,76 @@ static casadi_real mpcn_dot(const casadi_real* a, const casadi_real* b) {
   return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
 }
 
+/* a rest-frame point in the world: x + offset, or the plant's M x + b */
+static void mpcn_to_world(const mpcn_model* m, const casadi_real* x, casadi_real* out) {
+  if (m->plant) {
+    mpcn_rv(m->plant + MPCN_P_M, x, out);
+    for (int i = 0; i < 3; ++i) out[i] += m->plant[MPCN_P_B + i];
+  } else {
+    for (int i = 0; i < 3; ++i) out[i] = x[i] + m->sc[MPCN_S_OFFSET_X + i];
+  }
+}
+
+/* a world point in the rest frame: x - offset, or the plant's M^-1 (x - b) */
+static void mpcn_to_rest(const mpcn_model* m, const casadi_real* x, casadi_real* out) {
+  if (m->plant) {
+    casadi_real d[3];
+    for (int i = 0; i < 3; ++i) d[i] = x[i] - m->plant[MPCN_P_B + i];
+    mpcn_rv(m->plant + MPCN_P_MINV, d, out);
+  } else {
+    for (int i = 0; i < 3; ++i) out[i] = x[i] - m->sc[MPCN_S_OFFSET_X + i];
+  }
+}
+
+/* the last frozen node (rest frame), with the plant's creep */
+static void mpcn_last_node(const mpcn_model* m, long count, casadi_real* out) {
+  if (m->plant) for (int i = 0; i < 3; ++i) out[i] = m->cut_p[3 * (count - 1) + i] + m->creep[3 * (count - 1) + i];
+  else for (int i = 0; i < 3; ++i) out[i] = m->cut_p[3 * (count - 1) + i];
+}
+
+/* the needle spline at arc length s (m) from the control points (NCTRL x 3): SplineBasis.evaluate */
+static void mpcn_spline_point(const casadi_real* control, casadi_real s, casadi_real L, casadi_real* out) {
+  casadi_real h = L / MPCN_NSEG;
+  casadi_real x = fmin(fmax(s / h, 0.0), (casadi_real) MPCN_NSEG);
+  int seg = (int) floor(x);
+  if (seg > MPCN_NSEG - 1) seg = MPCN_NSEG - 1;
+  casadi_real u = x - (casadi_real) seg;
+  casadi_real mono[MPCN_ORDER + 1], w[MPCN_ORDER + 1];
+  for (int p = 0; p <= MPCN_ORDER; ++p) mono[p] = p == 0 ? 1.0 : (p == 1 ? u : (p == 2 ? u * u : pow(u, p)));
+  const casadi_real* local = mpcn_blocal + seg * (MPCN_ORDER + 1) * (MPCN_ORDER + 1);
+  for (int j = 0; j <= MPCN_ORDER; ++j) {
+    casadi_real acc = mono[0] * local[j];
+    for (int p = 1; p <= MPCN_ORDER; ++p) acc += mono[p] * local[p * (MPCN_ORDER + 1) + j];
+    w[j] = acc;
+  }
+  const casadi_real* c = control + 3 * mpcn_bstart[seg];
+  for (int i = 0; i < 3; ++i) {
+    casadi_real acc = w[0] * c[i];
+    for (int j = 1; j <= MPCN_ORDER; ++j) acc += w[j] * c[3 * j + i];
+    out[i] = acc;
+  }
+}
+
+/* d minus its part along the unit (or zero) vector of v: PlantNeedle's _normal_part of _unit_rows */
+static void mpcn_normal_part(const casadi_real* d, const casadi_real* v, casadi_real* out) {
+  casadi_real n = sqrt(mpcn_dot(v, v)), u[3];
+  n = fmax(n, 1e-12);
+  for (int i = 0; i < 3; ++i) u[i] = v[i] / n;
+  casadi_real a = mpcn_dot(d, u);
+  for (int i = 0; i < 3; ++i) out[i] = d[i] - a * u[i];
+}
+
 /* L_free (clamped) of a pose; 0 or an error code */
 static int mpcn_free_length(mpcn_model* m, const casadi_real* p, const casadi_real* R, casadi_real* lf) {
   const casadi_real* k = m->k;
   casadi_real d[3] = {R[2], R[5], R[8]};
-  casadi_real cosv = mpcn_dot(k + MPCN_K_NORMAL_X, d);
+  const casadi_real* normal = m->plant ? m->plant + MPCN_P_NORMAL : k + MPCN_K_NORMAL_X;
+  casadi_real cosv = mpcn_dot(normal, d);
   if (!(cosv > 1e-3)) return MPCN_E_SURFACE;
   casadi_real q[3];
-  for (int i = 0; i < 3; ++i) q[i] = (k[MPCN_K_SURFACE_X + i] + m->sc[MPCN_S_OFFSET_X + i]) - p[i];
-  casadi_real lam = mpcn_dot(k + MPCN_K_NORMAL_X, q) / cosv;
+  if (m->plant) for (int i = 0; i < 3; ++i) q[i] = m->plant[MPCN_P_SURFACE + i] - p[i];
+  else for (int i = 0; i < 3; ++i) q[i] = (k[MPCN_K_SURFACE_X + i] + m->sc[MPCN_S_OFFSET_X + i]) - p[i];
+  casadi_real lam = mpcn_dot(normal, q) / cosv;
   if (lam < -1e-12) return MPCN_E_BELOW;
   casadi_real L = k[MPCN_K_LENGTH];
   *lf = fmin(fmax(lam, 0.0), L);
@@ -211,6 +313,45 @@ static void mpcn_sample(mpcn_model* m, casadi_real l, casadi_real* pt, casadi_re
     tan[i] = m->cut_slope[3 * j + i];
     pt[i] = m->cut_p[3 * j + i] + tan[i] * dl;
   }
+  if (m->plant && m->plant[MPCN_P_TAU] > 0.0) { /* PlantNeedle._rest_path: the creep, linear between nodes */
+    const casadi_real* q = m->creep;
+    casadi_real span = ls[j + 1] - ls[j];
+    casadi_real t = fmin(fmax(dl, 0.0), span);
+    casadi_real inside = (l >= ls[0] && l <= ls[k - 1]) ? 1.0 : 0.0;
+    for (int i = 0; i < 3; ++i) {
+      casadi_real slope = (q[3 * (j + 1) + i] - q[3 * j + i]) / span;
+      pt[i] = (pt[i] + q[3 * j + i]) + slope * t;
+      tan[i] = tan[i] + slope * inside;
+    }
+  }
+}
+
+/* one regular station of NeedleModel._fill at arc length st (m): the rest cut path there in the world, its
+ * slope and K_T; ``entry`` is the entry point (rest frame) when nothing is cut yet */
+static void mpcn_fill_station(mpcn_model* m, int idx, casadi_real st, casadi_real Lf, long count,
+                              const casadi_real* entry) {
+  casadi_real* z = m->z;
+  casadi_real l = st - Lf;
+  casadi_real pt[3], tan[3];
+  if (count) mpcn_sample(m, l, pt, tan);
+  else for (int i = 0; i < 3; ++i) { pt[i] = entry[i]; tan[i] = 0.0; }
+  if (m->plant) {
+    casadi_real w[3], tw[3];
+    mpcn_to_world(m, pt, w);
+    mpcn_rv(m->plant + MPCN_P_M, tan, tw);
+    for (int i = 0; i < 3; ++i) {
+      z[MPCN_Z_CUT_POINTS + 3 * idx + i] = w[i];
+      z[MPCN_Z_CUT_TANGENTS + 3 * idx + i] = tw[i];
+    }
+    m->plant[MPCN_P_SREG + idx] = st;
+  } else {
+    const casadi_real* off = m->sc + MPCN_S_OFFSET_X;
+    for (int i = 0; i < 3; ++i) {
+      z[MPCN_Z_CUT_POINTS + 3 * idx + i] = pt[i] + off[i];
+      z[MPCN_Z_CUT_TANGENTS + 3 * idx + i] = tan[i];
+    }
+  }
+  z[MPCN_Z_STIFFNESS_REGULAR + idx] = mpcn_stiffness(m, l);
 }
 
 /* NeedleModel._fill: the pose and the pose-dependent samples of the cut path into z */
@@ -225,9 +366,10 @@ static void mpcn_fill(mpcn_model* m, const casadi_real* p, const casadi_real* R,
   long count = (long) m->sc[MPCN_S_CUT_COUNT];
   casadi_real entry[3];
   if (count == 0) {
-    casadi_real ro[3];
+    casadi_real ro[3], e[3];
     mpcn_rv(R, k + MPCN_K_OFFSET_LOCAL_X, ro);
-    for (int i = 0; i < 3; ++i) entry[i] = ((p[i] + Lf * R[3 * i + 2]) + ro[i]) - off[i];
+    for (int i = 0; i < 3; ++i) e[i] = (p[i] + Lf * R[3 * i + 2]) + ro[i];
+    mpcn_to_rest(m, e, entry);
   }
   casadi_real split[MPCN_NSEG];
   for (int s = 0; s < MPCN_NSEG; ++s) {
@@ -235,19 +377,22 @@ static void mpcn_fill(mpcn_model* m, const casadi_real* p, const casadi_real* R,
     casadi_real lo = fmin(fmax(Lf, s_lo), s_hi);
     casadi_real sp = fmin(fmax(Lf + l_open, lo), s_hi);
     split[s] = sp;
-    casadi_real span = sp - lo;
-    for (int q = 0; q < MPCN_QREG; ++q) {
-      int idx = s * MPCN_QREG + q;
-      casadi_real l = (lo + span * mpcn_xreg[q]) - Lf;
-      casadi_real pt[3], tan[3];
-      if (count) mpcn_sample(m, l, pt, tan);
-      else for (int i = 0; i < 3; ++i) { pt[i] = entry[i]; tan[i] = 0.0; }
-      for (int i = 0; i < 3; ++i) {
-        z[MPCN_Z_CUT_POINTS + 3 * idx + i] = pt[i] + off[i];
-        z[MPCN_Z_CUT_TANGENTS + 3 * idx + i] = tan[i];
-      }
-      z[MPCN_Z_STIFFNESS_REGULAR + idx] = mpcn_stiffness(m, l);
+#if MPCN_SPLITS
+    /* quadrature.stations with layer boundaries: the regular piece in parts, each with the regular rule */
+    casadi_real edge[MPCN_SPLITS + 2];
+    edge[0] = lo;
+    for (int b = 0; b < MPCN_SPLITS; ++b) edge[b + 1] = fmin(fmax(Lf + z[MPCN_Z_LAYER_BOUNDARIES + b], lo), sp);
+    edge[MPCN_SPLITS + 1] = sp;
+    for (int part = 0; part <= MPCN_SPLITS; ++part) {
+      casadi_real a = edge[part], span = edge[part + 1] - a;
+      for (int q = 0; q < MPCN_QREG; ++q)
+        mpcn_fill_station(m, s * MPCN_RSTAT + part * MPCN_QREG + q, a + span * mpcn_xreg[q], Lf, count, entry);
     }
+#else
+    casadi_real span = sp - lo;
+    for (int q = 0; q < MPCN_QREG; ++q)
+      mpcn_fill_station(m, s * MPCN_QREG + q, lo + span * mpcn_xreg[q], Lf, count, entry);
+#endif
   }
   for (int s = MPCN_NSEG - MPCN_NOPEN; s < MPCN_NSEG; ++s) {
     casadi_real lo_o = split[s], s_hi = (casadi_real) (s + 1) * h;
@@ -257,6 +402,11 @@ static void mpcn_fill(mpcn_model* m, const casadi_real* p, const casadi_real* R,
       z[MPCN_Z_STIFFNESS_OPEN + idx] = mpcn_stiffness(m, (lo_o + span_o * mpcn_xopen[q]) - Lf);
     }
   }
+  if (m->plant) /* PlantNeedle._fill: the surface plane where the tissue has carried it */
+    for (int i = 0; i < 3; ++i) {
+      z[MPCN_Z_SURFACE_POINT + i] = m->plant[MPCN_P_SURFACE + i];
+      z[MPCN_Z_SURFACE_NORMAL + i] = m->plant[MPCN_P_NORMAL + i];
+    }
   for (int i = 0; i < 3; ++i) m->sc[MPCN_S_FILLED_X + i] = off[i];
 }
 
@@ -276,6 +426,36 @@ static int mpcn_append(mpcn_model* m, casadi_real l, const casadi_real* pt) {
   return 0;
 }
 
+/* NeedleModel._evaluate, and PlantNeedle's with the stiffening springs K(d) = K_T (1 + (d/d0)^2): each solve
+ * with the stiffnesses of the shape before, the first with the factors of the last update */
+static int mpcn_evaluate(mpcn_model* m) {
+  casadi_real* P = m->plant;
+  if (!P || !(P[MPCN_P_D0] > 0.0)) return mpcn_shape(m);
+  casadi_real* z = m->z;
+  casadi_real* factors = P + MPCN_P_FACTORS;
+  casadi_real k_lin[MPCN_NREG];
+  memcpy(k_lin, z + MPCN_Z_STIFFNESS_REGULAR, MPCN_NREG * sizeof(casadi_real));
+  if (P[MPCN_P_HAS_FACTORS] != 0.0)
+    for (int i = 0; i < MPCN_NREG; ++i) z[MPCN_Z_STIFFNESS_REGULAR + i] = k_lin[i] * factors[i];
+  int rc = mpcn_shape(m);
+  if (rc) return rc;
+  casadi_real L = m->k[MPCN_K_LENGTH], d0 = P[MPCN_P_D0];
+  long iterations = (long) P[MPCN_P_ITERATIONS];
+  for (long it = 1; it < iterations; ++it) {
+    for (int i = 0; i < MPCN_NREG; ++i) {
+      casadi_real x[3], d[3], dn[3];
+      mpcn_spline_point(m->out + MPCN_O_CONTROL, fmin(fmax(P[MPCN_P_SREG + i], 0.0), L), L, x);
+      for (int c = 0; c < 3; ++c) d[c] = x[c] - z[MPCN_Z_CUT_POINTS + 3 * i + c];
+      mpcn_normal_part(d, z + MPCN_Z_CUT_TANGENTS + 3 * i, dn);
+      factors[i] = 1.0 + mpcn_dot(dn, dn) / (d0 * d0);
+      z[MPCN_Z_STIFFNESS_REGULAR + i] = k_lin[i] * factors[i];
+    }
+    P[MPCN_P_HAS_FACTORS] = 1.0;
+    if ((rc = mpcn_shape(m))) return rc;
+  }
+  return 0;
+}
+
 /* NeedleModel._solve at the model's present pose */
 static int mpcn_solve(mpcn_model* m, casadi_real Lf) {
   const casadi_real* k = m->k;
@@ -289,10 +469,11 @@ static int mpcn_solve(mpcn_model* m, casadi_real Lf) {
   int rc;
   long count = (long) sc[MPCN_S_CUT_COUNT];
   if (count == 0 && Lins > tol) {
-    casadi_real ro[3], e[3];
+    casadi_real ro[3], e[3], er[3];
     mpcn_rv(R, k + MPCN_K_OFFSET_LOCAL_X, ro);
-    for (int i = 0; i < 3; ++i) e[i] = ((p[i] + Lf * R[3 * i + 2]) + ro[i]) - off[i];
-    if ((rc = mpcn_append(m, 0.0, e))) return rc;
+    for (int i = 0; i < 3; ++i) e[i] = (p[i] + Lf * R[3 * i + 2]) + ro[i];
+    mpcn_to_rest(m, e, er);
+    if ((rc = mpcn_append(m, 0.0, er))) return rc;
     count = 1;
   }
   casadi_real l_end = sc[MPCN_S_PENDING] != 0.0 ? sc[MPCN_S_PENDING_L]
@@ -307,7 +488,9 @@ static int mpcn_solve(mpcn_model* m, casadi_real Lf) {
   if (advancing) {
     l_open = m->cut_l[count - 1];
     if (Lf + l_open < k[MPCN_K_OPEN_FROM] - 1e-12) return MPCN_E_OPEN;
-    for (int i = 0; i < 3; ++i) z[MPCN_Z_OPEN_NODE + i] = m->cut_p[3 * (count - 1) + i] + off[i];
+    casadi_real node[3];
+    mpcn_last_node(m, count, node);
+    mpcn_to_world(m, node, z + MPCN_Z_OPEN_NODE);
   } else {
     l_open = L + 1.0;
     for (int i = 0; i < 3; ++i) z[MPCN_Z_OPEN_NODE + i] = 0.0;
@@ -315,13 +498,11 @@ static int mpcn_solve(mpcn_model* m, casadi_real Lf) {
   z[MPCN_Z_OPEN_START] = l_open;
   mpcn_fill(m, p, R, Lf, l_open);
   sc[MPCN_S_END_CORRECTED] = 0.0;
-  if ((rc = mpcn_shape(m))) return rc;
+  if ((rc = mpcn_evaluate(m))) return rc;
   if (advancing) { /* NeedleModel._grow */
     casadi_real node[3], cut[3];
-    for (int i = 0; i < 3; ++i) {
-      node[i] = m->cut_p[3 * (count - 1) + i];
-      cut[i] = m->out[MPCN_O_CUT_POINT + i] - off[i];
-    }
+    mpcn_last_node(m, count, node);
+    mpcn_to_rest(m, m->out + MPCN_O_CUT_POINT, cut);
     casadi_real l_tip = Lins, ht = k[MPCN_K_CUT_SEGMENT];
     for (;;) {
       long c = (long) sc[MPCN_S_CUT_COUNT];
@@ -396,7 +577,19 @@ CASADI_SYMBOL_EXPORT int mpcn_refresh_@KEY@(mpcn_model* m) {
   if (count >= 2) for (int i = 0; i < 3; ++i) m->cut_slope[3 * (count - 1) + i] = m->cut_slope[3 * (count - 2) + i];
   else if (count == 1) for (int i = 0; i < 3; ++i) m->cut_slope[i] = 0.0;
   if (rc) return rc;
-  return mpcn_shape(m);
+  return mpcn_evaluate(m);
+}
+
+/* NeedleModel.peek after its Python part (the pose checked, the tissue placed, z and out saved): the shape at
+ * another base pose, with the cut path and open piece of the present state; the caller restores z and out */
+CASADI_SYMBOL_EXPORT int mpcn_peek_@KEY@(mpcn_model* m, const casadi_real* pose) {
+  int rc;
+  casadi_real Lf;
+  if ((rc = mpcn_free_length(m, pose, pose + 3, &Lf))) return rc; /* before anything is changed */
+  casadi_real* z = m->z;
+  for (int i = 0; i < 3; ++i) z[MPCN_Z_OPEN_NODE + i] += m->sc[MPCN_S_OFFSET_X + i] - m->sc[MPCN_S_FILLED_X + i];
+  mpcn_fill(m, pose, pose + 3, Lf, z[MPCN_Z_OPEN_START]);
+  return mpcn_evaluate(m);
 }
 
 /* the generated tip Jacobian at the present inputs, checked finite */

@@ -55,11 +55,8 @@ class SplineBasis:
 
     def monomials(self, u: np.ndarray, derivative: int = 0) -> np.ndarray:
         """Monomial row vectors [1, u, ..., u^r] (or their derivative) at local u in [0, 1]."""
-        u = np.asarray(u, dtype=float)
-        out = np.zeros(u.shape + (self.order + 1,))
-        for p, coef in _derivative_factors(self.order, derivative):
-            out[..., p] = coef * u ** (p - derivative)
-        return out
+        exponents, coefs = _power_rows(self.order, derivative)
+        return coefs * np.asarray(u, dtype=float)[..., None] ** exponents
 
     def evaluate(self, control: np.ndarray, s: np.ndarray, length_m: float, derivative: int = 0) -> np.ndarray:
         """Evaluate the spline (or a derivative with respect to s) at arc lengths s.
@@ -95,7 +92,7 @@ class SplineBasis:
     def _weights(self, s: np.ndarray, length_m: float, derivative: int) -> tuple[np.ndarray, np.ndarray, float]:
         h = length_m / self.segments
         x = np.clip(np.asarray(s, dtype=float) / h, 0.0, self.segments)
-        seg = np.minimum(np.floor(x).astype(int), self.segments - 1)
+        seg = np.minimum(x.astype(np.intp), self.segments - 1)  # x >= 0: truncation is the floor
         mono = self.monomials(x - seg, derivative)                  # (k, r+1)
         return seg, (mono[:, None, :] @ self.local[seg])[:, 0, :], h
 
@@ -104,6 +101,19 @@ class SplineBasis:
 def _derivative_factors(order: int, derivative: int) -> tuple[tuple[int, float], ...]:
     """(p, p! / (p - d)!) for the powers p >= d of the monomials u^p differentiated d times."""
     return tuple((p, float(math.prod(range(p - derivative + 1, p + 1)))) for p in range(derivative, order + 1))
+
+
+@lru_cache(maxsize=None)
+def _power_rows(order: int, derivative: int) -> tuple[np.ndarray, np.ndarray]:
+    """The exponents p - d (0 where p < d) and factors p! / (p - d)! (0 where p < d) of the monomials u^p
+    differentiated d times, p = 0..r, as rows (read-only): the monomial row is ``factors * u ** exponents``."""
+    exponents = np.zeros(order + 1, dtype=np.intp)
+    factors = np.zeros(order + 1)
+    for p, coef in _derivative_factors(order, derivative):
+        exponents[p], factors[p] = p - derivative, coef
+    for arr in (exponents, factors):
+        arr.flags.writeable = False
+    return exponents, factors
 
 
 class _Offsets(dict):

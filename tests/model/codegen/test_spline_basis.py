@@ -25,3 +25,24 @@ def test_continuity_and_clamping(n, r):
     # partition of unity: constant control points give a constant curve
     ones = np.ones((b.size, 3))
     assert np.allclose(b.evaluate(ones, np.linspace(0, L, 50), L), 1.0, atol=1e-13)
+
+
+@pytest.mark.parametrize("n, r", [(4, 3), (26, 5), (7, 4)])
+def test_evaluation_matches_scipys_bspline(n, r):
+    """Values and s-derivatives 1-3 against scipy's BSpline (de Boor's recursion, another algorithm) on the same
+    clamped knots: 1e-12 relative to the largest value of each derivative (control points O(1), both sides
+    accurate to a few ulps times the polynomial order), also at the breaks and both ends."""
+    from scipy.interpolate import BSpline
+
+    from mpc_needle.model.codegen.spline_basis import knot_vector
+
+    b = spline_basis(n, r)
+    rng = np.random.default_rng(1)
+    C = rng.normal(size=(b.size, 3))
+    L = 0.13
+    h = L / n
+    s = np.r_[rng.uniform(0.0, L, 40), np.arange(n + 1) * h]
+    ref = BSpline(knot_vector(n, r) * h, C, r)
+    for d in range(4):
+        want = ref(s, nu=d)
+        np.testing.assert_allclose(b.evaluate(C, s, L, d), want, rtol=0, atol=1e-12 * np.abs(want).max())
