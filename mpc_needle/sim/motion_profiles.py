@@ -110,11 +110,14 @@ def manual_profile(rng: np.random.Generator, duration_s: float, max_offset_m: fl
     return MotionProfile("manual", t, off, params)
 
 
-def breathing_profile(rng: np.random.Generator, duration_s: float) -> MotionProfile:
+def breathing_profile(rng: np.random.Generator, duration_s: float,
+                      amplitude_m: tuple[float, float] = (2e-3, 4e-3),
+                      frequency_hz: tuple[float, float] = (0.2, 0.3)) -> MotionProfile:
     """Periodic breathing-like translation (Lujan model, n = 2) with cycle-to-cycle variation.
 
-    The mean frequency is drawn in 0.2-0.3 Hz and the mean amplitude in
-    2-4 mm; each cycle's period varies by 10 % and its amplitude by 15 %
+    The mean frequency is drawn in ``frequency_hz`` (default 0.2-0.3 Hz) and the
+    mean peak-to-peak amplitude A_c in ``amplitude_m`` (default 2-4 mm); each cycle's period varies by 10 % and its
+    amplitude by 15 %
     (standard deviations), and the direction of motion by 10°.  The phase
     at t = 0 is random and the translation is taken from the position at
     t = 0.
@@ -124,6 +127,10 @@ def breathing_profile(rng: np.random.Generator, duration_s: float) -> MotionProf
     rng : numpy.random.Generator
     duration_s : float
         Length of the profile, s.
+    amplitude_m : (float, float)
+        Range of the mean peak-to-peak amplitude A_c, m.
+    frequency_hz : (float, float)
+        Range of the mean frequency, Hz.
 
     Returns
     -------
@@ -131,8 +138,8 @@ def breathing_profile(rng: np.random.Generator, duration_s: float) -> MotionProf
     """
     _check_duration(duration_s)
     t = np.arange(0.0, duration_s + 0.5 / SAMPLE_RATE_HZ, 1.0 / SAMPLE_RATE_HZ)
-    f0 = float(rng.uniform(0.2, 0.3))
-    a0 = float(rng.uniform(2e-3, 4e-3))
+    f0 = float(rng.uniform(*frequency_hz))
+    a0 = float(rng.uniform(*amplitude_m))
     heading = float(rng.uniform(0.0, 2 * math.pi))
     start = -float(rng.uniform(0.0, 1.0 / f0))  # random phase at t = 0
     off = np.zeros((len(t), 3))
@@ -171,7 +178,8 @@ def make_profile(name: str, rng: np.random.Generator, duration_s: float, **kwarg
     duration_s : float
         Length of the profile, s.
     **kwargs
-        Passed to :func:`manual_profile` (``max_offset_m``, ``active_until_s``).
+        Passed to :func:`manual_profile` (``max_offset_m``, ``active_until_s``) or :func:`breathing_profile`
+        (``amplitude_m``, ``frequency_hz``).
 
     Returns
     -------
@@ -180,7 +188,7 @@ def make_profile(name: str, rng: np.random.Generator, duration_s: float, **kwarg
     if name == "manual":
         return manual_profile(rng, duration_s, **kwargs)
     if name == "breathing":
-        return breathing_profile(rng, duration_s)
+        return breathing_profile(rng, duration_s, **kwargs)
     if name == "still":
         return still_profile(duration_s)
     raise ParameterError("motion", name, " | ".join(PROFILES))

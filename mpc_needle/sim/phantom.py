@@ -51,6 +51,10 @@ PHANTOM_FIELDS: tuple[Field, ...] = (
     Field("tissue", "str", doc="tissue file whose first layer gives the mean and spread of K_T"),
     Field("stiffness_n_per_m2", "float", minimum=STIFFNESS_FLOOR, maximum=1e6, unit="N/m²",
           doc="the phantom's K_T; omitted: drawn from the tissue file's spread"),
+    Field("breathing_amplitude_m", "array", item="float", length=2, minimum=0.0, maximum=0.05, unit="m",
+          doc="breathing: range [low, high] of the mean peak-to-peak excursion A_c, drawn per seed"),
+    Field("breathing_frequency_hz", "array", item="float", length=2, minimum=0.05, maximum=2.0, unit="Hz",
+          doc="breathing: range [low, high] of the mean breathing frequency, drawn per seed"),
 )
 
 
@@ -81,6 +85,11 @@ class PhantomSettings:
         ``manual`` profile: no move starts after this time, s.
     plant : PlantSettings
         The plant effects (default ``ideal``: none); see :mod:`mpc_needle.sim.plant_settings`.
+    breathing_amplitude_m : tuple of float
+        ``breathing`` profile: range of the mean peak-to-peak excursion A_c, m (drawn uniformly per seed; each
+        cycle's varies around it).  Default (2, 4) mm: mild, a phantom's; 8-12 mm is free breathing (liver).
+    breathing_frequency_hz : tuple of float
+        ``breathing`` profile: range of the mean frequency, Hz (default 0.2-0.3 Hz: periods of 3.3-5 s).
     """
 
     needle: str = "chiba-22g"
@@ -93,10 +102,17 @@ class PhantomSettings:
     motion_until_s: float | None = None
     stiffness_n_per_m2: float | None = None
     plant: PlantSettings = IDEAL
+    breathing_amplitude_m: tuple[float, float] = (2e-3, 4e-3)
+    breathing_frequency_hz: tuple[float, float] = (0.2, 0.3)
 
     def __post_init__(self) -> None:
         check_choice("motion", self.motion, PROFILES, "phantom")
         check_fields(self, PHANTOM_FIELDS, "phantom")
+        for name in ("breathing_amplitude_m", "breathing_frequency_hz"):
+            pair = tuple(float(v) for v in getattr(self, name))
+            if pair[0] > pair[1]:
+                raise ParameterError(name, list(pair), "a range [low, high] with low <= high", "phantom")
+            object.__setattr__(self, name, pair)
         if not isinstance(self.plant, PlantSettings):
             raise ParameterError("plant", self.plant, "a PlantSettings (see mpc_needle.sim.plant_settings)",
                                  "phantom")
@@ -152,6 +168,8 @@ class Phantom:
         kwargs = {}
         if s.motion == "manual":
             kwargs = {"max_offset_m": s.max_offset_m, "active_until_s": s.motion_until_s}
+        elif s.motion == "breathing":
+            kwargs = {"amplitude_m": s.breathing_amplitude_m, "frequency_hz": s.breathing_frequency_hz}
         self.profile: MotionProfile = make_profile(s.motion, rng, s.duration_s, **kwargs)
         #: Where the model (and the tracker) put the tissue surface; the plant's may differ (registration).
         self.surface_point, self.surface_normal = np.zeros(3), np.array([0.0, 0.0, 1.0])
