@@ -395,7 +395,7 @@ def target_settings(args: argparse.Namespace):
     given = {"controller": args.controller, "ukf": args.ukf, "rate_hz": args.rate, "motion": args.motion,
              "seed": args.seed, "motion_model": args.motion_model, "robot": args.robot,
              "faults": faults_from_names(args.faults) if args.faults is not None else None,
-             "tracker_kind": args.tracker}
+             "tracker_kind": args.tracker, "oracle": True if args.oracle else None}
     # without a scenario file the plant is compare's default, the realistic one (the estimator's own model class,
     # ``ideal``, only on request)
     plant = args.plant if args.plant is not None or args.scenario else "realistic"
@@ -425,7 +425,8 @@ def cmd_target(args: argparse.Namespace) -> int:
         print(json.dumps(summary, allow_nan=False))
         return 0
     s = settings
-    print(f"targeting: {s.controller} control, UKF {'on' if s.ukf else 'off'} ({s.motion_model}), images at "
+    sensing = "the oracle (the plant's truth)" if s.oracle else f"UKF {'on' if s.ukf else 'off'} ({s.motion_model})"
+    print(f"targeting: {s.controller} control, {sensing}, images at "
           f"{s.rate_hz:g} Hz, motion {s.motion}, seed {s.seed}; phantom K_T = "
           f"{summary['phantom']['stiffness_n_per_m2']:.0f} N/m²")
     print(f"target {s.target_depth_m * 1e3:.0f} mm deep, {s.target_lateral_m * 1e3:.1f} mm off the initial axis")
@@ -628,6 +629,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="points, or images: rendered stereo images tracked with OpenCV in the UKF's predicted "
                         "region [points]")
     _add_plant_arg(p, None, "the scenario's, or realistic as for compare")
+    p.add_argument("--oracle", action="store_true",
+                   help="the oracle floor: the controller and the guard get the plant's true tissue motion, tip, "
+                        "target and obstacle instead of sensing (no UKF, no images)")
     p.add_argument("--out", metavar="DIR", help="write Fig. 5, paths, velocity figures, .npz and JSON")
     p.add_argument("--animate", metavar="FILE.gif", help="save an animation of the insertion (two views)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -171,6 +171,10 @@ class ClosedLoop:
         tissue frame of the UKF's estimate (:class:`~mpc_needle.estimation.tissue_point.TissuePointTrack`).  None,
         0, or a loop without a UKF: the newest detection, held.  Either way a detection that arrives after a
         later-captured one is not used.
+    oracle : bool
+        Give the controller and the guard the plant's truth instead of sensing (the oracle floor; see
+        :attr:`~mpc_needle.experiments.targeting_settings.TargetingSettings.oracle`).  The updater must have no
+        estimator; no frames are captured.
     """
 
     def __init__(self, base, plant: Phantom, feed: CameraFeed, updater: ModelUpdater, *, period_s: float,
@@ -179,9 +183,12 @@ class ClosedLoop:
                  recorder: Recorder | None = None, supervisor: Supervisor | None = None,
                  plans_at_bound: bool = False, prediction=None, target_truth=None, target_rng=None,
                  target_noise_m: float = 0.0, obstacle_truth=None, obstacle_rng=None,
-                 tissue_point_window_s: float | None = None) -> None:
+                 tissue_point_window_s: float | None = None, oracle: bool = False) -> None:
         if controller is not None and target_m is None:
             raise ValueError("a controlled loop needs a target")
+        if oracle and updater.estimator is not None:
+            raise ValueError("an oracle loop gives the model the plant's truth: its updater has no estimator")
+        self.oracle = bool(oracle)
         self.base, self.plant, self.feed, self.updater = base, plant, feed, updater
         self.period_s = float(period_s)
         self.image_every = int(image_every)
@@ -284,6 +291,9 @@ class ClosedLoop:
             self.base.step(self.period_s)
         p, R = self.base.position, self.base.rotation
         self.plant.step(t, p, R)
+        if self.oracle:
+            self._step_oracle(t, p, R)
+            return
         image = self.periods % self.image_every == 0
         predicted = self.prediction(t) if self.prediction is not None else None
         # someone uses the frames: the estimator, the tip correction, or a moving target's measurement
@@ -301,6 +311,10 @@ class ClosedLoop:
             self._measure_obstacle(feed.arrived)
         self.last_feed, self.last_update = feed, update
         self.recorder.record_state(self, feed, update)
+        self._command(t)
+
+    def _command(self, t: float) -> None:
+        """The controller's period after the state is recorded: stop, or command through the guard."""
         if self.controller is None:
             self.periods += 1
             return
@@ -317,6 +331,23 @@ class ClosedLoop:
         self.supervisor.note(self, control)
         self.base.set_command(control.command)
         self.periods += 1
+
+    def _step_oracle(self, t: float, p: np.ndarray, R: np.ndarray) -> None:
+        """One period of the oracle loop: the model at the true pose with the plant's translation at the tip, the
+        tip correction, target and obstacle true; no frames."""
+        plant, model = self.plant, self.model
+        model.tissue_offset = plant.offset
+        update = self.updater.step(t, p, R)
+        if self.tip_bias is not None:
+            self.tip_bias.bias_m[:] = plant.tip - model.state.tip
+        if self.target_truth is not None:
+            self.target_m = self.true_target_m(t)
+        if self.obstacle_truth is not None:
+            self.obstacle_m = np.asarray(self.obstacle_truth(t), float)
+        feed = self.feed.step(t, plant, image=False)
+        self.last_feed, self.last_update = feed, update
+        self.recorder.record_state(self, feed, update)
+        self._command(t)
 
     def _update_bias(self, frames) -> None:
         """Measured minus model tip at each arrived frame's capture (a late frame against the model of then)."""
@@ -342,7 +373,7 @@ class ClosedLoop:
         model = self.model
         correction = self.tip_bias.bias_m.copy() if self.tip_bias is not None else None
         aim = self.target_m - (correction if correction is not None else 0.0)
-        offset_at = self.updater.offset_forecast(t)
+        offset_at = self.plant.motion_ahead(t) if self.oracle else self.updater.offset_forecast(t)
         placed = self.stretch_offset_m
         t0 = time.perf_counter()
         record = self.controller.step(model, aim, self.base.velocity, offset_at, placed, correction, self.obstacle_m)

@@ -131,7 +131,7 @@ def build_targeting_loop(settings: TargetingSettings,
                     functions=plant_funs)
     model = estimator_model(plant.needle, s.phantom.tissue, s.phantom.bevel_direction, s.model_stiffness_n_per_m2,
                             s.discretisation, est_funs)
-    updater = make_updater(model, ukf=s.ukf, motion_model=s.motion_model, rate_hz=s.rate_hz,
+    updater = make_updater(model, ukf=s.ukf and not s.oracle, motion_model=s.motion_model, rate_hz=s.rate_hz,
                            measurement_std_m=s.tracker.noise_std_m, max_delay_s=s.max_delay_s)
     robot_params = load_robot(s.robot)
     robot = Robot(robot_params, *plant.initial_pose())
@@ -173,7 +173,7 @@ def build_targeting_loop(settings: TargetingSettings,
                       target_noise_m=s.tracker.noise_std_m,
                       obstacle_truth=(lambda t: plant.displace(centre, t)) if centre is not None else None,
                       obstacle_rng=stream("obstacle-camera", s.seed) if centre is not None else None,
-                      tissue_point_window_s=s.tissue_point_window_s)
+                      tissue_point_window_s=s.tissue_point_window_s, oracle=s.oracle)
     return loop, supervisor, recorder
 
 

@@ -156,7 +156,8 @@ class TargetingResult:
             "model_tip_error_mm": [round(float(np.mean(err_model)) * 1e3, 4), round(float(np.std(err_model)) * 1e3, 4)]
             if len(err_model) else [None, None],
             "duration_s": round(float(s["times_s"][-1]), 3),
-            "controller": self.settings.controller, "ukf": self.settings.ukf, "rate_hz": self.settings.rate_hz,
+            "controller": self.settings.controller, "ukf": self.settings.ukf and not self.settings.oracle,
+            "oracle": self.settings.oracle, "rate_hz": self.settings.rate_hz,
             "motion": self.settings.motion, "seed": self.settings.seed, "phantom": self.phantom.to_dict(),
             "seconds": round(self.seconds, 3),
             "scenario": self.settings.scenario or None,

@@ -83,6 +83,9 @@ TARGETING_FIELDS: tuple[Field, ...] = (
     Field("target_moves", "bool",
           doc="the target is a point of the tissue and moves with the plant's displacement field (a lesion moving "
               "with the organ), measured at each image frame; false: fixed in space"),
+    Field("oracle", "bool",
+          doc="the oracle floor: the controller and the guard get the plant's truth (its tissue translation and "
+              "future motion, the true tip, target and obstacle) instead of sensing; no UKF, no images"),
 )
 
 
@@ -185,6 +188,15 @@ class TargetingSettings:
         newest detection, held until the next.  The suite's ``breathing-embedded`` and ``obstacle`` files set
         5 s, chosen on seeds 0–19 and 20–39 of them (1 Hz, UKF on; 10 s did as well, within the noise, and the
         shorter window is less exposed to the drift).
+    oracle : bool
+        The oracle floor of a scenario (issue 28, rule 2): the same controller and guard, given the truth
+        instead of what sensing gives.  Every period the estimator's model takes the plant's tissue translation
+        at the true tip (:attr:`~mpc_needle.sim.phantom.Phantom.offset`) and the true base pose, the tip
+        correction is the true tip minus the model tip, the target and the obstacle are where they truly are,
+        and the controller's forecast is the plant's own motion ahead
+        (:meth:`~mpc_needle.sim.phantom.Phantom.motion_ahead`).  Nothing is measured: ``ukf``,
+        ``tracker_kind`` and the faults are ignored.  What is left is the model's error (it is not the plant)
+        and the controller's own.
     """
 
     controller: str = "predictive"
@@ -220,6 +232,7 @@ class TargetingSettings:
     obstacle_clearance_m: float = 5e-4
     target_moves: bool = False
     tissue_point_window_s: float = 0.0
+    oracle: bool = False
 
     def __post_init__(self) -> None:
         src = "target"

@@ -267,6 +267,14 @@ class Phantom:
             return rest + self.profile.at(t_s)
         return self.field.displace(rest, t_s)
 
+    def motion_ahead(self, t_s: float):
+        """The true tissue translation ahead of time ``t_s`` (s) at the tissue point now at the tip: a function
+        of τ (s) giving its displacement (m, world) from rest at ``t_s + τ`` -- what a perfect forecast of the
+        tissue motion at the tip would say (the oracle's; at τ = 0 it is :attr:`offset`)."""
+        tip = self.model.state.tip
+        rest = tip - self.model.tissue_offset if self.field is None else self.model.rest_point(tip)
+        return lambda tau_s: self.displace(rest, t_s + tau_s) - rest
+
     @property
     def tip(self) -> np.ndarray:
         """True tip position, m."""

@@ -332,3 +332,44 @@ def test_frames_the_renderer_cannot_draw_are_skipped_and_counted(tracking_functi
     assert t["undrawable_frames"] == calls["n"] - 2 > 0
     assert t["detection_rate"] == pytest.approx(2 / (calls["n"]))
     assert all(v is None or math.isfinite(v) for v in (t["tip_lateral_bias_mm"], t["tip_error_mm"]["median"]))
+
+
+def test_the_oracle_gives_the_controller_the_plants_truth(tracking_functions):
+    """``oracle``: every period the model carries the plant's translation at the tip, the tip correction is the
+    true tip minus the model tip, the target is where it truly is, nothing is captured, and the forecast is the
+    plant's own motion ahead (realistic plant, breathing, the target in the tissue)."""
+    from mpc_needle.experiments.targeting import build_targeting_loop
+    from mpc_needle.sim.plant_settings import PLANT_PRESETS
+
+    s = replace(SHORT, motion="breathing", target_moves=True, oracle=True,
+                phantom=replace(SHORT.phantom, plant=PLANT_PRESETS["realistic"]))
+    loop, _, _ = build_targeting_loop(s, tracking_functions)
+    assert loop.updater.estimator is None and loop.oracle
+    for _ in range(40):
+        loop.step()
+        plant, model = loop.plant, loop.model
+        t = (loop.periods - 1) * loop.period_s  # the period just run, as time_s gave it
+        # the same values handed over (bitwise: a copy, not a computation)
+        np.testing.assert_array_equal(model.tissue_offset, plant.offset)
+        np.testing.assert_array_equal(loop.tip_bias.bias_m, plant.tip - model.state.tip)
+        np.testing.assert_array_equal(loop.target_m, loop.true_target_m(t))
+        assert not loop.last_feed.arrived
+        # the forecast now is the plant's translation at the tip: M r + b - r against tip - r for the tip's rest
+        # point r = M^-1 (tip - b), two expressions of the same 1e-3 m vector (rounding: 1e-15 m)
+        np.testing.assert_allclose(plant.motion_ahead(t)(0.0), plant.offset, rtol=0, atol=1e-15)
+    # the forecast follows the plant's field: ahead by 0.5 s is the field's displacement of that point then
+    t0 = loop.time_s - loop.period_s
+    rest = loop.plant.model.rest_point(loop.plant.tip)
+    np.testing.assert_array_equal(loop.plant.motion_ahead(t0)(0.5), loop.plant.displace(rest, t0 + 0.5) - rest)
+    r = run_targeting(s, functions=tracking_functions)
+    assert r.summary()["oracle"] and not r.summary()["ukf"]
+    assert r.reached and r.targeting_error_m < 1e-3  # the truth given, this short case is reached
+
+
+def test_an_oracle_loop_refuses_an_estimator(tracking_functions):
+    from mpc_needle.experiments.closed_loop import ClosedLoop
+    from mpc_needle.experiments.targeting import build_targeting_loop
+
+    loop, _, _ = build_targeting_loop(SHORT, tracking_functions)  # with the UKF
+    with pytest.raises(ValueError, match="oracle"):
+        ClosedLoop(loop.base, loop.plant, loop.feed, loop.updater, period_s=loop.period_s, oracle=True)
