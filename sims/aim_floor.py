@@ -32,10 +32,9 @@ import numpy as np
 
 from mpc_needle.experiments.functions import load_experiment_functions
 from mpc_needle.experiments.scenario import load_scenario
-from mpc_needle.experiments.targeting import build_targeting_loop
+from mpc_needle.experiments.targeting import aim_decomposition, build_targeting_loop
 from mpc_needle.experiments.targeting_settings import TargetingSettings
 from mpc_needle.model.codegen.build import ModelFunctions
-from mpc_needle.model.tissue_stretch import lateral_basis
 
 
 def decompose(settings: TargetingSettings, functions: tuple[ModelFunctions, ModelFunctions]
@@ -52,10 +51,7 @@ def decompose(settings: TargetingSettings, functions: tuple[ModelFunctions, Mode
     loop, _, _ = build_targeting_loop(settings, functions)
     while not loop.done:
         loop.step()
-    across = lateral_basis(loop.plant.surface_normal)
-    error = across @ (loop.plant.model.state.tip - loop.true_target_m())
-    estimate = loop.model.state.tip + (loop.tip_bias.bias_m if loop.tip_bias is not None else 0.0)
-    control = across @ (estimate - loop.target_m)
+    error, control = aim_decomposition(loop, loop.true_target_m())
     return tuple(1e3 * float(np.linalg.norm(v)) for v in (error, control, error - control))
 
 

@@ -33,6 +33,7 @@ from ..errors import check_range
 from ..estimation.factory import estimator_model, make_updater
 from ..model.codegen.build import ModelFunctions
 from ..model.robot_params import load_robot
+from ..model.tissue_stretch import lateral_basis
 from ..sim.camera_feed import CameraFeed
 from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom
@@ -220,4 +221,22 @@ def run_targeting(settings: TargetingSettings | None = None,
     tracker = loop.feed.tracker.summary() if s.tracker_kind == "images" else {}
     return TargetingResult(s, loop.plant.draw, err, depth_err, reached, supervisor.end_reason, series,
                            tuple(recorder.statuses), motion, target, tuple(recorder.cut_paths),
-                           time.perf_counter() - t_wall, estimation, tracker)
+                           time.perf_counter() - t_wall, estimation, tracker, perception_floor(loop, target))
+
+
+def aim_decomposition(loop: ClosedLoop, target_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The end of a run across the surface normal, m (2-vectors): the error, true tip minus the true target
+    ``target_m``; and what the controller left, its estimate of the tip (the model tip plus the tip correction)
+    minus its aim (the target as last measured).  Their difference is the perception floor
+    (:attr:`TargetingResult.perception_floor_m`)."""
+    across = lateral_basis(loop.plant.surface_normal)
+    error = across @ (loop.plant.model.state.tip - np.asarray(target_m, float))
+    estimate = loop.model.state.tip + (loop.tip_bias.bias_m if loop.tip_bias is not None else 0.0)
+    return error, across @ (estimate - loop.target_m)
+
+
+def perception_floor(loop: ClosedLoop, target_m: np.ndarray) -> float:
+    """The perception floor at the end of a run, m: the length of the error minus what the controller left
+    (:func:`aim_decomposition`)."""
+    error, control = aim_decomposition(loop, target_m)
+    return float(np.linalg.norm(error - control))

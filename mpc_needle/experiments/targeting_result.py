@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,6 +80,11 @@ class TargetingResult:
         UKF's log counters (rejected points, repairs); empty without the UKF.
     tracker : dict
         The image tracker's statistics against the plant's truth (``tracker_kind = "images"``), else {}.
+    perception_floor_m : float
+        At the end, across the surface normal: the error of the controller's estimate of the tip (the model tip
+        plus the tip correction) relative to its estimate of the target (its last measurement), m.  Had the
+        controller put its estimate of the tip exactly on its aim, the true tip would still have missed by this
+        much (issue 28's perception floor; ``sims/aim_floor.py``).  0 for an oracle run.  NaN where unknown.
     """
 
     settings: TargetingSettings
@@ -95,6 +101,7 @@ class TargetingResult:
     seconds: float
     estimation: dict = field(default_factory=dict)
     tracker: dict = field(default_factory=dict)
+    perception_floor_m: float = float("nan")
 
     @property
     def name(self) -> str:
@@ -149,6 +156,8 @@ class TargetingResult:
             "ruckig_errors": int(self.motion["ruckig_errors"]),
             "braked_ticks": int(self.motion.get("braked_ticks", 0)),
             "final_depth_error_mm": round(self.final_depth_error_m * 1e3, 4),
+            "perception_floor_mm": (round(self.perception_floor_m * 1e3, 4) if math.isfinite(self.perception_floor_m)
+                                    else None),
             "base_path_length_mm": round(self.motion["path_length_m"] * 1e3, 3),
             "peak_velocity": [round(x, 6) for x in self.motion["peak_velocity"]],
             "peak_acceleration": [round(x, 6) for x in self.motion["peak_acceleration"]],
@@ -200,7 +209,9 @@ class TargetingResult:
                "result": {"targeting_error_m": self.targeting_error_m, "final_depth_error_m": self.final_depth_error_m,
                           "reached": bool(self.reached), "end_reason": self.end_reason, "seconds": self.seconds,
                           "phantom": self.phantom.to_dict(), "estimation": self.estimation,
-                          "tracker": self.tracker},
+                          "tracker": self.tracker,
+                          "perception_floor_m": (self.perception_floor_m if math.isfinite(self.perception_floor_m)
+                                                 else None)},
                "provenance": provenance()}
         written.append(write_json(out / f"{name}.json", doc))
         if figures:
@@ -224,9 +235,14 @@ class TargetingResult:
         return cls(from_dict(TargetingSettings, doc["settings"]), PhantomDraw(**res["phantom"]),
                    res["targeting_error_m"], res["final_depth_error_m"], res["reached"], res["end_reason"], arrays,
                    statuses, doc["motion"], target, cuts, res["seconds"], res.get("estimation", {}),
-                   res.get("tracker", {}))
+                   res.get("tracker", {}), _number(res.get("perception_floor_m")))
 
     @staticmethod
     def find(directory: str | Path) -> list[Path]:
         """The runs saved in ``directory`` (their JSON files), sorted by name."""
         return sorted(p for p in Path(directory).glob("target-*.json") if p.with_suffix(".npz").is_file())
+
+
+def _number(value) -> float:
+    """A float read from JSON, NaN for null or absent (files written before the field existed)."""
+    return float("nan") if value is None else float(value)

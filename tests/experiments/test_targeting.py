@@ -373,3 +373,31 @@ def test_an_oracle_loop_refuses_an_estimator(tracking_functions):
     loop, _, _ = build_targeting_loop(SHORT, tracking_functions)  # with the UKF
     with pytest.raises(ValueError, match="oracle"):
         ClosedLoop(loop.base, loop.plant, loop.feed, loop.updater, period_s=loop.period_s, oracle=True)
+
+
+def test_the_perception_floor_is_the_estimates_error_at_the_end(tracking_functions):
+    """``perception_floor_mm``: across the normal, (true tip - true target) - (model tip + correction - aim),
+    computed by hand from the same deterministic run's loop; 0 for the oracle (its estimate is the truth)."""
+    from mpc_needle.experiments.blas import one_blas_thread
+    from mpc_needle.experiments.targeting import build_targeting_loop
+
+    s = replace(SHORT, motion="manual", rate_hz=1.0)
+
+    @one_blas_thread  # as run_targeting runs: the same arithmetic
+    def run_loop():
+        loop, _, _ = build_targeting_loop(s, tracking_functions)
+        while not loop.done:
+            loop.step()
+        return loop
+
+    loop = run_loop()
+    n = loop.plant.surface_normal
+    e = (loop.plant.tip - loop.true_target_m()) - (loop.model.state.tip + loop.tip_bias.bias_m - loop.target_m)
+    by_hand = np.linalg.norm(e - (e @ n) * n)
+    r = run_targeting(s, functions=tracking_functions)
+    # the same run; the library projects with the lateral basis, the hand with the normal (rounding: 1e-15 m)
+    assert r.perception_floor_m == pytest.approx(by_hand, abs=1e-15)
+    assert 0.0 < r.perception_floor_m < 2e-3
+    assert r.summary()["perception_floor_mm"] == round(r.perception_floor_m * 1e3, 4)
+    oracle = run_targeting(replace(s, oracle=True), functions=tracking_functions)
+    assert oracle.perception_floor_m < 1e-15
