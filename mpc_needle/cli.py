@@ -455,7 +455,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     suite = _suite(args) if args.suite else ()
     ukf = {"both": (True, False), "on": (True,), "off": (False,)}[args.ukf]
     settings = ComparisonSettings(seeds=args.seeds, first_seed=args.first_seed, motions=motions, rates_hz=rates,
-                                  workers=args.workers, base=_compare_base(args), suite=suite, ukf=ukf)
+                                  workers=args.workers, base=_compare_base(args), suite=suite, ukf=ukf,
+                                  floors=args.floors)
     t0 = time.perf_counter()
     result = run_comparison(settings, quiet=args.quiet or args.json)
     if args.out:
@@ -669,6 +670,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", metavar="DIR",
                    help="run every scenario file (*.toml) of DIR instead of --motions, each with its own motion, "
                         "plant, tracker and target (e.g. sims/scenarios)")
+    p.add_argument("--floors", action="store_true",
+                   help="also run the predictive controller as the oracle (target --oracle) per scenario and seed, "
+                        "and judge each scenario by rule 2 against the larger of its oracle and perception floors")
     p.add_argument("--motion-model", choices=MOTION_MODELS, default=None,
                    help="UKF process model [random-walk, or the scenario's]")
     p.add_argument("--robot", default=None, help=f"robot parameter file [{ROBOT}, or the scenario's]")

@@ -56,6 +56,11 @@ class ComparisonSettings:
         A scenario suite (``compare --suite``): each scenario's settings (its motion, plant, tracker, target)
         replace ``base`` and ``motions``, and the grid of controllers, UKF, rates and seeds runs on each.
         Empty: one configuration set per motion of ``motions`` on ``base``.
+    floors : bool
+        Also run, per scenario (or motion) and seed, the predictive controller as the oracle
+        (:attr:`~mpc_needle.experiments.targeting_settings.TargetingSettings.oracle`): its configuration (controller
+        ``"oracle"``) is the oracle floor, and each group's verdict applies issue 28's rule 2 against the larger
+        of it and the perception floor (:func:`rule2`).
     """
 
     seeds: int = 2
@@ -67,6 +72,7 @@ class ComparisonSettings:
     workers: int = 2
     base: TargetingSettings = TargetingSettings(phantom=PhantomSettings(plant=PLANT_PRESETS["realistic"]))
     suite: tuple[TargetingSettings, ...] = ()
+    floors: bool = False
 
     def __post_init__(self) -> None:
         src = "compare"
@@ -92,20 +98,25 @@ class ComparisonSettings:
     def trials(self) -> list[TargetingSettings]:
         """Every trial's settings, in a fixed order."""
         bases = self.suite or tuple(replace(self.base, motion=m) for m in self.motions)
-        return [replace(b, controller=c, ukf=u, rate_hz=r, seed=sd)
-                for b, c, u, r, sd in itertools.product(bases, self.controllers, self.ukf, self.rates_hz,
-                                                        range(self.first_seed, self.first_seed + self.seeds))]
+        seeds = range(self.first_seed, self.first_seed + self.seeds)
+        out = [replace(b, controller=c, ukf=u, rate_hz=r, seed=sd)
+               for b, c, u, r, sd in itertools.product(bases, self.controllers, self.ukf, self.rates_hz, seeds)]
+        if self.floors:  # the oracle senses nothing: one configuration per scenario, at the first rate
+            out += [replace(b, controller="predictive", ukf=False, oracle=True, rate_hz=self.rates_hz[0], seed=sd)
+                    for b, sd in itertools.product(bases, seeds)]
+        return out
 
 
 def config_key(trial: dict) -> tuple:
     """(scenario, motion, controller, ukf, rate_hz) of a trial's row: the configuration it belongs to
     (scenario "" outside a suite)."""
-    return (trial.get("scenario") or "", trial["motion"], trial["controller"], trial["ukf"], trial["rate_hz"])
+    controller = "oracle" if trial.get("oracle") else trial["controller"]
+    return (trial.get("scenario") or "", trial["motion"], controller, trial["ukf"], trial["rate_hz"])
 
 
 def _trial(settings: TargetingSettings) -> Trial:
     point = (("scenario", settings.scenario), ("motion", settings.motion), ("controller", settings.controller),
-             ("ukf", settings.ukf), ("rate_hz", settings.rate_hz))
+             ("ukf", settings.ukf), ("rate_hz", settings.rate_hz)) + ((("oracle", True),) if settings.oracle else ())
     return Trial.of(settings, point, ("controller_ms", *FIG5_SERIES))
 
 
@@ -113,7 +124,7 @@ def _row(rec: TrialRecord) -> dict:
     """A trial of ``compare.json``: the run's summary, or its grid keys, seed and error."""
     if rec.status != "ok":
         return {k: rec.keys[k] for k in ("scenario", "controller", "ukf", "rate_hz", "motion", "seed")} | \
-            {"error": rec.error}
+            {"oracle": bool(rec.keys.get("oracle", False)), "error": rec.error}
     return dict(rec.summary)
 
 
@@ -148,7 +159,78 @@ def _configuration(key: tuple, g: list[dict], steps_ms: np.ndarray, failed: int,
         "qp_status_counts": statuses,
         **_clearance(g),
         **_sensing(g),
+        **_perception_floor(g),
     }
+
+
+def _perception_floor(rows: list[dict]) -> dict:
+    """The mean perception floor of a configuration's trials, mm (``perception_floor_mm`` of their summaries;
+    :attr:`~mpc_needle.experiments.targeting_result.TargetingResult.perception_floor_m`); empty if a row lacks
+    it (results of earlier versions)."""
+    floors = [r.get("perception_floor_mm") for r in rows]
+    if any(f is None for f in floors):
+        return {}
+    return {"perception_floor_mm": float(np.mean(floors))}
+
+
+#: Rule 2 (issue 28): a reactive mean error within this factor of the floor asks the predictive controller for
+#: non-inferiority; above it, for closing at least :data:`RULE2_GAP_CLOSED` of the gap to the floor.
+RULE2_NEAR_FLOOR = 1.5
+RULE2_GAP_CLOSED = 0.5
+#: The smallest paired difference (mm) that counts against the predictive controller whatever its SE (rule 2).
+RULE2_MARGIN_MM = 0.05
+
+
+def rule2(configs: list[dict], paired: dict) -> list[dict]:
+    """Issue 28's rule 2 per (UKF, rate) of a group with an oracle configuration: the floor is the larger of the
+    oracle's mean error and the perception floor (the mean over both controllers' trials there); where reactive's
+    mean is within :data:`RULE2_NEAR_FLOOR` of it the predictive controller must be non-inferior (mean paired
+    difference predictive − reactive <= max(2 SE, :data:`RULE2_MARGIN_MM`)), above it it must close at least
+    :data:`RULE2_GAP_CLOSED` of the gap (reactive − predictive) / (reactive − floor).  One dict per check, with
+    the figures (mm) and ``passed``; empty without an oracle configuration."""
+    oracle = next((c for c in configs if c["controller"] == "oracle"), None)
+    if oracle is None:
+        return []
+    by = {(c["controller"], c["ukf"], c["rate_hz"]): c for c in configs}
+    out = []
+    for (_, _, u, r), d in paired.items():
+        pr, re = by.get(("predictive", u, r)), by.get(("reactive", u, r))
+        if pr is None or re is None or len(d) < 2:
+            continue
+        perception = [c["perception_floor_mm"] for c in (pr, re) if "perception_floor_mm" in c]
+        floor = max([oracle["targeting_error_mm"]["mean"], *([float(np.mean(perception))] if perception else [])])
+        m_re, m_pr = re["targeting_error_mm"]["mean"], pr["targeting_error_mm"]["mean"]
+        row = {"ukf": u, "rate_hz": r, "floor_mm": floor, "oracle_mm": oracle["targeting_error_mm"]["mean"],
+               "perception_floor_mm": float(np.mean(perception)) if perception else None,
+               "reactive_mm": m_re, "predictive_mm": m_pr}
+        if m_re <= RULE2_NEAR_FLOOR * floor:
+            se = float(np.std(d, ddof=1) / np.sqrt(len(d)))
+            row.update(test="non-inferior", difference_mm=float(np.mean(d)),
+                       allowed_mm=max(2 * se, RULE2_MARGIN_MM))
+            row["passed"] = row["difference_mm"] <= row["allowed_mm"]
+        else:
+            closed = (m_re - m_pr) / (m_re - floor)
+            row.update(test="closes the gap", gap_closed=float(closed), passed=bool(closed >= RULE2_GAP_CLOSED))
+        out.append(row)
+    return out
+
+
+def _rule2_text(checks: list[dict]) -> str:
+    """The verdict's sentence on rule 2 (see :func:`rule2`); "" without checks."""
+    parts = []
+    for c in checks:
+        head = (f"UKF {'on' if c['ukf'] else 'off'} at {c['rate_hz']:g} Hz: floor {c['floor_mm']:.2f} mm (oracle "
+                f"{c['oracle_mm']:.2f}" + (f", perception {c['perception_floor_mm']:.2f}"
+                                           if c["perception_floor_mm"] is not None else "") + ")")
+        if c["test"] == "non-inferior":
+            parts.append(f"{head}, reactive within {RULE2_NEAR_FLOOR:g}× of it: predictive non-inferior "
+                         f"({c['difference_mm']:+.2f} mm against {c['allowed_mm']:.2f}) "
+                         f"{'met' if c['passed'] else 'NOT met'}")
+        else:
+            parts.append(f"{head}, reactive above {RULE2_NEAR_FLOOR:g}× of it: predictive closes "
+                         f"{100 * c['gap_closed']:.0f} % of the gap (≥ {100 * RULE2_GAP_CLOSED:.0f} %) "
+                         f"{'met' if c['passed'] else 'NOT met'}")
+    return ("rule 2: " + "; ".join(parts)) if parts else ""
 
 
 def trial_success(row: dict) -> bool:
@@ -285,7 +367,8 @@ class ComparisonResult:
         for t in self.trials:
             if "error" in t:
                 continue
-            key = f"{t.get('scenario') or t['motion']} {t['controller'][:4]} {'ukf' if t['ukf'] else 'no-ukf'} " \
+            who = "oracle" if t.get("oracle") else t["controller"][:4]
+            key = f"{t.get('scenario') or t['motion']} {who} {'ukf' if t['ukf'] else 'no-ukf'} " \
                   f"{t['rate_hz']:g}Hz"
             groups.setdefault(key, []).append(t["targeting_error_mm"])
         return groups
@@ -473,6 +556,9 @@ def verdict(configs: list[dict], paired: dict) -> str:
     floor = _floor_text(configs)
     if floor:
         parts.append(floor)
+    checks = _rule2_text(rule2(configs, paired))
+    if checks:
+        parts.append(checks)
     failed = sum(c.get("failed_trials", 0) for c in configs)
     every = all(c["success_rate"] == 1.0 for c in configs) and not failed
     tail = "Every trial reached the target (< 1 mm)." if every else \

@@ -221,3 +221,78 @@ def test_the_lateral_tip_errors_are_the_parts_across_the_insertion_axis_and_the_
     assert lateral_tip_errors(np.array([v, -v]), z)[1] == pytest.approx(0.0, abs=1e-20)
     assert lateral_tip_errors(np.array([v, v, v]), z)[1] == pytest.approx(np.hypot(1e-4, 2e-4), rel=1e-15)
     assert lateral_tip_errors(np.zeros((0, 3)), z)[1] is None
+
+
+def _floor_rows(controller: str, errors_mm, floors_mm=None, oracle: bool = False) -> list[dict]:
+    rows = []
+    for seed, e in enumerate(errors_mm):
+        r = _row(seed, controller, 1.0)
+        r.update(targeting_error_mm=e, oracle=oracle)
+        if floors_mm is not None:
+            r["perception_floor_mm"] = floors_mm[seed]
+        rows.append(r)
+    return rows
+
+
+def _rule2_case(reactive_mm, predictive_mm, oracle_mm, floors_mm):
+    from mpc_needle.experiments.comparison import _configuration, config_key, paired_differences, rule2, verdict
+
+    steps = np.array([1.0])
+    groups = {"reactive": _floor_rows("reactive", reactive_mm, floors_mm),
+              "predictive": _floor_rows("predictive", predictive_mm, floors_mm),
+              "oracle": _floor_rows("predictive", oracle_mm, oracle=True)}
+    configs = [_configuration(config_key(rows[0]), rows, steps, 0, ROBOT) for rows in groups.values()]
+    assert [c["controller"] for c in configs] == ["reactive", "predictive", "oracle"]
+    paired = paired_differences([r for rows in groups.values() for r in rows])
+    return rule2(configs, paired), verdict(configs, paired)
+
+
+def test_rule2_near_the_floor_asks_for_non_inferiority():
+    """Reactive 0.30 mm against a floor of max(oracle 0.22, perception 0.25) = 0.25 mm: within 1.5×, so the
+    predictive controller must be non-inferior; paired +0.04 ± SE 0.0 mm is within the 0.05 mm margin (met), +0.10
+    is not (NOT met).  The figures are the hand-computed means of the rows."""
+    checks, text = _rule2_case([0.3, 0.3], [0.34, 0.34], [0.2, 0.24], [0.25, 0.25])
+    (c,) = checks
+    assert c["test"] == "non-inferior" and c["floor_mm"] == pytest.approx(0.25, abs=1e-12)
+    assert c["difference_mm"] == pytest.approx(0.04, abs=1e-12) and c["allowed_mm"] == 0.05 and c["passed"]
+    assert "rule 2: UKF on at 1 Hz: floor 0.25 mm (oracle 0.22, perception 0.25)" in text and " met" in text
+    checks, text = _rule2_case([0.3, 0.3], [0.4, 0.4], [0.2, 0.24], [0.25, 0.25])
+    assert not checks[0]["passed"] and "NOT met" in text
+
+
+def test_rule2_far_from_the_floor_asks_to_close_half_the_gap():
+    """Reactive 2.0 mm, oracle 0.4 mm (the larger floor; perception 0.3): reactive is above 1.5× it, so the
+    predictive controller must close >= 50 % of the 1.6 mm gap: 1.1 mm closes (2.0 - 1.1) / 1.6 = 56 % (met),
+    1.3 mm closes 44 % (NOT met)."""
+    checks, _ = _rule2_case([2.0, 2.0], [1.1, 1.1], [0.4, 0.4], [0.3, 0.3])
+    assert checks[0]["test"] == "closes the gap" and checks[0]["floor_mm"] == pytest.approx(0.4)
+    assert checks[0]["gap_closed"] == pytest.approx(0.9 / 1.6) and checks[0]["passed"]
+    checks, text = _rule2_case([2.0, 2.0], [1.3, 1.3], [0.4, 0.4], [0.3, 0.3])
+    assert checks[0]["gap_closed"] == pytest.approx(0.7 / 1.6) and not checks[0]["passed"]
+    assert "closes 44 % of the gap (≥ 50 %) NOT met" in text
+
+
+def test_without_an_oracle_there_is_no_rule2_verdict():
+    from mpc_needle.experiments.comparison import _configuration, paired_differences, rule2
+
+    rows = _floor_rows("reactive", [0.3, 0.3]) + _floor_rows("predictive", [0.2, 0.2])
+    configs = [_configuration(("", "still", c, True, 1.0), [r for r in rows if r["controller"] == c],
+                              np.array([1.0]), 0, ROBOT) for c in ("reactive", "predictive")]
+    assert rule2(configs, paired_differences(rows)) == []
+
+
+def test_floors_add_one_oracle_configuration_per_scenario():
+    """``floors``: per motion and seed, one predictive oracle trial (no UKF, the first rate), reported as its own
+    configuration (controller "oracle") and left out of the paired differences."""
+    from mpc_needle.experiments.comparison import ComparisonSettings, format_markdown, run_comparison
+
+    cs = ComparisonSettings(seeds=1, motions=("still",), controllers=("reactive", "predictive"), ukf=(True,),
+                            rates_hz=(30.0,), workers=1, base=SHORT, floors=True)
+    trials = cs.trials()
+    assert [(t.controller, t.oracle, t.ukf) for t in trials] == [("reactive", False, True),
+                                                                  ("predictive", False, True),
+                                                                  ("predictive", True, False)]
+    res = run_comparison(cs, quiet=True)
+    assert [c["controller"] for c in res.configurations] == ["reactive", "predictive", "oracle"]
+    assert res.trials[2]["oracle"] and res.configurations[2]["perception_floor_mm"] < 1e-12
+    assert "rule 2: " not in format_markdown(res)  # one seed: no SE, no verdict
