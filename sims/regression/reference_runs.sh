@@ -3,6 +3,12 @@
 # across refactorings.  Usage: sims/regression/reference_runs.sh OUT_DIR [--all]
 #   (--all also runs the default compare and the smoke sweep, about 4 minutes more).
 # Compare two output directories with: python sims/regression/compare_runs.py BEFORE AFTER
+# Re-baselined once for issue 27 (2026-12-22), whose changes may move numbers where the statistics hold: the
+# shape, track and reactive runs are unchanged; the predictive ones (target-predictive-*, target-breath-0) change
+# because the spline's monomials are one vectorised power (SplineBasis.monomials): 81 of 200 000 evaluations
+# differ from the per-power loop in the last bit (2.2e-16 relative), which the MPC's closed loop carries to
+# millimetres in breathing (target-breath-0: 1.93 -> 0.10 mm).  Reference outputs from before that change are
+# not comparable with later ones.
 set -euo pipefail
 out=${1:?usage: reference_runs.sh OUT_DIR [--all]}
 here=$(cd "$(dirname "$0")/../.." && pwd)
