@@ -291,30 +291,9 @@ class ClosedLoop:
             self.base.step(self.period_s)
         p, R = self.base.position, self.base.rotation
         self.plant.step(t, p, R)
-        if self.oracle:
-            self._step_oracle(t, p, R)
-            return
-        image = self.periods % self.image_every == 0
-        predicted = self.prediction(t) if self.prediction is not None else None
-        # someone uses the frames: the estimator, the tip correction, or a moving target's measurement
-        sees = self.updater.active or (self.tip_bias is not None and self.tip_bias.time_constant_s > 0) \
-            or self.target_truth is not None or self.obstacle_truth is not None
-        feed = self.feed.step(t, self.plant, image=image and sees, prediction=predicted)
-        p_odo, R_odo = self.plant.odometry(p, R)  # what the robot reports (the true pose without odometry noise)
-        update = self.updater.step(t, p_odo, R_odo, feed.arrived, capture=image,
-                                   before_frames=self.recorder.before_frames)
-        if self.tip_bias is not None:
-            self._update_bias(feed.arrived)
-        if self.target_truth is not None:
-            self._measure_target(feed.arrived)
-        if self.obstacle_truth is not None:
-            self._measure_obstacle(feed.arrived)
+        feed, update = self._truth(t, p, R) if self.oracle else self._sense(t, p, R)
         self.last_feed, self.last_update = feed, update
         self.recorder.record_state(self, feed, update)
-        self._command(t)
-
-    def _command(self, t: float) -> None:
-        """The controller's period after the state is recorded: stop, or command through the guard."""
         if self.controller is None:
             self.periods += 1
             return
@@ -332,9 +311,28 @@ class ClosedLoop:
         self.base.set_command(control.command)
         self.periods += 1
 
-    def _step_oracle(self, t: float, p: np.ndarray, R: np.ndarray) -> None:
-        """One period of the oracle loop: the model at the true pose with the plant's translation at the tip, the
-        tip correction, target and obstacle true; no frames."""
+    def _sense(self, t: float, p: np.ndarray, R: np.ndarray) -> tuple[FeedStep, ModelUpdate]:
+        """This period's frames and the model's update from them, and the measured target and obstacle."""
+        image = self.periods % self.image_every == 0
+        predicted = self.prediction(t) if self.prediction is not None else None
+        # someone uses the frames: the estimator, the tip correction, or a moving target's measurement
+        sees = self.updater.active or (self.tip_bias is not None and self.tip_bias.time_constant_s > 0) \
+            or self.target_truth is not None or self.obstacle_truth is not None
+        feed = self.feed.step(t, self.plant, image=image and sees, prediction=predicted)
+        p_odo, R_odo = self.plant.odometry(p, R)  # what the robot reports (the true pose without odometry noise)
+        update = self.updater.step(t, p_odo, R_odo, feed.arrived, capture=image,
+                                   before_frames=self.recorder.before_frames)
+        if self.tip_bias is not None:
+            self._update_bias(feed.arrived)
+        if self.target_truth is not None:
+            self._measure_target(feed.arrived)
+        if self.obstacle_truth is not None:
+            self._measure_obstacle(feed.arrived)
+        return feed, update
+
+    def _truth(self, t: float, p: np.ndarray, R: np.ndarray) -> tuple[FeedStep, ModelUpdate]:
+        """The oracle's period instead of :meth:`_sense`: the model at the true pose with the plant's translation
+        at the tip, the tip correction, target and obstacle true; no frames."""
         plant, model = self.plant, self.model
         model.tissue_offset = plant.offset
         update = self.updater.step(t, p, R)
@@ -344,10 +342,7 @@ class ClosedLoop:
             self.target_m = self.true_target_m(t)
         if self.obstacle_truth is not None:
             self.obstacle_m = np.asarray(self.obstacle_truth(t), float)
-        feed = self.feed.step(t, plant, image=False)
-        self.last_feed, self.last_update = feed, update
-        self.recorder.record_state(self, feed, update)
-        self._command(t)
+        return self.feed.step(t, plant, image=False), update
 
     def _update_bias(self, frames) -> None:
         """Measured minus model tip at each arrived frame's capture (a late frame against the model of then)."""

@@ -181,6 +181,11 @@ RULE2_GAP_CLOSED = 0.5
 RULE2_MARGIN_MM = 0.05
 
 
+def _standard_error(d: np.ndarray) -> float:
+    """Standard error of the mean of paired differences: std (n - 1) / √n."""
+    return float(np.std(d, ddof=1) / np.sqrt(len(d)))
+
+
 def rule2(configs: list[dict], paired: dict) -> list[dict]:
     """Issue 28's rule 2 per (UKF, rate) of a group with an oracle configuration: the floor is the larger of the
     oracle's mean error and the perception floor (the mean over both controllers' trials there); where reactive's
@@ -204,7 +209,7 @@ def rule2(configs: list[dict], paired: dict) -> list[dict]:
                "perception_floor_mm": float(np.mean(perception)) if perception else None,
                "reactive_mm": m_re, "predictive_mm": m_pr}
         if m_re <= RULE2_NEAR_FLOOR * floor:
-            se = float(np.std(d, ddof=1) / np.sqrt(len(d)))
+            se = _standard_error(d)
             row.update(test="non-inferior", difference_mm=float(np.mean(d)),
                        allowed_mm=max(2 * se, RULE2_MARGIN_MM))
             row["passed"] = row["difference_mm"] <= row["allowed_mm"]
@@ -536,7 +541,7 @@ def verdict(configs: list[dict], paired: dict) -> str:
         if len(d) < 2:  # one seed: no spread, no verdict
             parts.append(f"{head}, one seed: no verdict")
             continue
-        se = float(np.std(d, ddof=1) / np.sqrt(len(d)))
+        se = _standard_error(d)
         m = float(np.mean(d))
         call = ("predictive closer" if m < 0 else "predictive farther") if abs(m) > 2 * se else "no clear difference"
         parts.append(f"{head}, paired {m:+.2f} ± {se:.2f} (SE) mm: {call}")
