@@ -101,8 +101,12 @@ ROWS = [
     ("  speed-up of tracking from the region", "image_region_speedup", "x"),
     ("forecast nRMS 0.3 s ahead, breathing, 1 Hz feedback, default motion model", "forecast_nrms_0.3s", ""),
     ("  1 s ahead", "forecast_nrms_1s", ""),
+    ("  best linear predictor from the truth's 1 Hz samples, 0.3 s ahead (same run)", "forecast_bound_nrms_0.3s", ""),
+    ("  the same, 1 s ahead", "forecast_bound_nrms_1s", ""),
     ("  0.3 s ahead, 30 Hz feedback", "forecast_nrms_0.3s_30hz", ""),
     ("  1 s ahead, 30 Hz feedback", "forecast_nrms_1s_30hz", ""),
+    ("  best linear predictor from the truth's 30 Hz samples, 0.3 s ahead", "forecast_bound_nrms_0.3s_30hz", ""),
+    ("  the same, 1 s ahead", "forecast_bound_nrms_1s_30hz", ""),
     ("  0.3 s ahead, 1 Hz, periodic motion model", "forecast_periodic_nrms_0.3s", ""),
     ("  1 s ahead, 1 Hz, periodic motion model", "forecast_periodic_nrms_1s", ""),
     ("cold code generation + compile", "codegen_cold_s", "s"),
@@ -285,7 +289,8 @@ def _plant_step_ms(plant_name: str, repeats: int) -> float:
 def _forecast_bench(quick: bool = False) -> dict:
     """The motion model's forecast accuracy (:mod:`mpc_needle.experiments.forecast`): compare's breathing trial
     (realistic plant, reactive control, seed 0), at 1 Hz feedback with the default motion model, and (not with
-    ``quick``) at 30 Hz with it and at 1 Hz with the periodic one."""
+    ``quick``) at 30 Hz with it and at 1 Hz with the periodic one; with the linear-predictor bound of the same
+    runs (:func:`~mpc_needle.experiments.forecast.linear_forecast_bound`)."""
     from .comparison import ComparisonSettings
     from .forecast import forecast_accuracy
 
@@ -300,6 +305,8 @@ def _forecast_bench(quick: bool = False) -> dict:
         prefix = "forecast_periodic" if suffix == "periodic" else "forecast"
         tail = "" if suffix == "periodic" else suffix
         out[f"{prefix}_nrms_0.3s{tail}"], out[f"{prefix}_nrms_1s{tail}"] = acc.nrms
+        if suffix != "periodic":  # the bound is the run's truth's, the same for any motion model
+            out[f"forecast_bound_nrms_0.3s{tail}"], out[f"forecast_bound_nrms_1s{tail}"] = acc.bound_nrms
     return out
 
 
@@ -314,7 +321,7 @@ def _compare_s() -> float:
 
 #: Keys ``--quick`` leaves out (the table says "not run" for them).
 QUICK_SKIPS = frozenset({"compare_s", "forecast_nrms_0.3s_30hz", "forecast_nrms_1s_30hz", "forecast_periodic_nrms_0.3s",
-                         "forecast_periodic_nrms_1s"})
+                         "forecast_periodic_nrms_1s", "forecast_bound_nrms_0.3s_30hz", "forecast_bound_nrms_1s_30hz"})
 
 
 @one_blas_thread

@@ -15,10 +15,21 @@ one that predicts the motion (respiratory predictors reach about 0.14 at 320 ms 
 latest sample as the baseline, as here).  Increments, not positions, are compared: the estimated translation also
 absorbs the model's mismatch with the plant (a bias of 1-2.5 mm in the realistic plant's breathing, seeds 0-1),
 which no motion model can forecast and which would swamp both terms.
+
+The same run also gives a reference for what a forecast from samples at the feedback rate can reach,
+``bound_nrms``: the nRMS of the best *linear* predictor of the true increment Δx(τ) from the true translation's
+own increments over the last ``history_s`` seconds, x(t_f) − x(t_f − j/r) for j = 1 … r·history_s (r the feedback
+rate), one set of coefficients per horizon fitted by least squares on the run's own frames (in sample, from the
+noiseless truth: optimistic for any linear predictor, and with no estimation error at all).  On the plant's
+breathing (each cycle's period varies by 10 % and its amplitude by 15 %) it is about 0.5 at both 0.3 and 1 s with
+1 Hz feedback, and 0.3-0.4 with 30 Hz: with four or five samples a cycle, the phase of a cycle whose period is
+drawn anew cannot be known well, which sets a floor near 0.5 for the 1 Hz targets.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -29,7 +40,7 @@ from .blas import one_blas_thread
 from .targeting import build_targeting_loop
 from .targeting_settings import TargetingSettings
 
-__all__ = ["ForecastAccuracy", "forecast_accuracy"]
+__all__ = ["BOUND_HISTORY_S", "ForecastAccuracy", "forecast_accuracy", "linear_forecast_bound"]
 
 
 @dataclass(frozen=True)
@@ -49,6 +60,9 @@ class ForecastAccuracy:
     motion_model : str
     rate_hz : float
         Feedback rate, Hz.
+    bound_nrms : tuple of float
+        nRMS per horizon of the best linear predictor from the truth's samples at the feedback rate (the module
+        notes), dimensionless; NaN where the run is too short to fit it.
     """
 
     horizons_s: tuple[float, ...]
@@ -58,6 +72,53 @@ class ForecastAccuracy:
     frames: int
     motion_model: str
     rate_hz: float
+    bound_nrms: tuple[float, ...] = ()
+
+
+#: History of the linear bound's regressors, s (longer than the plant's longest breath, 5 s).
+BOUND_HISTORY_S = 6.0
+
+
+def linear_forecast_bound(true_at: Callable[[np.ndarray], np.ndarray], frame_times_s: np.ndarray,
+                          horizons_s: np.ndarray, rate_hz: float,
+                          history_s: float = BOUND_HISTORY_S) -> np.ndarray:
+    """nRMS per horizon of the best linear predictor of x(t + τ) − x(t) from x(t) − x(t − j/r), j = 1 … r·history_s.
+
+    Parameters
+    ----------
+    true_at : callable
+        ``times (k,) -> true translation (k, 3)``, m.
+    frame_times_s : ndarray, shape (k,)
+        Times t at which a forecast is made, s.
+    horizons_s : ndarray, shape (h,)
+        τ, s.
+    rate_hz : float
+        The samples' rate r, Hz.
+    history_s : float
+        Length of the history the regressors span, s.
+
+    Returns
+    -------
+    ndarray, shape (h,)
+        RMS of the least-squares residual over RMS of the increment (NaN with fewer frames than twice the
+        regressors), dimensionless.  The fit is in sample and the coordinates share the coefficients.
+    """
+    t = np.asarray(frame_times_s, float)
+    lags = np.arange(1, max(int(round(history_s * rate_hz)), 1) + 1) / rate_hz
+    out = np.full(len(horizons_s), np.nan)
+    t = t[t - lags[-1] >= 0.0]
+    if len(t) * 3 < 2 * (len(lags) + 1):
+        return out
+    now = true_at(t)  # (k, 3)
+    past = np.stack([now - true_at(t - lag) for lag in lags], axis=-1)  # (k, 3, lags)
+    A = np.c_[past.reshape(-1, len(lags)), np.ones(3 * len(t))]
+    for i, tau in enumerate(horizons_s):
+        y = (true_at(t + tau) - now).ravel()
+        if not np.any(y):
+            continue
+        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+        out[i] = math.sqrt(float(np.mean((y - A @ coef) ** 2)) / float(np.mean(y ** 2)))
+    return out
 
 
 @one_blas_thread
@@ -126,6 +187,7 @@ def forecast_accuracy(settings: TargetingSettings, horizons_s: tuple[float, ...]
     if np.any(rms_h <= 0.0) or not np.all(np.isfinite(rms_f)):
         raise ParameterError("settings", "tissue that does not move", "moving tissue (a breathing run)",
                              "forecast accuracy")
+    bound = linear_forecast_bound(true_at, t, taus, float(s.rate_hz))
     return ForecastAccuracy(tuple(float(x) for x in taus), tuple(float(x) for x in rms_f / rms_h),
                             tuple(float(x) for x in rms_f), tuple(float(x) for x in rms_h), len(kept),
-                            s.motion_model, float(s.rate_hz))
+                            s.motion_model, float(s.rate_hz), tuple(float(x) for x in bound))

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from mpc_needle.errors import ParameterError
-from mpc_needle.experiments.forecast import forecast_accuracy
+from mpc_needle.experiments.forecast import forecast_accuracy, linear_forecast_bound
 
 from .helpers import SHORT
 
 #: A 3 cm breathing run (the ideal plant, reactive control): 15 s, 15 frames at 1 Hz.
-BREATHING = replace(SHORT, motion="breathing", controller="reactive", rate_hz=1.0)
+BREATHING = replace(SHORT, motion="breathing", controller="reactive", rate_hz=1.0, motion_model="random-walk")
 
 
 def test_a_model_that_predicts_nothing_scores_one(tracking_functions):
@@ -41,3 +41,33 @@ def test_bad_requests_name_the_field(tracking_functions):
         forecast_accuracy(BREATHING, (0.3,), warmup_s=-1.0, functions=tracking_functions)
     with pytest.raises(ParameterError, match="moving tissue"):  # still tissue: nothing to forecast
         forecast_accuracy(replace(BREATHING, motion="still"), (0.3,), warmup_s=2.0, functions=tracking_functions)
+
+
+def _sampled(times_s: np.ndarray, values: np.ndarray):
+    return lambda when: np.stack([np.interp(when, times_s, values[:, i]) for i in range(3)], axis=-1)
+
+
+def test_the_linear_bound_is_zero_for_a_sinusoid_and_one_for_a_random_walk():
+    """The bound's two ends, analytic: a sinusoid with an offset is exactly a linear function of its own past
+    samples (two lags span it), so the residual is round-off (measured 2e-14 of the increment's RMS; asserted
+    1e-9); the increments of a random walk are independent of its past, so the in-sample fit explains only
+    its overfit, a few percent with 7 coefficients on 150 rows (measured 0.98; asserted within 0.9-1, and ≤ 1
+    always: the fit includes the zero predictor)."""
+    w = 2 * np.pi * 0.27
+    t = np.arange(0.0, 70.0, 0.01)
+    sine = np.stack([2e-3 * np.sin(w * t + 0.3) + 1e-3, 1e-3 * np.cos(w * t), 0 * t], axis=-1)
+    frames = np.arange(10.0, 60.0, 1.0)
+    horizons = np.array([0.3, 1.0])
+    assert np.all(linear_forecast_bound(_sampled(t, sine), frames, horizons, 1.0) < 1e-9)
+    walk = np.cumsum(np.random.default_rng(0).normal(0.0, 1e-4, (len(t), 3)), axis=0)
+    b = linear_forecast_bound(_sampled(t, walk), frames, horizons, 1.0)
+    assert np.all((b > 0.9) & (b <= 1.0))
+    # too few frames for the six lags of 1 Hz: no fit, NaN rather than a number from an underdetermined solve
+    assert np.all(np.isnan(linear_forecast_bound(_sampled(t, sine), frames[:2], horizons, 1.0)))
+
+
+def test_runs_report_the_bound(tracking_functions):
+    """Every run carries the bound per horizon, within [0, 1] (or NaN if the run is too short to fit it)."""
+    acc = forecast_accuracy(BREATHING, (0.3, 1.0), warmup_s=2.0, functions=tracking_functions)
+    assert len(acc.bound_nrms) == 2
+    assert all(np.isnan(b) or 0.0 <= b <= 1.0 for b in acc.bound_nrms)
