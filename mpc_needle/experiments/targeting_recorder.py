@@ -23,7 +23,7 @@ SERIES = ("times_s", "base_positions_m", "base_velocity", "command", "true_tips_
           "measured_tips_m", "true_offsets_m", "estimated_offsets_m", "axis_distance_measured_m",
           "axis_distance_model_m", "depth_m", "stretch_m", "model_stretch_m", "model_stretch_moved_m",
           "stretch_lookahead_m", "stretch_limited", "stretch_bound_active", "controller_ms", "qp_iterations",
-          "qp_solve_ms", "needle_points_m", "obstacle_clearance_m")
+          "qp_solve_ms", "needle_points_m", "obstacle_clearance_m", "true_targets_m")
 
 #: Spacing of the needle points whose distance to the obstacle is measured, m.
 CLEARANCE_STEP_M = 5e-4
@@ -110,6 +110,7 @@ class TargetingRecorder(Recorder):
         rec.append("true_offsets_m", plant.offset)
         rec.append("estimated_offsets_m", model.tissue_offset)
         target = loop.true_target_m()  # this recorder's target_m, unless the target moves with the tissue
+        rec.append("true_targets_m", target)
         rec.append("axis_distance_measured_m",
             axis_distance(pts[0], measured_direction(pts, loop.base.rotation[:, 2]), target) if len(pts) else np.nan)
         rec.append("axis_distance_model_m", axis_distance(mst.tip, mst.tip_direction, target))

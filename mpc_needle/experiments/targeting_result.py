@@ -53,6 +53,7 @@ class TargetingResult:
         ``times_s``, ``base_positions_m``, ``base_velocity``
         (6), ``command`` (6), ``true_tips_m``, ``model_tips_m``,
         ``measured_tips_m``, ``true_offsets_m``, ``estimated_offsets_m``,
+        ``true_targets_m`` (where the target truly is: it moves with the tissue when embedded),
         ``axis_distance_measured_m`` and ``axis_distance_model_m`` (the paper's
         Fig. 5 quantity), ``depth_m``, ``stretch_m`` (the phantom's, true,
         lateral stretch), ``model_stretch_m`` (the model's, which the guard

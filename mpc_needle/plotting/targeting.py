@@ -12,6 +12,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
+from ..errors import ParameterError
 from ..experiments.targeting_result import TargetingResult
 from ..model.robot_params import AXES
 from .axes import figure_axes
@@ -134,3 +135,51 @@ def animate_targeting(result: TargetingResult, path: str, fps: int = 8, every: i
     anim = FuncAnimation(fig, draw, frames=frames, blit=False)
     anim.save(path, writer=PillowWriter(fps=fps))
     return path
+
+
+def plot_breathing_following(results: Sequence[TargetingResult], ax: Sequence[Axes] | None = None) -> Figure:
+    """Lateral positions over time along the breath's main direction: the tissue's translation at the tip, the
+    target, the tip and the needle base, one panel per run (e.g. the two controllers on one seed).
+
+    The breath's direction is the principal axis of the first run's true tissue translation in the surface plane
+    (x-y).  The target, tip and base are drawn relative to the target's position at the start, so that a tip that
+    reaches the target ends on its line; the tissue's translation at the tip is drawn as a displacement from its
+    start.  In mm.  A controller that compensates the motion shows its base following the tissue.
+
+    Parameters
+    ----------
+    results : sequence of TargetingResult
+        The runs, one panel each (at least one).
+    ax : sequence of Axes, optional
+        One axes per run.
+
+    Returns
+    -------
+    Figure
+    """
+    if not results:
+        raise ParameterError("results", 0, "at least one targeting run", "breathing figure")
+    fig, axes = figure_axes(ax, len(results), (9.0, 2.8 * len(results)), shape=(len(results), 1))
+    off = results[0].series["true_offsets_m"][:, :2]
+    centred = off - off.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    u = np.r_[vt[0], 0.0]  # the breath's main lateral direction
+    for a, r in zip(axes, results):
+        s = r.series
+        t = s["times_s"]
+        rows = [("tissue at the tip", s["true_offsets_m"], "0.6", "-"),
+                ("target", s["true_targets_m"] if "true_targets_m" in s else np.broadcast_to(r.target_m, (len(t), 3)),
+                 "k", ":"),
+                ("tip", s["true_tips_m"], "tab:red", "-"),
+                ("base", s["base_positions_m"], "tab:green", "--")]
+        origin = np.asarray(rows[1][1], float)[0]  # the target at the start
+        for i, (name, xyz, color, ls) in enumerate(rows):
+            xyz = np.asarray(xyz, float)
+            lat = (xyz - (xyz[0] if i == 0 else origin)) @ u
+            a.plot(t, lat * 1e3, color=color, ls=ls, lw=1.2, label=name)
+        a.set_ylabel("lateral (mm)")
+        a.set_title(f"{_label(r)}: targeting error {r.targeting_error_m * 1e3:.2f} mm", fontsize="small")
+        a.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].legend(fontsize="x-small", ncol=4)
+    return fig

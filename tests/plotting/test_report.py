@@ -48,3 +48,28 @@ def test_animation_writes_a_gif(tmp_path, short_run):
     path = animate_targeting(short_run, str(tmp_path / "a.gif"), every=60)
     with Image.open(path) as im:
         assert im.n_frames == len(range(0, len(short_run.series["times_s"]), 60)) + 1
+
+
+def test_breathing_following_plots_the_four_positions(short_run):
+    """One panel per run, four lines each (tissue, target, tip, base) over the run's times, in mm: the tissue's
+    translation and the target start at 0 (to round-off: the first relative to its own start, the second to the
+    target's start, its origin), and the tip's line ends at the target's line plus the run's lateral error at most."""
+    import numpy as np
+
+    from mpc_needle.errors import ParameterError
+    from mpc_needle.plotting.targeting import plot_breathing_following
+
+    fig = plot_breathing_following([short_run, short_run])
+    assert len(fig.axes) == 2
+    lines = fig.axes[0].get_lines()
+    assert [ln.get_label() for ln in lines] == ["tissue at the tip", "target", "tip", "base"]
+    t = short_run.series["times_s"]
+    for ln in lines:
+        np.testing.assert_allclose(ln.get_xdata(), t)
+    assert abs(lines[0].get_ydata()[0]) < 1e-9 and abs(lines[1].get_ydata()[0]) < 1e-9
+    # the projection of the tip-to-target vector is at most its length: the 3-D end error, plus the depth error
+    gap = abs(lines[2].get_ydata()[-1] - lines[1].get_ydata()[-1])
+    assert gap <= 1e3 * np.linalg.norm(short_run.series["true_tips_m"][-1] - short_run.series["true_targets_m"][-1]) + 1e-9
+    assert "true_targets_m" in short_run.series and short_run.series["true_targets_m"].shape == (len(t), 3)
+    with pytest.raises(ParameterError, match="results"):
+        plot_breathing_following([])
