@@ -27,7 +27,8 @@ One period, in order (the path of a camera frame through the loop):
    (:meth:`StretchGuard.step <mpc_needle.control.safety_guard.StretchGuard.step>`)
    and sent to the robot.  A model that no filter updates is checked with its
    tissue placed where its tip meets the measured one
-   (:attr:`ClosedLoop.stretch_offset_m`, :mod:`mpc_needle.estimation.tip_placement`).
+   (:attr:`ClosedLoop.stretch_offset_m`, :mod:`mpc_needle.estimation.tip_placement`); with a motion model that
+   forecasts, where the forecast puts the tissue at the end of the period.
 
 A recorder (see :class:`Recorder`) is shown each period's state and command
 and owns the series.  A loop without a controller (the soak test) moves a
@@ -364,6 +365,15 @@ class ClosedLoop:
         if moved and self.updater.estimator is None:
             self._stretch_offset = tissue_offset_for_tip(model, bias.bias_m)
 
+    def _guard_offset(self, placed: np.ndarray | None, offset_at) -> np.ndarray | None:
+        """Where the guard places the model's tissue: with a motion model that forecasts (or the oracle's motion),
+        where the forecast puts it one period ahead, when the command has been carried out (the tissue's own
+        motion over the period is then in the guard's "now", which the command may not make worse); otherwise
+        ``placed`` (:attr:`stretch_offset_m`)."""
+        if placed is not None or offset_at is None:
+            return placed
+        return np.asarray(offset_at(self.period_s), float)
+
     def _control(self, t: float) -> ControlStep:
         model = self.model
         correction = self.tip_bias.bias_m.copy() if self.tip_bias is not None else None
@@ -373,7 +383,8 @@ class ClosedLoop:
         t0 = time.perf_counter()
         record = self.controller.step(model, aim, self.base.velocity, offset_at, placed, correction, self.obstacle_m)
         ms = 1e3 * (time.perf_counter() - t0)
-        limit = self.guard.step(model, record.command, self.base, placed) if self.guard is not None else None
+        limit = self.guard.step(model, record.command, self.base, self._guard_offset(placed, offset_at)) \
+            if self.guard is not None else None
         command = limit.command if limit is not None else record.command
         # the controller's own stretch rows count only where they are the safety bound: below it they are
         # its planning choice, and it may then plan to the target depth and miss
