@@ -23,6 +23,8 @@ def test_a_model_that_predicts_nothing_scores_one(tracking_functions):
     np.testing.assert_allclose(acc.nrms, 1.0, rtol=1e-12)
     np.testing.assert_allclose(acc.rms_forecast_m, acc.rms_hold_m, rtol=1e-12)
     assert all(0.0 < r < 0.01 for r in acc.rms_hold_m)  # the breath moves the tissue by mm, not cm
+    # every run carries the linear bound per horizon, within [0, 1] (NaN if the run is too short to fit it)
+    assert len(acc.bound_nrms) == 2 and all(np.isnan(b) or 0.0 <= b <= 1.0 for b in acc.bound_nrms)
 
 
 def test_the_periodic_model_predicts_some_of_the_breath(tracking_functions):
@@ -64,10 +66,3 @@ def test_the_linear_bound_is_zero_for_a_sinusoid_and_one_for_a_random_walk():
     assert np.all((b > 0.9) & (b <= 1.0))
     # too few frames for the six lags of 1 Hz: no fit, NaN rather than a number from an underdetermined solve
     assert np.all(np.isnan(linear_forecast_bound(_sampled(t, sine), frames[:2], horizons, 1.0)))
-
-
-def test_runs_report_the_bound(tracking_functions):
-    """Every run carries the bound per horizon, within [0, 1] (or NaN if the run is too short to fit it)."""
-    acc = forecast_accuracy(BREATHING, (0.3, 1.0), warmup_s=2.0, functions=tracking_functions)
-    assert len(acc.bound_nrms) == 2
-    assert all(np.isnan(b) or 0.0 <= b <= 1.0 for b in acc.bound_nrms)

@@ -69,7 +69,8 @@ def test_breathing_following_plots_the_four_positions(short_run):
     assert abs(lines[0].get_ydata()[0]) < 1e-9 and abs(lines[1].get_ydata()[0]) < 1e-9
     # the projection of the tip-to-target vector is at most its length: the 3-D end error, plus the depth error
     gap = abs(lines[2].get_ydata()[-1] - lines[1].get_ydata()[-1])
-    assert gap <= 1e3 * np.linalg.norm(short_run.series["true_tips_m"][-1] - short_run.series["true_targets_m"][-1]) + 1e-9
+    end = short_run.series["true_tips_m"][-1] - short_run.series["true_targets_m"][-1]
+    assert gap <= 1e3 * np.linalg.norm(end) + 1e-9
     assert "true_targets_m" in short_run.series and short_run.series["true_targets_m"].shape == (len(t), 3)
     with pytest.raises(ParameterError, match="results"):
         plot_breathing_following([])
