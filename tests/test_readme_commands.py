@@ -22,8 +22,10 @@ from mpc_needle.cli import build_parser, normalise_argv
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
-#: Subcommands whose examples take minutes (the benchmark, sweeps, comparisons, soak runs).
-SLOW = ("mpc-needle bench", "mpc-needle compare", "mpc-needle sweep", "mpc-needle soak", "python sims/")
+#: Subcommands whose examples take minutes (the benchmark, sweeps, comparisons, soak runs), or about one with an
+#: empty code cache, as in CI (``codegen``: every default layout's generated code, 58 s cold on 2 cores).
+SLOW = ("mpc-needle bench", "mpc-needle compare", "mpc-needle sweep", "mpc-needle soak", "python sims/",
+        "mpc-needle codegen")
 #: Examples that run a closed-loop trial and draw it frame by frame (about 20 s): slow too.
 SLOW_WORDS = ("--animate", "--scenario")
 

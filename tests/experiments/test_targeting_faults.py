@@ -96,10 +96,10 @@ ONE_PERIOD_M = 1.5e-4
 def test_far_target_ends_unreachable_without_pushing_past_the_bound(controller, ukf, tracking_functions):
     # 3 cm off the axis at 8 cm depth (the largest offset the settings allow): with the bound lifted to
     # 10 cm the MPC still misses it by 4.8 mm, using 42 mm of model stretch (see the closing figures)
-    # the paper's random walk: a forecasting model moves the model's tissue between frames by itself (the
-    # harmonic one by up to 0.5 mm a period early in a run, before its oscillation is observed), which no
-    # command can prevent and this invariant does not allow for; the guard then checks the command at the
-    # forecast translation (ClosedLoop._guard_offset)
+    # the paper's random walk: with a forecasting model the model's tissue also moves by itself (the harmonic
+    # one's translation jumps by up to 0.5 mm between periods early in a run, before its oscillation is
+    # observed), which no command can prevent and this invariant does not allow for (0.17-0.18 mm measured
+    # against 0.15); the guard then checks the command at the forecast translation (ClosedLoop._guard_offset)
     s = TargetingSettings(controller=controller, motion="still", ukf=ukf, target_lateral_m=0.03, max_stretch_m=3e-3,
                           motion_model="random-walk")
     r = run_targeting(s, functions=tracking_functions)
