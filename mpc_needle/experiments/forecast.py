@@ -21,9 +21,10 @@ The same run also gives a reference for what a forecast from samples at the feed
 own increments over the last ``history_s`` seconds, x(t_f) − x(t_f − j/r) for j = 1 … r·history_s (r the feedback
 rate), one set of coefficients per horizon fitted by least squares on the run's own frames (in sample, from the
 noiseless truth: optimistic for any linear predictor, and with no estimation error at all).  On the plant's
-breathing (each cycle's period varies by 10 % and its amplitude by 15 %) it is about 0.5 at both 0.3 and 1 s with
-1 Hz feedback, and 0.3-0.4 with 30 Hz: with four or five samples a cycle, the phase of a cycle whose period is
-drawn anew cannot be known well, which sets a floor near 0.5 for the 1 Hz targets.
+breathing (each cycle's period varies by 10 % and its amplitude by 15 %) it is about 0.4-0.5 at both 0.3 and 1 s
+with 1 Hz feedback: with four or five samples a cycle, the phase of a cycle whose period is drawn anew cannot be
+known well, which sets a floor near 0.5 for the 1 Hz targets.  With 30 Hz feedback its 180 coefficients fit a
+30-40 s run's frames in sample, so it is more optimistic still (0.1-0.4) and only a loose reference.
 """
 
 from __future__ import annotations
