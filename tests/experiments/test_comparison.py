@@ -74,6 +74,7 @@ def _check_fig5(res, tracking_functions):
         np.testing.assert_array_equal(line.get_ydata(), direct[key] * 1e3)
 
 
+@pytest.mark.slow  # 13 s (every scenario of sims/scenarios once): CI's time budget
 def test_a_suite_runs_every_scenario_and_reports_each_with_a_verdict(tmp_path):
     """``compare --suite``: each scenario file is its own base (motion, target, latency); the grid runs on each;
     compare.md has one section per scenario with its paired table and verdict, and a summary figure each."""

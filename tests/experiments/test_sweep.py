@@ -56,6 +56,7 @@ def _numbers(out):
     return [{k: v for k, v in r.items() if k not in TIMING} for r in read_results(out)]
 
 
+@pytest.mark.slow  # 20 s (a Dask LocalCluster's start-up and eight trials twice): CI's time budget
 def test_local_pool_and_dask_local_cluster_give_identical_results(tmp_path):
     spec = load_sweep(SIMS / "sweep-smoke.toml")
     assert len(spec.trials()) == 8

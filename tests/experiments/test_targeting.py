@@ -198,6 +198,7 @@ def test_obstacle_clearance_is_counted_along_the_inserted_needle(tracking_functi
     assert none["min_obstacle_clearance_mm"] is None and none["clearance_violation_steps"] is None
 
 
+@pytest.mark.slow  # 18 s (two 8 cm trials with images): CI's time budget; the suite's obstacle scenario measures it
 def test_the_predictive_controller_plans_around_the_obstacle_the_reactive_law_crosses(tracking_functions):
     """The obstacle of the previous test, on the reactive law's path (the reactive law crosses it: closest -0.75 mm,
     248 periods inside the required 0.5 mm): the MPC, told of it, keeps the needle out along its whole inserted
