@@ -7,7 +7,7 @@ Usage (from an installed mpc-needle)::
 
 Each run is ``mpc-needle target --scenario sims/scenarios/free-breathing.toml --controller C --seed S`` (with
 ``--motion-model`` if given).  The lateral positions are along the breath's main direction (the principal axis of
-the true tissue translation), relative to the start, in mm
+the true tissue translation), relative to the target's start (the tissue's as a displacement), in mm
 (:func:`mpc_needle.plotting.targeting.plot_breathing_following`).  About 30 s per run (one core).
 """
 
@@ -39,8 +39,9 @@ def main(argv: list[str] | None = None) -> Path:
     out = Path(args.out)
     fig.savefig(out, dpi=120)
     for r in runs:
-        print(f"{r.settings.controller}: {r.targeting_error_m * 1e3:.2f} mm, success {r.summary()['success']}, "
-              f"plant stretch {r.summary()['max_tissue_stretch_mm']:.1f} mm")
+        sm = r.summary()
+        print(f"{r.settings.controller}: {r.targeting_error_m * 1e3:.2f} mm, success {sm['success']}, "
+              f"plant stretch {sm['max_tissue_stretch_mm']:.1f} mm")
     print(f"wrote {out}")
     return out
 
