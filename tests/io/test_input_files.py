@@ -424,3 +424,30 @@ def test_hostile_sizes_are_clear_errors_not_crashes(tmp_path):
     deep.write_text("[needle]\nname = " + "[" * 50_000 + "]" * 50_000 + "\n")
     with pytest.raises(ParameterError, match=r"deep\.toml"):
         load_needle(deep)
+
+
+# ---------------------------------------------------------------------------
+# [scenario.predictive]: the planner's speed bounds, checked by the schema and by PredictiveSettings
+
+
+def test_a_predictive_table_sets_the_planners_bounds_and_keeps_the_other_defaults(tmp_path):
+    from mpc_needle.control.predictive import PredictiveSettings
+    path = tmp_path / "scenario-input.toml"
+    path.write_text(BASE["scenario"].read_text() + "\n[scenario.predictive]\nmax_lateral_speed_m_s = 0.03\n"
+                    "trust_speed_m_s = 0.01\n")
+    got = load_scenario(path).predictive
+    assert got == replace(PredictiveSettings(), max_lateral_speed_m_s=0.03, trust_speed_m_s=0.01)
+    assert load_scenario(SIMS / "scenarios" / "free-breathing.toml").predictive.max_lateral_speed_m_s == 0.03
+
+
+@pytest.mark.parametrize("text,field,allowed", [
+    ("max_lateral_speed_m_s = 0.0", "scenario.predictive.max_lateral_speed_m_s", "> 0 and <= 0.5 m/s"),
+    ("trust_rate_rad_s = -1.0", "scenario.predictive.trust_rate_rad_s", "rad/s"),
+    ("horizon_s = 2.0", "scenario.predictive.horizon_s", "[scenario.predictive] has"),  # not a file's key
+    # each bound in range, but the nominal speed outside [min, max]: PredictiveSettings' check, renamed
+    ("insertion_speed_m_s = 0.02\nmax_insertion_speed_m_s = 0.01", "scenario.predictive.insertion_speed_m_s",
+     "min_insertion_speed_m_s <= speed <= max_insertion_speed_m_s"),
+])
+def test_a_bad_predictive_value_is_named_by_its_field(tmp_path, text, field, allowed):
+    err, path = _error(tmp_path, "scenario", BASE["scenario"].read_text() + f"\n[scenario.predictive]\n{text}\n")
+    assert err.field == field and allowed in str(err) and str(path) in str(err)
