@@ -5,22 +5,22 @@ along the plan (:mod:`mpc_needle.control.horizon`): the linearisation, the goals
 depth, the stretch at the stations and its Jacobian, the obstacle's place.  The terms read it and write only
 their own rows and cost:
 
-========================  ==========================================================  =====================
-term                      what                                                        rows (B blocks)
-========================  ==========================================================  =====================
-:class:`TrackingCost`     transversal distance at each step, the lateral error at the  —
-                          target depth's crossing (free arrival)
-:class:`EffortCost`       deviation from nominal insertion, roll toward the reactive   —
-                          law's, change of the command
-:class:`AccelerationRows` the command's change between blocks within the acceleration  6 B
-:class:`InsertionRows`    insertion speed bounds (no withdrawal)                       B
-:class:`TrustRegionRows`  lateral speed, tilt and roll rates (base frame) within       5 B
-                          bounds and a trust region around the plan
-:class:`StretchRows`      the lateral tissue stretch at the stations after every       4 × stations × B
-                          block, inside an octagon
-:class:`ObstacleRows`     the obstacle's clearance (tip, look-ahead, shaft) with a     N + 2 B, one variable
-                          penalised slack
-========================  ==========================================================  =====================
+=========================  ==========================================================  =====================
+term                       what                                                        rows (B blocks)
+=========================  ==========================================================  =====================
+:class:`TrackingCost`      transversal distance at each step, the lateral error at the  —
+                           target depth's crossing (free arrival)
+:class:`EffortCost`        deviation from nominal insertion, roll toward the reactive   —
+                           law's, change of the command
+:class:`AccelerationRows`  the command's change between blocks within the acceleration  6 B
+:class:`InsertionRows`     insertion speed bounds (no withdrawal)                       B
+:class:`TrustRegionRows`   lateral speed, tilt and roll rates (base frame) within       5 B
+                           bounds and a trust region around the plan
+:class:`StretchRows`       the lateral tissue stretch at the stations after every       4 × stations × B
+                           block, inside an octagon
+:class:`ObstacleRows`      the obstacle's clearance (tip, look-ahead, shaft) with a     N + 2 B, one variable
+                           penalised slack
+=========================  ==========================================================  =====================
 
 Units: SI (m, s, rad; velocities m/s and rad/s); the cost is dimensionless.
 """
@@ -225,7 +225,7 @@ class EffortCost(QPTerm):
 
 
 class AccelerationRows(QPTerm):
-    """|V_b − V_{b−1}| <= a_max × (time between blocks) per axis, V_{−1} the robot's velocity now."""
+    """‖V_b − V_{b−1}‖ <= a_max × (time between blocks) per axis, V_{−1} the robot's velocity now."""
 
     name = "acceleration"
 
@@ -304,7 +304,7 @@ class TrustRegionRows(QPTerm):
 
 
 class StretchRows(QPTerm):
-    """The lateral stretch at the stations after every block: |o·r| <= b cos(22.5°) in four directions o 45° apart
+    """The lateral stretch at the stations after every block: ‖o·r‖ <= b cos(22.5°) in four directions o 45° apart
     (an octagon inside the circle of radius b = ``bound_m``); where the stretch already exceeds that, it may not
     grow.  Unbounded rows until the needle is inserted."""
 

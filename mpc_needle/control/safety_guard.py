@@ -77,7 +77,7 @@ class StretchGuard:
 
     Otherwise V is replaced by the nearest command (2 mm/s weighing like
     0.1 rad/s) that keeps the linearised look-ahead within it,
-    |r_i(V)| + n_iᵀ J_i D (V' − V) ≤ allowed_i (n_i the direction of r_i(V),
+    ‖r_i(V)‖ + n_iᵀ J_i D (V' − V) ≤ allowed_i (n_i the direction of r_i(V),
     J_i the stretch Jacobian at the present pose, D the sensitivity of the
     previewed displacement to the command, by finite differences through
     ruckig) within the robot's velocity limits, a six-variable QP solved by
@@ -184,7 +184,7 @@ class StretchGuard:
     def _reach(model: NeedleModel, moves: tuple) -> float:
         """Screening bound (m) on how much the stretch can change over the previewed base ``moves`` of a command.
 
-        A needle point at arc length s from the base moves by at most |Δp| + |Δθ| s
+        A needle point at arc length s from the base moves by at most ‖Δp‖ + ‖Δθ‖ s
         if the needle moved rigidly with the base; in tissue it moves less (the
         spring bed holds it).  Twice that for the free length L, at the end of the
         period and at rest, plus :data:`SCREEN_MARGIN_M` for what the insertion cuts,
@@ -212,7 +212,7 @@ class StretchGuard:
 
     @staticmethod
     def _nearest(V: np.ndarray, G: np.ndarray, h: np.ndarray, v_max: np.ndarray) -> np.ndarray | None:
-        """The command nearest to V (scaled metric) with G V' <= h and |V'| <= v_max, or None if OSQP does
+        """The command nearest to V (scaled metric) with G V' <= h and ‖V'‖ <= v_max, or None if OSQP does
         not solve it (or its data are unusable)."""
         # in scaled variables y = V' / S: minimise ½|y - V/S|² subject to (G S) y <= h (rows normalised;
         # a row without sensitivity constrains nothing the command can change, and is left out) and the

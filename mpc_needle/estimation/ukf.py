@@ -76,7 +76,7 @@ LOG_MESSAGES = 200
 #: tip at L computed in floating point; 1 nm is far below any localisation error.
 ARC_TOLERANCE_M = 1e-9
 #: The gate is bypassed (see :meth:`TissueMotionEstimator.step`) only for at least this many
-#: points beyond it, whose residuals agree to this ratio of |mean| to mean norm.
+#: points beyond it, whose residuals agree to this ratio of ‖mean‖ to mean norm.
 JUMP_MIN_POINTS = 3
 JUMP_COHERENCE = 0.8
 

@@ -28,8 +28,8 @@ from .sweep import TrialRecord, run_trials
 from .sweep_spec import Trial
 from .targeting_settings import CONTROLLERS, TargetingSettings
 
-__all__ = ["ComparisonSettings", "ComparisonResult", "run_comparison", "format_markdown", "paired_differences",
-           "verdict", "config_key", "trial_success", "FIG5_SERIES"]
+__all__ = ["ComparisonSettings", "ComparisonResult", "run_comparison", "format_markdown", "suite_summary",
+           "paired_differences", "verdict", "config_key", "trial_success", "FIG5_SERIES"]
 
 #: Series kept from every trial, for Fig. 5 (one panel per configuration, a curve pair per seed).
 FIG5_SERIES = ("depth_m", "axis_distance_model_m", "axis_distance_measured_m")
@@ -573,6 +573,45 @@ def verdict(configs: list[dict], paired: dict) -> str:
     return ("; ".join(parts) + ". " if parts else "") + tail
 
 
+def suite_summary(result: ComparisonResult) -> str:
+    """One Markdown table of a comparison, one row per scenario (or motion), UKF setting and imaging rate: the
+    reactive and predictive controllers' targeting error (mean ± std over the seeds, mm) and successes, the
+    paired difference predictive − reactive (mean ± std, mm), the two floors of rule 2 where the comparison ran
+    the oracle (``--floors``), and rule 2's verdict (see :func:`rule2`).  The headline of ``compare --suite``;
+    :func:`format_markdown` has every figure."""
+    paired = paired_differences(result.trials)
+    lines = ["| scenario | UKF | imaging | reactive (mm) | success | predictive (mm) | success | "
+             "predictive − reactive (mm) | floor: oracle / perception (mm) | rule 2 |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for sc, motion in sorted({(c.get("scenario", ""), c["motion"]) for c in result.configurations}):
+        configs = [c for c in result.configurations if (c.get("scenario", ""), c["motion"]) == (sc, motion)]
+        by = {(c["controller"], c["ukf"], c["rate_hz"]): c for c in configs}
+        checks = {(c["ukf"], c["rate_hz"]): c for c in rule2(configs, {k: v for k, v in paired.items()
+                                                                      if k[:2] == (sc, motion)})}
+        for (u, r) in sorted({(c["ukf"], c["rate_hz"]) for c in configs if c["controller"] != "oracle"},
+                             key=lambda k: (not k[0], -k[1])):
+            cells = []
+            for who in ("reactive", "predictive"):
+                c = by.get((who, u, r))
+                cells += ["–", "–"] if c is None else [
+                    f"{c['targeting_error_mm']['mean']:.2f} ± {c['targeting_error_mm']['std']:.2f}",
+                    f"{round(c['success_rate'] * c['seeds'])}/{c['seeds']}"]
+            d = paired.get((sc, motion, u, r))
+            cells.append("–" if d is None or len(d) < 2 else f"{np.mean(d):+.2f} ± {np.std(d, ddof=1):.2f}")
+            check = checks.get((u, r))
+            if check is None:
+                cells += ["–", "–"]
+            else:
+                perception = check["perception_floor_mm"]
+                cells.append(f"{check['oracle_mm']:.2f} / " + ("–" if perception is None else f"{perception:.2f}"))
+                cells.append(("met" if check["passed"] else "not met") + (
+                    f" (non-inferior: {check['difference_mm']:+.2f} ≤ {check['allowed_mm']:.2f})"
+                    if check["test"] == "non-inferior" else
+                    f" (closes {100 * check['gap_closed']:.0f} % of the gap, ≥ {100 * RULE2_GAP_CLOSED:.0f} %)"))
+            lines.append(f"| {sc or motion} | {'on' if u else 'off'} | {r:g} Hz | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def format_markdown(result: ComparisonResult) -> str:
     """The comparison as Markdown: per scenario (or per motion), the configurations' table, the paired
     differences and a verdict paragraph written from them."""
@@ -596,7 +635,7 @@ def format_markdown(result: ComparisonResult) -> str:
     plants = sorted({sc.get("phantom", {}).get("plant", {}).get("name", "ideal") for sc in scenarios})
     trackers = sorted({sc.get("tracker_kind", "points") for sc in scenarios})
     first = settings.get("first_seed", 0)
-    lines.append(f"Plant: {', '.join(plants)} (docs/plant.md); tracker: {', '.join(trackers)}. "
+    lines.append(f"Plant: {', '.join(plants)} (docs/guide/plant-effects.md); tracker: {', '.join(trackers)}. "
                  f"{seeds} seeds per configuration ({first}–{first + seeds - 1}); targeting error = transversal "
                  "distance true tip – target at the target depth; success = depth reached with an error below 1 mm, no "
                  "period inside the obstacle's clearance and the phantom's stretch within its bound; "

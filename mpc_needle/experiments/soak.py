@@ -138,8 +138,8 @@ class SoakResult:
     settings : SoakSettings
     windows : dict of ndarray
         Per window: ``end_s``; ``offset_error_mean_m`` and ``offset_error_max_m``
-        (lateral |estimated - true translation|); ``tip_error_mean_m`` and
-        ``tip_error_max_m`` (|model tip - true tip|); ``offset_std_m`` (the
+        (lateral ‖estimated - true translation‖); ``tip_error_mean_m`` and
+        ``tip_error_max_m`` (‖model tip - true tip‖); ``offset_std_m`` (the
         largest standard deviation of the estimated translation at the window
         end, from P); ``rss_mb``; ``dropout_frames`` (frames without points).
     memory_growth_mb : float

@@ -99,13 +99,13 @@ class CaseRun:
     offsets_m : ndarray, shape (K+1, 3)
         The model's tissue translation (the UKF estimate; zero without UKF).
     position_error_m : ndarray, shape (K+1,)
-        |model tip - measured tip| per frame.
+        ‖model tip - measured tip‖ per frame.
     position_error_true_m : ndarray, shape (K+1,)
-        |model tip - true tip| per frame.
+        ‖model tip - true tip‖ per frame.
     prediction_frames : ndarray of int
         Frames from which a 1 cm prediction was made.
     prediction_error_m : ndarray
-        |predicted tip - tip measured 1 cm later|, per prediction frame.
+        ‖predicted tip - tip measured 1 cm later‖, per prediction frame.
     cut_paths_m : tuple of ndarray
         Model rest cut path (world) at each snapshot frame.
     rejected_per_frame : ndarray of int, shape (K+1,)

@@ -26,9 +26,10 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def git_revision() -> str | None:
-    """Git revision of the source tree the package runs from, or None (installed wheel, no git)."""
-    here = Path(__file__).resolve().parent
+def git_revision(path: str | Path | None = None) -> str | None:
+    """Git revision of the work tree at ``path`` (default: the source tree the package runs from), with
+    ``-dirty`` when tracked files have changed, or None (an installed wheel, no git)."""
+    here = Path(__file__).resolve().parent if path is None else Path(path)
     try:
         proc = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=5)

@@ -48,7 +48,7 @@ def skew(w: np.ndarray) -> np.ndarray:
 
 
 def norm3(v: np.ndarray) -> float:
-    """|v| of a float vector, as :func:`numpy.linalg.norm` computes it (the square root of v·v), without its
+    """‖v‖ of a float vector, as :func:`numpy.linalg.norm` computes it (the square root of v·v), without its
     overhead."""
     return math.sqrt(v.dot(v))
 

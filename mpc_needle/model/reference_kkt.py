@@ -75,7 +75,7 @@ class FixedCutEnergy:
     hessian, gradient : ndarray
         H (symmetric positive semi-definite) and g.
     constant : float
-        ½ ∫ K_T |c_T|² over the inserted part, J.
+        ½ ∫ K_T ‖c_T‖² over the inserted part, J.
     constraints, constraint_rhs : ndarray
         A and b of A m = b (base pose and C0–C2 continuity).
     """

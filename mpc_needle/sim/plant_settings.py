@@ -11,7 +11,7 @@ Effects, grouped as :data:`EFFECTS` names them:
     amplitude scales by 1 + g·depth (g drawn in ±``depth_gradient_per_m``), the tissue turns about the surface
     normal and about a lateral axis through the entry point (angles drawn up to ``rotation_normal_deg`` and
     ``rotation_lateral_deg``) and moves along the insertion axis (up to ``axial_m``), the three in step with
-    the lateral motion's magnitude |a(t)| / max |a|.
+    the lateral motion's magnitude ‖a(t)‖ / max ‖a‖.
 ``viscoelastic``
     The rest cut path relaxes toward the needle: a standard-linear-solid spring per cut-path node, with a time
     constant drawn in ``relaxation_time_s`` and a relaxed fraction in ``relaxed_fraction``.
@@ -32,7 +32,7 @@ Effects, grouped as :data:`EFFECTS` names them:
 
 Presets (:data:`PLANT_PRESETS`): ``ideal`` (none: today's phantom, bitwise), ``realistic`` and ``hard``.
 ``"<preset>/<effect>"`` (e.g. ``"realistic/viscoelastic"``) is the preset's values of one effect alone: the
-rows of an ablation.  The values and their sources are in ``docs/plant.md``.
+rows of an ablation.  The values and their sources are in ``docs/guide/plant-effects.md``.
 """
 
 from __future__ import annotations
@@ -89,7 +89,7 @@ class PlantSettings:
     name : str
         Preset this came from (reported with results).
     depth_gradient_per_m : float
-        Largest |g| of the lateral amplitude's depth gradient, 1/m (5 /m: ±50 % over 10 cm).
+        Largest ‖g‖ of the lateral amplitude's depth gradient, 1/m (5 /m: ±50 % over 10 cm).
     rotation_normal_deg, rotation_lateral_deg : float
         Largest tissue rotation about the surface normal and about a lateral axis, deg.
     axial_m : float
@@ -186,7 +186,7 @@ EFFECTS: dict[str, tuple[str, ...]] = {
 }
 EFFECT_FIELDS = tuple(f for group in EFFECTS.values() for f in group)
 
-#: The presets (values and their sources: ``docs/plant.md``).
+#: The presets (values and their sources: ``docs/guide/plant-effects.md``).
 PLANT_PRESETS: dict[str, PlantSettings] = {
     "ideal": IDEAL,
     "realistic": PlantSettings(

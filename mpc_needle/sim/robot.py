@@ -105,7 +105,7 @@ def brake_tick(velocity: float, acceleration: float, max_acceleration: float, ma
     The acceleration moves by at most ``max_jerk * dt`` per tick toward
     ``-max_acceleration`` times the sign of the rest velocity (the velocity
     reached if the acceleration were ramped to zero now at full jerk,
-    v + a|a|/(2 j_max)), or toward zero once that is within ``max_jerk * dt²``
+    v + a‖a‖/(2 j_max)), or toward zero once that is within ``max_jerk * dt²``
     of zero (the velocity change of one tick at full jerk, the resolution of
     the discrete stop); below that the axis is put at rest.
 
@@ -123,7 +123,7 @@ def brake_tick(velocity: float, acceleration: float, max_acceleration: float, ma
     (float, float)
         Velocity and acceleration after the tick.  The acceleration stays
         within its limit and changes by at most ``max_jerk * dt``; the speed
-        never exceeds max(|v|, |v_rest|), which is within the velocity limit
+        never exceeds max(‖v‖, ‖v_rest‖), which is within the velocity limit
         whenever the trajectory being stopped was (ramping the acceleration
         down at full jerk is the smallest possible overshoot).
     """

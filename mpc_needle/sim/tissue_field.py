@@ -7,7 +7,7 @@ point x (tissue at rest, world frame at t = 0) to
 
 with s₀ the surface point and n its normal: the lateral amplitude varies with depth by the gradient g, the
 tissue turns by R(t) (about n and about a lateral axis through s₀) and moves along n.  The rotation angles and
-the axial displacement follow φ(t) = |a(t)| / max |a|, in step with the lateral motion (a breathing organ turns
+the axial displacement follow φ(t) = ‖a(t)‖ / max ‖a‖, in step with the lateral motion (a breathing organ turns
 and slides as it moves).  The map is affine, x' = M(t) x + b(t); with g, the angles and w zero it is the
 translation x + a(t) of the ideal phantom.
 """
@@ -49,7 +49,7 @@ class TissueField:
         self._amax = float(mags.max()) if len(mags) else 0.0
 
     def phase(self, t_s: float) -> float:
-        """φ(t) = |a(t)| / max |a| at time ``t_s`` (s): in [0, 1], 0 for still tissue."""
+        """φ(t) = ‖a(t)‖ / max ‖a‖ at time ``t_s`` (s): in [0, 1], 0 for still tissue."""
         return self._phase_of(self.profile.at(t_s))
 
     def _phase_of(self, a: np.ndarray) -> float:

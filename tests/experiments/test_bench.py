@@ -20,7 +20,7 @@ import pytest
 
 from mpc_needle.experiments.bench import QUICK_SKIPS, ROWS, SEGMENT_COUNTS, TARGETS, format_table
 
-README = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+PERFORMANCE = (Path(__file__).resolve().parents[2] / "docs" / "guide" / "performance.md").read_text()
 
 
 def _numbers(value) -> list[float]:
@@ -50,10 +50,9 @@ def test_bench_quick_json_has_every_documented_key_finite():
     assert table.count("not run") == len(QUICK_SKIPS & {key for _, key, _ in ROWS})
 
 
-def test_every_bench_key_the_readme_names_is_produced():
-    """The README's performance section names keys in backticks; each must be a key of the benchmark."""
-    section = README[README.index("## Performance"):]
-    section = section[:section.index("\n## ", 5)]
+def test_every_bench_key_the_guide_names_is_produced():
+    """The guide's performance page names keys in backticks; each must be a key of the benchmark."""
+    section = PERFORMANCE
     named = set(re.findall(r"`([a-z0-9_]+_(?:ms|s|x))`", section))
     produced = {key for _, key, _ in ROWS} | set(TARGETS) | {"segments_update_ms", "segments_jacobian_ms"}
     assert named <= produced, sorted(named - produced)

@@ -297,3 +297,23 @@ def test_floors_add_one_oracle_configuration_per_scenario():
     assert [c["controller"] for c in res.configurations] == ["reactive", "predictive", "oracle"]
     assert res.trials[2]["oracle"] and res.configurations[2]["perception_floor_mm"] < 1e-12
     assert "rule 2: " not in format_markdown(res)  # one seed: no SE, no verdict
+
+
+def test_the_suite_summary_has_one_row_per_configuration_with_its_paired_difference_and_rule2():
+    """The rule-2 case above (reactive 0.30 mm, predictive 0.34 mm, floor 0.25 mm) as the headline table: one row
+    (the oracle is a column, not a row), the hand-computed means, successes out of 2, the paired difference
+    +0.04 ± 0.00 mm and the verdict with its margin."""
+    from types import SimpleNamespace
+
+    from mpc_needle.experiments.comparison import _configuration, config_key, suite_summary
+
+    groups = [_floor_rows("reactive", [0.3, 0.3], [0.25, 0.25]), _floor_rows("predictive", [0.34, 0.34],
+                                                                             [0.25, 0.25]),
+              _floor_rows("predictive", [0.2, 0.24], oracle=True)]
+    res = SimpleNamespace(trials=[r for rows in groups for r in rows],
+                          configurations=[_configuration(config_key(rows[0]), rows, np.array([1.0]), 0, ROBOT)
+                                          for rows in groups])
+    header, rule, *rows = suite_summary(res).splitlines()
+    assert header.count("|") == rule.count("|") == 11 and len(rows) == 1
+    assert rows[0] == ("| still | on | 1 Hz | 0.30 ± 0.00 | 2/2 | 0.34 ± 0.00 | 2/2 | +0.04 ± 0.00 | 0.22 / 0.25 | "
+                       "met (non-inferior: +0.04 ≤ 0.05) |")
