@@ -23,7 +23,8 @@ COMMANDS = {r["name"]: r["command"] for r in SPEC}
 def test_every_readme_block_is_its_generated_file():
     readme = (ROOT / "README.md").read_text()
     blocks = list(regenerate.BLOCK.finditer(readme))
-    assert {m["name"] for m in blocks} == set(COMMANDS)  # every result is shown, and nothing else
+    # the headline results are shown (the plant ablation is in the docs only), and nothing that is not generated
+    assert {"table2", "suite", "bench"} <= {m["name"] for m in blocks} <= set(COMMANDS)
     for m in blocks:
         assert m["body"] == (RESULTS / f"{m['name']}.md").read_text(), f"README block {m['name']} is stale: run " \
             f"python sims/results/regenerate.py --only {m['name']}"
@@ -40,7 +41,9 @@ def _included() -> list[tuple[Path, str]]:
 
 
 def test_the_docs_include_results():
-    assert {name for _, name in _included()} >= {f"results/{n}.md" for n in COMMANDS}
+    included = {name for _, name in _included()}
+    for n in COMMANDS:  # the headline table or the full one
+        assert {f"results/{n}.md", f"results/{n}-full.md"} & included, f"the docs include no table of {n}"
 
 
 @pytest.mark.parametrize("page,name", _included(), ids=lambda v: str(v) if isinstance(v, str) else v.name)

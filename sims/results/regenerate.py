@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[2]
 SPEC = Path(__file__).with_name("results.toml")
 DOCS_RESULTS = ROOT / "docs" / "results"
 README = ROOT / "README.md"
-KINDS = ("table2", "comparison", "bench")
+KINDS = ("table2", "comparison", "bench", "sweep")
 KEYS = {"name", "title", "kind", "seeds", "command", "quick"}
 #: A README block that holds ``docs/results/<name>.md``: its content is rewritten by :func:`update_readme`.
 BLOCK = re.compile(r"(<!-- BEGIN results/(?P<name>[a-z0-9-]+)\.md -->\n)(?P<body>.*?)"
@@ -107,7 +107,12 @@ def _bench(out: Path, stdout: str) -> tuple[str, str | None, dict]:
     return "\n".join(rows) + f"\n\nOn {res['machine']['cpus']} CPUs.", None, {"bench": res}
 
 
-FORMATTERS = {"table2": _table2, "comparison": _comparison, "bench": _bench}
+def _sweep(out: Path, stdout: str) -> tuple[str, str | None, dict]:
+    """A sweep: its ``summary.md``, one row per grid point."""
+    return next(out.rglob("summary.md")).read_text(), None, {}
+
+
+FORMATTERS = {"table2": _table2, "comparison": _comparison, "bench": _bench, "sweep": _sweep}
 
 
 def regenerate(result: dict, dest: Path, quick: bool = False) -> list[Path]:
