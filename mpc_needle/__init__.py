@@ -21,6 +21,7 @@ from .model.insertion import InsertionRecord, Step, parse_steps, run_steps
 from .model.needle_model import NeedleModel, ShapeState
 from .model.params import Discretisation, NeedleParams, TissueLayer, TissueParams, available, load_needle, load_tissue
 
+#: The package version (semantic, 0.x: the API may still change); CHANGELOG.md lists what each one changed.
 __version__ = "0.1.0"
 
 #: Exported names whose modules import filterpy, osqp, ruckig or scipy.stats, loaded on first use

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import __version__
 from .errors import ParameterError
 from .estimation.settings import MOTION_MODELS
 from .model.insertion import SCENARIOS, parse_steps, run_steps
@@ -559,6 +560,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mpc-needle", description="Flexible needle in moving soft tissue: "
                                      "shape prediction, tissue-motion estimation and steering (SI units).")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}",
+                        help="print the version (CHANGELOG.md says what it changed) and exit")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("shape", help="predict the needle shape for a scripted base motion")

@@ -133,3 +133,21 @@ def test_codegen_reports(capsys, chiba_functions):
     rows = json.loads(capsys.readouterr().out)
     assert rows[0]["needle"] == "chiba-22g" and rows[0]["backend"] == "compiled"
     assert rows[0]["built"] is False  # the session fixture built it already
+
+
+def test_version_is_the_installed_distributions_and_the_changelogs_latest(capsys):
+    """``--version`` prints the package's version, which is the installed distribution's (pyproject reads it from
+    ``mpc_needle.__version__``) and the newest entry of CHANGELOG.md."""
+    import re
+    from importlib.metadata import version
+    from pathlib import Path
+
+    import mpc_needle
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"mpc-needle {mpc_needle.__version__}"
+    assert version("mpc-needle") == mpc_needle.__version__
+    changelog = (Path(__file__).resolve().parents[1] / "CHANGELOG.md").read_text()
+    assert re.search(r"^## \[?(\d+\.\d+\.\d+)", changelog, re.M)[1] == mpc_needle.__version__
