@@ -262,6 +262,23 @@ class PredictiveController:
         The QP's terms and their layout: ``tracking``, ``effort``, ``acceleration``, ``insertion``, ``trust``,
         ``stretch``, ``obstacle`` (with an obstacle), then the extra terms (:meth:`QPAssembler.rows` gives a
         term's rows).
+
+    Examples
+    --------
+    One period's plan for the needle 2 cm in, a target 4 mm to the side at 8 cm; the first planned command
+    is sent, within the plan's speed bounds:
+
+    >>> import numpy as np
+    >>> import mpc_needle as mn
+    >>> model = mn.NeedleModel(mn.load_needle("chiba-22g"), mn.load_tissue("gelatin-phantom"))
+    >>> p, R = model.initial_pose()
+    >>> _ = model.update(p + 0.02 * R[:, 2], R)
+    >>> mpc = mn.PredictiveController(mn.load_robot("needle-holder-6dof"))
+    >>> step = mpc.step(model, np.array([0.004, 0.0, 0.08]), np.zeros(6))
+    >>> step.status
+    'solved'
+    >>> bool(np.all(np.abs(step.command[:2]) <= mpc.settings.max_lateral_speed_m_s + 1e-6))  # OSQP's tolerance
+    True
     """
 
     def __init__(self, robot: RobotParams, settings: PredictiveSettings | None = None,

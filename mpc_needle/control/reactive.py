@@ -118,6 +118,22 @@ class ReactiveController:
     Parameters
     ----------
     settings : ReactiveSettings
+
+    Examples
+    --------
+    With the needle 2 cm in and a target 4 mm to the side at 8 cm, the command inserts and turns the bevel:
+
+    >>> import numpy as np
+    >>> import mpc_needle as mn
+    >>> model = mn.NeedleModel(mn.load_needle("chiba-22g"), mn.load_tissue("gelatin-phantom"))
+    >>> p, R = model.initial_pose()
+    >>> _ = model.update(p + 0.02 * R[:, 2], R)
+    >>> step = mn.ReactiveController().step(model, np.array([0.004, 0.0, 0.08]), np.zeros(6))
+    >>> v, w = step.command[:3], step.command[3:]      # base velocity (m/s) and angular velocity (rad/s), world
+    >>> bool(v[2] > 0), step.status
+    (True, 'reactive')
+    >>> float(w[2])                                      # roll about the shaft, at its limit (rad/s)
+    -1.0
     """
 
     def __init__(self, settings: ReactiveSettings | None = None) -> None:

@@ -85,6 +85,27 @@ class ModelUpdater:
         Frames arriving later than this after their capture are dropped, s.
     first_dt_s : float, optional
         Prediction interval of the UKF before its first frame, s (default: the filter's ``dt``).
+
+    Examples
+    --------
+    The tissue has moved 1 mm along x and the tracker sees three needle points at 30 Hz: after ten frames the
+    model's tissue translation is the measured one, to a few micrometres.
+
+    >>> import numpy as np
+    >>> import mpc_needle as mn
+    >>> model = mn.NeedleModel(mn.load_needle("chiba-22g"), mn.load_tissue("gelatin-phantom"))
+    >>> p, R = model.initial_pose()
+    >>> _ = model.update(p + 0.04 * R[:, 2], R)                  # 4 cm into the tissue
+    >>> updater = mn.ModelUpdater(model, mn.TissueMotionEstimator(model))
+    >>> arcs = np.array([0.10, 0.11, model.needle.length_m])     # tracked points' arc lengths from the base, m
+    >>> seen = model.points_at(arcs, tissue_offset=np.array([1e-3, 0.0, 0.0]))
+    >>> for k in range(10):
+    ...     t = k / 30                                           # captured and arrived at t, s
+    ...     update = updater.step(t, model.position, model.rotation, [mn.Frame(t, t, seen, arcs)])
+    >>> update.delivered, update.reports[0].used
+    (True, 3)
+    >>> print(f"{1e3 * model.tissue_offset[0]:.2f} mm")
+    1.00 mm
     """
 
     def __init__(self, model: NeedleModel, estimator: TissueMotionEstimator | None = None, *,

@@ -210,7 +210,7 @@ class TissueMotionEstimator:
     >>> from mpc_needle import NeedleModel, load_needle, load_tissue
     >>> from mpc_needle.estimation.ukf import TissueMotionEstimator
     >>> model = NeedleModel(load_needle("chiba-22g"), load_tissue("gelatin-phantom"))
-    >>> model.update(model.position + 0.04 * model.rotation[:, 2], model.rotation)  # 4 cm into the tissue
+    >>> _ = model.update(model.position + 0.04 * model.rotation[:, 2], model.rotation)  # 4 cm into the tissue
     >>> est = TissueMotionEstimator(model)
     >>> arcs = np.array([0.10, 0.11, model.needle.length_m])
     >>> seen = model.points_at(arcs, tissue_offset=np.array([1e-3, 0.0, 0.0]))  # the tissue moved 1 mm in x

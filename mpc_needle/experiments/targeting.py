@@ -192,6 +192,19 @@ def run_targeting(settings: TargetingSettings | None = None,
     Returns
     -------
     TargetingResult
+
+    Examples
+    --------
+    A short trial: the reactive law with the UKF and 30 Hz images, still tissue, a target 2 cm deep and 1 mm off
+    the axis (a few seconds):
+
+    >>> import mpc_needle as mn
+    >>> run = mn.run_targeting(mn.TargetingSettings(controller="reactive", motion="still", target_depth_m=0.02,
+    ...                                             target_lateral_m=0.001, seed=0))
+    >>> run.end_reason, run.reached                       # reached: the true tip within 1 mm of the target
+    ('target depth reached', True)
+    >>> bool(run.summary()["targeting_error_mm"] < 1.0)
+    True
     """
     s = settings or TargetingSettings()
     t_wall = time.perf_counter()

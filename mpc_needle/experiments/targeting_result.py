@@ -86,6 +86,22 @@ class TargetingResult:
         plus the tip correction) relative to its estimate of the target (its last measurement), m.  Had the
         controller put its estimate of the tip exactly on its aim, the true tip would still have missed by this
         much (issue 28's perception floor; ``sims/aim_floor.py``).  0 for an oracle run.  NaN where unknown.
+
+    Examples
+    --------
+    Made by :func:`~mpc_needle.experiments.targeting.run_targeting`; ``save`` writes it and ``load`` reads it
+    back, with the same figures:
+
+    >>> import tempfile
+    >>> import mpc_needle as mn
+    >>> run = mn.run_targeting(mn.TargetingSettings(controller="reactive", motion="still", target_depth_m=0.02,
+    ...                                             target_lateral_m=0.001, seed=0))
+    >>> with tempfile.TemporaryDirectory() as out:
+    ...     npz, sidecar = run.save(out, figures=False)   # time series, and the JSON summary with provenance
+    ...     again = mn.TargetingResult.load(sidecar)
+    >>> again.summary()["targeting_error_mm"] == run.summary()["targeting_error_mm"]
+    True
+    >>> fig = run.plot()                                  # paper Fig. 5, a matplotlib Figure (nothing is shown)
     """
 
     settings: TargetingSettings

@@ -298,6 +298,19 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
     Returns
     -------
     TrackingResult
+
+    Examples
+    --------
+    Paper cases 1 (rigid needle) and 4 (flexible needle and UKF) on a 3 cm insertion into the moving phantom:
+    the UKF brings the tip position error at 30 Hz to a fraction of the rigid model's.
+
+    >>> import mpc_needle as mn
+    >>> res = mn.run_tracking(mn.TrackingSettings(seed=0, insertion_depth_m=0.03), cases=(1, 4))
+    >>> sorted(res.runs)                                  # (case, imaging rate in Hz)
+    [(1, 1.0), (1, 30.0), (4, 1.0), (4, 30.0)]
+    >>> rigid, ukf = (res.summary()["cases"][c]["30"]["position_error_mm"][0] for c in ("1", "4"))  # means
+    >>> bool(ukf < rigid / 2)
+    True
     """
     s = settings or TrackingSettings()
     t0 = time.perf_counter()

@@ -156,6 +156,21 @@ class TrackingResult:
         One frame of the image tracker (the middle one), kept for its figure; not saved with the arrays.
     stereo_frames : tuple of StereoFrame
         Frames kept for an animation (``run_tracking(keep_frames_every=n)``); not saved with the arrays.
+
+    Examples
+    --------
+    Made by :func:`~mpc_needle.experiments.tracking.run_tracking`; ``save`` writes it and ``load`` reads it
+    back, with the same Table II figures:
+
+    >>> import tempfile
+    >>> import mpc_needle as mn
+    >>> res = mn.run_tracking(mn.TrackingSettings(seed=0, insertion_depth_m=0.03), cases=(4,))
+    >>> with tempfile.TemporaryDirectory() as out:
+    ...     arrays, sidecar = res.save(out, figures=False)   # track-seed0.npz and track.json
+    ...     again = mn.TrackingResult.load(arrays)
+    >>> again.summary()["cases"] == res.summary()["cases"]
+    True
+    >>> fig = res.plot(kind="fig3")                          # paper Fig. 3, a matplotlib Figure
     """
 
     settings: TrackingSettings

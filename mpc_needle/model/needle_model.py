@@ -175,6 +175,19 @@ class NeedleModel:
     -----
     The initial state has the needle straight along the surface normal with
     its tip on the surface point.
+
+    Examples
+    --------
+    Insert the paper's needle 5 cm into the phantom: the bevel (toward +y) bends it by about 2.7 mm.
+
+    >>> import mpc_needle as mn
+    >>> model = mn.NeedleModel(mn.load_needle("chiba-22g"), mn.load_tissue("gelatin-phantom"))
+    >>> p, R = model.initial_pose()              # tip on the surface z = 0, shaft along +z
+    >>> state = model.update(p + 0.05 * R[:, 2], R)
+    >>> print(f"tip depth {1e3 * state.tip[2]:.1f} mm, deflection {1e3 * state.tip[1]:.1f} mm")
+    tip depth 50.0 mm, deflection 2.7 mm
+    >>> model.tip_jacobian().shape               # base screw (v, w) -> tip screw (v, w)
+    (6, 6)
     """
 
     def __init__(self, needle: NeedleParams, tissue: TissueParams, discretisation: Discretisation | None = None,

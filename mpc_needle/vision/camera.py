@@ -64,6 +64,21 @@ class PinholeCamera:
         Translation from world to camera coordinates, m.
     width_px, height_px : int
         Image size, px.
+
+    Examples
+    --------
+    A camera 0.5 m in front of the origin, looking along +z, with an 800 px focal length: a point 1 cm to the
+    side lands 800 × 0.01 / 0.5 = 16 px from the principal point, and its ray passes through it.
+
+    >>> import numpy as np
+    >>> from mpc_needle.vision.camera import PinholeCamera
+    >>> cam = PinholeCamera(K=np.array([[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]]),
+    ...                     dist=np.zeros(5), R=np.eye(3), t=np.array([0.0, 0.0, 0.5]))
+    >>> cam.project([[0.01, 0.0, 0.0]]).round(6)
+    array([[336., 240.]])
+    >>> origin, direction = cam.rays([[336.0, 240.0]])
+    >>> (origin + 0.5 / direction[0, 2] * direction[0]).round(9) + 0.0  # the ray at the point's depth (no -0.)
+    array([0.01, 0.  , 0.  ])
     """
 
     K: np.ndarray
