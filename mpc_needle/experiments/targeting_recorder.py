@@ -10,8 +10,8 @@ from ..model.tissue_stretch import max_lateral_stretch
 from .closed_loop import ClosedLoop, ControlStep, Recorder
 from .series_buffer import SeriesBuffer
 
-__all__ = ["SERIES", "TargetingRecorder", "axis_distance", "measured_direction", "CUT_PATH_EVERY",
-           "NEEDLE_POINTS"]
+__all__ = ["SERIES", "TargetingRecorder", "axis_distance", "measured_direction", "DIRECTION_FIT_LENGTH_M",
+           "CUT_PATH_EVERY", "NEEDLE_POINTS"]
 
 #: The phantom's cut path is saved every this many control periods (for animations).
 CUT_PATH_EVERY = 10
@@ -36,10 +36,41 @@ def axis_distance(tip: np.ndarray, direction: np.ndarray, target: np.ndarray) ->
     return float(np.linalg.norm(r - (r @ d) * d))
 
 
-def measured_direction(points: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """Tip direction from the tracked points within 1 cm of the tip (least-squares line), as a tracker would."""
-    near = points[:3]
-    if len(near) < 2:
+#: Length of tracked needle behind the tip over which :func:`measured_direction` fits its line, m.
+DIRECTION_FIT_LENGTH_M = 0.0225
+
+
+def measured_direction(points: np.ndarray, fallback: np.ndarray,
+                       length_m: float = DIRECTION_FIT_LENGTH_M) -> np.ndarray:
+    """Tip direction as a needle tracker gives it: the least-squares line through the tracked points within
+    ``length_m`` (along the tracked needle) of the tip, pointing toward the tip.
+
+    Parameters
+    ----------
+    points : ndarray, shape (n, 3)
+        Tracked needle points, m, tip first, ordered along the needle.
+    fallback : ndarray, shape (3,)
+        The direction where fewer than 3 points lie within ``length_m`` (the needle's first centimetres, where
+        the shaft's axis from the robot's odometry is the better estimate).
+    length_m : float
+        Fitted length, m (22.5 mm: five points 5 mm apart, the fifth 20 mm back with room for the tracker's
+        spacing; they average the noise of the points, and the needle's bend over that length turns the line by
+        about 10 mm / ρ for a bend radius ρ).
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        A unit vector (``fallback`` as given where it is used).
+
+    Notes
+    -----
+    Paper Fig. 5's measured axis distance extrapolates this line to the target, 6-8 cm ahead at the start: a
+    line through the tip's nearest points alone turns the tracker's noise into spikes of centimetres there.
+    """
+    pts = np.asarray(points, float).reshape(-1, 3)
+    along = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))))
+    near = pts[along <= length_m]
+    if len(near) < 3:
         return fallback
     c = near.mean(axis=0)
     _, _, vt = np.linalg.svd(near - c)

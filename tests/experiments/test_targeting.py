@@ -402,3 +402,31 @@ def test_the_perception_floor_is_the_estimates_error_at_the_end(tracking_functio
     assert r.summary()["perception_floor_mm"] == round(r.perception_floor_m * 1e3, 4)
     oracle = run_targeting(replace(s, oracle=True), functions=tracking_functions)
     assert oracle.perception_floor_m < 1e-15
+
+
+def test_the_measured_tip_direction_is_a_line_fit_over_the_last_20_mm():
+    """Paper Fig. 5's measured curve: five points 5 mm apart along a straight needle give its axis to round-off;
+    along a circular arc of radius ρ, the least-squares line is the tangent at the points' mean arc length,
+    10 mm / ρ off the tip's, to second order (2 % here); isotropic noise σ = 0.2 mm per point turns it by
+    √2 σ / √Σ(s − s̄)² = √2 · 0.2 / √250 ≈ 0.018 rad rms (the slope's standard error in each of the two directions
+    across the shaft), against √2 · √2 σ / 5 mm ≈ 0.08 rad for two points; with fewer than three points within
+    the fitted length, the fallback (the shaft's axis)."""
+    from mpc_needle.experiments.targeting_recorder import DIRECTION_FIT_LENGTH_M, measured_direction
+
+    assert 0.020 < DIRECTION_FIT_LENGTH_M < 0.025              # five points 5 mm apart, not six
+    s = np.arange(0.0, 0.06, 0.005)                            # arc lengths from the tip, m (tip first)
+    axis = np.array([0.3, 0.0, 1.0]) / np.hypot(0.3, 1.0)
+    straight = np.array([0.01, 0.0, 0.05]) - s[:, None] * axis
+    np.testing.assert_allclose(measured_direction(straight, -axis), axis, atol=1e-12)
+    rho = 0.5                                                  # m; tip tangent +z, bending toward +x behind it
+    arc = np.column_stack([rho * (1 - np.cos(s / rho)), np.zeros_like(s), -rho * np.sin(s / rho)])
+    d = measured_direction(arc, np.array([0.0, 0.0, 1.0]))
+    assert d[2] > 0 and math.atan2(-d[0], d[2]) == pytest.approx(0.010 / rho, rel=0.02)
+    rng = np.random.default_rng(0)
+    angles = [math.acos(min(1.0, measured_direction(straight + rng.normal(0, 2e-4, straight.shape), axis) @ axis))
+              for _ in range(400)]
+    # 400 draws: the rms is within ±10 % of 0.0179 rad with a margin of over 3 standard errors (2.5 % each)
+    assert np.sqrt(np.mean(np.square(angles))) == pytest.approx(np.sqrt(2) * 2e-4 / np.sqrt(2.5e-4), rel=0.1)
+    fallback = np.array([0.0, 0.0, 1.0])
+    assert measured_direction(straight[:2], fallback) is fallback
+    assert measured_direction(straight[[0, 1, 5]], fallback) is fallback  # the third point is 25 mm back
