@@ -43,7 +43,7 @@ html_theme = "pydata_sphinx_theme"
 html_title = f"mpc_needle {release}"
 html_theme_options = {"navigation_depth": 2, "show_toc_level": 2}
 
-_NORM = __import__("re").compile(r"(?<![\w|`])\|([^|`\n]{1,60}?)\|(?![\w|`])")
+_NORM = __import__("re").compile(r"(?<![A-Za-z0-9_|`])\|([^|`\n]{1,60}?)\|(?![A-Za-z0-9_|`])")
 
 
 def _norms(app, what, name, obj, options, lines):

@@ -26,7 +26,7 @@ def test_every_readme_block_is_its_generated_file():
     # the headline results are shown (the plant ablation is in the docs only), and nothing that is not generated
     assert {"table2", "suite", "bench"} <= {m["name"] for m in blocks} <= set(COMMANDS)
     for m in blocks:
-        assert m["body"] == (RESULTS / f"{m['name']}.md").read_text(), f"README block {m['name']} is stale: run " \
+        assert m["body"] == regenerate.readme_text(m["name"]), f"README block {m['name']} is stale: run " \
             f"python sims/results/regenerate.py --only {m['name']}"
 
 
@@ -60,6 +60,16 @@ def test_every_included_table_exists_and_names_its_command(page, name):
     sidecar = json.loads((RESULTS / f"{result[1]}.json").read_text())
     assert sidecar["command"] == COMMANDS[result[1]] and not sidecar["quick"]
     assert {"versions", "git_revision"} <= set(sidecar["provenance"])
+
+
+def test_the_readme_shows_the_figures_of_a_block_from_the_repositorys_root(tmp_path):
+    """A figure's path in a result file is relative to the file (for the docs); in the README, to the root."""
+    results = tmp_path / "docs" / "results"
+    results.mkdir(parents=True)
+    text = "*t*\n\n| a |\n|---|\n\n**cap**\n\n![cap](suite/summary_x.png), [link](https://example.org)\n"
+    (results / "x.md").write_text(text)
+    got = regenerate.readme_text("x", results, tmp_path)
+    assert got == text.replace("](suite/", "](docs/results/suite/")
 
 
 def test_the_spec_rejects_unknown_keys(tmp_path):

@@ -5,9 +5,9 @@ along the plan (:mod:`mpc_needle.control.horizon`): the linearisation, the goals
 depth, the stretch at the stations and its Jacobian, the obstacle's place.  The terms read it and write only
 their own rows and cost:
 
-=========================  ==========================================================  =====================
-term                       what                                                        rows (B blocks)
-=========================  ==========================================================  =====================
+=========================  ===========================================================  =====================
+term                       what                                                         rows (B blocks)
+=========================  ===========================================================  =====================
 :class:`TrackingCost`      transversal distance at each step, the lateral error at the  —
                            target depth's crossing (free arrival)
 :class:`EffortCost`        deviation from nominal insertion, roll toward the reactive   —
@@ -20,7 +20,7 @@ term                       what                                                 
                            block, inside an octagon
 :class:`ObstacleRows`      the obstacle's clearance (tip, look-ahead, shaft) with a     N + 2 B, one variable
                            penalised slack
-=========================  ==========================================================  =====================
+=========================  ===========================================================  =====================
 
 Units: SI (m, s, rad; velocities m/s and rad/s); the cost is dimensionless.
 """
@@ -150,7 +150,7 @@ class PlanContext:
 class TrackingCost(QPTerm):
     """The transversal distance e_k = (I − d dᵀ)(g − t) from the tip axis to the target at steps 1 … up to the
     crossing (each weighed by the depth it advances), and, ``terminal_weight`` times, the lateral error where the
-    tip axis crosses the target depth; both over ``axis_error_scale_m``²."""
+    tip axis crosses the target depth; both divided by the square of ``axis_error_scale_m``."""
 
     name = "tracking"
 

@@ -21,6 +21,7 @@ import datetime
 import json
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -35,8 +36,8 @@ ROOT = Path(__file__).resolve().parents[2]
 SPEC = Path(__file__).with_name("results.toml")
 DOCS_RESULTS = ROOT / "docs" / "results"
 README = ROOT / "README.md"
-KINDS = ("table2", "comparison", "bench", "sweep")
-KEYS = {"name", "title", "kind", "seeds", "command", "quick"}
+KINDS = ("table2", "comparison", "bench", "sweep", "figures")
+KEYS = {"name", "title", "kind", "seeds", "command", "quick", "figures"}
 #: A README block that holds ``docs/results/<name>.md``: its content is rewritten by :func:`update_readme`.
 BLOCK = re.compile(r"(<!-- BEGIN results/(?P<name>[a-z0-9-]+)\.md -->\n)(?P<body>.*?)"
                    r"(<!-- END results/(?P=name)\.md -->)", re.S)
@@ -54,6 +55,11 @@ def load_spec(path: Path = SPEC) -> list[dict]:
             raise ValueError(f"{where}: kind {r['kind']!r}, allowed {KINDS}")
         if not re.fullmatch(r"[a-z0-9-]+", r["name"]) or r["name"] in names:
             raise ValueError(f"{where}: names are unique, lower case, digits and '-'")
+        for f in r.get("figures", []):
+            if not isinstance(f, dict) or set(f) != {"glob", "caption"}:
+                raise ValueError(f"{where}: each of figures is a table {{glob, caption}}, not {f!r}")
+        if r["kind"] == "figures" and not r.get("figures"):
+            raise ValueError(f"{where}: kind 'figures' needs figures")
         names.add(r["name"])
     return results
 
@@ -112,19 +118,42 @@ def _sweep(out: Path, stdout: str) -> tuple[str, str | None, dict]:
     return next(out.rglob("summary.md")).read_text(), None, {}
 
 
-FORMATTERS = {"table2": _table2, "comparison": _comparison, "bench": _bench, "sweep": _sweep}
+def _figures(out: Path, stdout: str) -> tuple[str, str | None, dict]:
+    """A gallery entry: no table of its own; :func:`regenerate` lists its figures."""
+    return "", None, {}
 
 
-def regenerate(result: dict, dest: Path, quick: bool = False) -> list[Path]:
-    """Run one result's command (its ``quick`` one with ``quick``) and write its files into ``dest``."""
+FORMATTERS = {"table2": _table2, "comparison": _comparison, "bench": _bench, "sweep": _sweep, "figures": _figures}
+
+
+def regenerate(result: dict, dest: Path, quick: bool = False, reuse: Path | None = None) -> list[Path]:
+    """Run one result's command (its ``quick`` one with ``quick``) and write its files into ``dest``.
+
+    ``reuse``: a directory that stands for the command's scratch directory ``{out}``, holding the output of an
+    earlier run of exactly this command (kept from a regeneration whose formatting changed since); the command
+    is not run, and the sidecar names the directory.  Not for kinds that read the command's printed output."""
     command = result["quick"] if quick else result["command"]
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        proc = subprocess.run(_argv(command, Path(tmp)), cwd=ROOT, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"{result['name']}: {command!r} exited with {proc.returncode}:\n{proc.stderr[-3000:]}")
+        if reuse is None:
+            out = Path(tmp)
+            proc = subprocess.run(_argv(command, out), cwd=ROOT, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"{result['name']}: {command!r} exited with {proc.returncode}:\n"
+                                   f"{proc.stderr[-3000:]}")
+            stdout = proc.stdout
+        elif result["kind"] == "bench":
+            raise ValueError(f"{result['name']}: a bench reads the command's printed output; it cannot be reused")
+        else:
+            out, stdout = reuse, ""
         elapsed = time.perf_counter() - start
-        head, full, data = FORMATTERS[result["kind"]](Path(tmp), proc.stdout)
+        head, full, data = FORMATTERS[result["kind"]](out, stdout)
+        figures = _copy_figures(result, out, dest / result["name"])
+        if reuse is not None:
+            data = data | {"reused_output": str(reuse)}
+    if figures:  # each figure below the table, with its caption; paths relative to the result's file
+        head = (head.strip() + "\n\n" if head.strip() else "") + "\n\n".join(
+            f"**{caption}**\n\n![{caption}]({result['name']}/{path.name})" for path, caption in figures)
     prov = provenance() | {"git_revision": git_revision(ROOT)}  # the checkout's, also when installed as a wheel
     date = datetime.date.today().isoformat()
     header = _header(result, command, date, prov["versions"]["mpc-needle"])
@@ -134,22 +163,50 @@ def regenerate(result: dict, dest: Path, quick: bool = False) -> list[Path]:
     if full is not None:
         written.append(dest / f"{result['name']}-full.md")
         written[-1].write_text(header + "\n" + full.strip() + "\n")
+    written += [path for path, _ in figures]
     written.append(dest / f"{result['name']}.json")
     written[-1].write_text(json.dumps({"name": result["name"], "title": result["title"], "command": command,
                                        "seeds": result["seeds"], "quick": quick, "date": date,
-                                       "elapsed_s": round(elapsed, 1), "provenance": prov, **data},
+                                       "elapsed_s": round(elapsed, 1), "provenance": prov,
+                                       "figures": [path.name for path, _ in figures], **data},
                                       indent=1, default=str) + "\n")
     return written
 
 
+def _copy_figures(result: dict, out: Path, dest: Path) -> list[tuple[Path, str]]:
+    """Copy the figures that the result's ``figures`` globs match in the scratch directory ``out`` into
+    ``dest`` (emptied first); each glob must match.  Returns (copied path, caption) pairs."""
+    if not result.get("figures"):
+        return []
+    if dest.is_dir():
+        shutil.rmtree(dest)
+    dest.mkdir(parents=True)
+    copied = []
+    for fig in result["figures"]:
+        matches = sorted(out.glob(fig["glob"]))
+        if not matches:
+            raise RuntimeError(f"{result['name']}: no figure matches {fig['glob']!r} in the command's output")
+        for m in matches:
+            copied.append((Path(shutil.copy2(m, dest / m.name)), fig["caption"].format(stem=m.stem)))
+    return copied
+
+
+def readme_text(name: str, results_dir: Path = DOCS_RESULTS, root: Path = ROOT) -> str:
+    """What the README's block ``name`` holds: ``<results_dir>/<name>.md``, its figures' paths made relative to
+    the repository's ``root`` (in the file they are relative to the file, for the docs)."""
+    text = (results_dir / f"{name}.md").read_text()
+    prefix = results_dir.resolve().relative_to(root.resolve()).as_posix()
+    return re.sub(r"\]\((?!https?:|/)([^)]+)\)", lambda m: f"]({prefix}/{m[1]})", text)
+
+
 def update_readme(results_dir: Path = DOCS_RESULTS, readme: Path = README) -> list[str]:
-    """Rewrite each README block ``<!-- BEGIN results/<name>.md -->`` … ``<!-- END … -->`` with that file;
-    returns the names of the blocks."""
+    """Rewrite each README block ``<!-- BEGIN results/<name>.md -->`` … ``<!-- END … -->`` with
+    :func:`readme_text`; returns the names of the blocks."""
     names = []
 
     def fill(m: re.Match) -> str:
         names.append(m["name"])
-        return m[1] + (results_dir / f"{m['name']}.md").read_text() + m[4]
+        return m[1] + readme_text(m["name"], results_dir) + m[4]
 
     readme.write_text(BLOCK.sub(fill, readme.read_text()))
     return names
@@ -159,6 +216,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", help="comma-separated names of results.toml's results [all]")
     ap.add_argument("--quick", action="store_true", help="the smoke run: each result's quick command")
+    ap.add_argument("--reuse", action="append", default=[], metavar="NAME=DIR",
+                    help="format DIR, the kept {out} of an earlier run of NAME's own command, instead of running it")
     ap.add_argument("--out", type=Path, help="directory of the result files [docs/results; a scratch one with "
                     "--quick]")
     args = ap.parse_args(argv)
@@ -167,6 +226,9 @@ def main(argv: list[str] | None = None) -> None:
     unknown = set(names) - {r["name"] for r in spec}
     if unknown:
         ap.error(f"--only: unknown {sorted(unknown)}; results.toml has {[r['name'] for r in spec]}")
+    reuse = dict(item.split("=", 1) for item in args.reuse)
+    if set(reuse) - set(names) or any(not Path(d).is_dir() for d in reuse.values()):
+        ap.error(f"--reuse: NAME=DIR with NAME among those run ({names}) and DIR an existing directory")
     if args.quick and args.out is None:
         args.out = Path(tempfile.mkdtemp(prefix="mpc-needle-results-"))
     dest = args.out or DOCS_RESULTS
@@ -174,7 +236,7 @@ def main(argv: list[str] | None = None) -> None:
         if r["name"] not in names or (args.quick and "quick" not in r):
             continue
         start = time.perf_counter()
-        paths = regenerate(r, dest, args.quick)
+        paths = regenerate(r, dest, args.quick, Path(reuse[r["name"]]) if r["name"] in reuse else None)
         print(f"{r['name']}: {time.perf_counter() - start:.0f} s -> {', '.join(str(p) for p in paths)}", flush=True)
     if dest.resolve() == DOCS_RESULTS.resolve():
         print("README blocks rewritten:", ", ".join(update_readme(dest)) or "none")
