@@ -42,7 +42,6 @@ from .sim.tracker import TRACKER_KINDS
 
 DEFAULT_NEEDLE = "chiba-22g"
 DEFAULT_TISSUE = "gelatin-phantom"
-ROBOT = "needle-holder-6dof"
 
 
 def _finite_float(name: str):
@@ -363,8 +362,9 @@ def _compare_base(args: argparse.Namespace):
     """The settings every trial of ``compare`` shares (the grid sets controller, UKF, rate, motion and seed)."""
     from .experiments.targeting_settings import TargetingSettings
 
-    base = TargetingSettings(motion_model=args.motion_model or "random-walk", robot=args.robot or ROBOT,
-                             tracker_kind=args.tracker or "points")  # the defaults of TargetingSettings
+    base = TargetingSettings()
+    base = dataclasses.replace(base, motion_model=args.motion_model or base.motion_model,
+                               robot=args.robot or base.robot, tracker_kind=args.tracker or base.tracker_kind)
     return dataclasses.replace(base, phantom=_with_plant(base.phantom, args.plant or "realistic"))
 
 
@@ -557,7 +557,25 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _setting_help(settings, fields, name: str, text: str | None = None) -> str:
+    """Help text of an option that sets ``name`` of a settings dataclass: its schema field's description (or
+    ``text``) and unit, and the dataclass's default in brackets, so neither is typed twice."""
+    field = next(f for f in fields if f.name == name)
+    value = getattr(settings, name)
+    shown = ("on" if value else "off") if isinstance(value, bool) else f"{value:g}" if isinstance(value, float) \
+        else value
+    return f"{text or field.doc}{', ' + field.unit if field.unit else ''} [{shown}]"
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from .experiments.targeting_settings import CONTROLLERS, TARGETING_FIELDS, TargetingSettings
+    from .experiments.tracking_settings import TrackingSettings
+
+    td, ts = TargetingSettings(), TrackingSettings()
+
+    def target_help(name: str, text: str | None = None) -> str:
+        return _setting_help(td, TARGETING_FIELDS, name, text)
+
     parser = argparse.ArgumentParser(prog="mpc-needle", description="Flexible needle in moving soft tissue: "
                                      "shape prediction, tissue-motion estimation and steering (SI units).")
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}",
@@ -585,13 +603,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("track", help="tissue-motion tracking experiment (paper Section III-B, Table II)")
-    p.add_argument("--motion", choices=PROFILES, default="manual", help="phantom motion [%(default)s]")
-    p.add_argument("--seed", type=int, default=0, help="seed of the phantom and the camera noise [%(default)s]")
+    p.add_argument("--motion", choices=PROFILES, default=ts.phantom.motion, help="phantom motion [%(default)s]")
+    p.add_argument("--seed", type=int, default=ts.seed, help="seed of the phantom and the camera noise [%(default)s]")
     p.add_argument("--seeds", type=int, default=1, help="run N seeds from --seed and pool the frames [%(default)s]")
-    p.add_argument("--rates", type=_rates, default=(30.0, 1.0), help="imaging rates, Hz [30,1]")
-    p.add_argument("--motion-model", choices=MOTION_MODELS, default="random-walk",
+    p.add_argument("--rates", type=_rates, default=ts.rates_hz,
+                   help=f"imaging rates, Hz [{','.join(f'{r:g}' for r in ts.rates_hz)}]")
+    p.add_argument("--motion-model", choices=MOTION_MODELS, default=ts.motion_model,
                    help="UKF process model [%(default)s]")
-    p.add_argument("--depth", type=_finite_float("--depth"), default=0.10, help="insertion depth, m [%(default)s]")
+    p.add_argument("--depth", type=_finite_float("--depth"), default=ts.insertion_depth_m,
+                   help="insertion depth, m [%(default)s]")
     p.add_argument("--faults", default="none", metavar="NAMES",
                    help="inject tracking faults: comma-separated among dropouts, outliers, nonfinite, spurious, "
                         "latency, or all [%(default)s]")
@@ -605,7 +625,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--points", metavar="FILE.csv",
                    help="run the update cases on points tracked by another system (t_s,arc_length_m|tip,x_m,y_m,z_m), "
                         "with poses.csv and recording.toml beside the file")
-    p.add_argument("--tracker", choices=TRACKER_KINDS, default="points",
+    p.add_argument("--tracker", choices=TRACKER_KINDS, default=ts.tracker_kind,
                    help="points: the plant's points with the filter's noise; images: rendered stereo images tracked "
                         "with OpenCV, the lab calibration and the model's search region [%(default)s]")
     _add_plant_arg(p, "ideal")
@@ -619,19 +639,19 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(or the defaults in brackets).")
     p.add_argument("--scenario", metavar="FILE.toml",
                    help="targeting scenario file, e.g. sims/breathing-1hz.toml [defaults]")
-    p.add_argument("--controller", choices=("reactive", "predictive"), help="controller [predictive]")
-    p.add_argument("--ukf", action=argparse.BooleanOptionalAction,
-                   help="update the model's tissue motion with the UKF [on]")
-    p.add_argument("--rate", type=_finite_float("--rate"), help="imaging rate, Hz [30]")
-    p.add_argument("--motion", choices=PROFILES, help="phantom motion [manual]")
-    p.add_argument("--seed", type=int, help="seed of the phantom and the camera noise [0]")
-    p.add_argument("--motion-model", choices=MOTION_MODELS, help="UKF process model [random-walk]")
-    p.add_argument("--robot", help="robot parameter file [needle-holder-6dof]")
+    p.add_argument("--controller", choices=CONTROLLERS, help=target_help("controller"))
+    p.add_argument("--ukf", action=argparse.BooleanOptionalAction, help=target_help("ukf"))
+    p.add_argument("--rate", type=_finite_float("--rate"), help=target_help(
+        "rate_hz", f"imaging rate, dividing the {td.control_rate_hz:g} Hz control rate"))
+    p.add_argument("--motion", choices=PROFILES, help=target_help("motion"))
+    p.add_argument("--seed", type=int, help=target_help("seed"))
+    p.add_argument("--motion-model", choices=MOTION_MODELS, help=target_help("motion_model"))
+    p.add_argument("--robot", help=target_help("robot"))
     p.add_argument("--faults", metavar="NAMES",
                    help="inject tracking faults into the closed loop, as for track --faults [none]")
-    p.add_argument("--tracker", choices=TRACKER_KINDS,
-                   help="points, or images: rendered stereo images tracked with OpenCV in the UKF's predicted "
-                        "region [points]")
+    p.add_argument("--tracker", choices=TRACKER_KINDS, help=target_help(
+        "tracker_kind", "points, or images: rendered stereo images tracked with OpenCV in the UKF's predicted "
+                        "region"))
     _add_plant_arg(p, None, "the scenario's, or realistic as for compare")
     p.add_argument("--oracle", action="store_true",
                    help="the oracle floor: the controller and the guard get the plant's true tissue motion, tip, "
@@ -677,10 +697,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also run the predictive controller as the oracle (target --oracle) per scenario and seed, "
                         "and judge each scenario by rule 2 against the larger of its oracle and perception floors")
     p.add_argument("--motion-model", choices=MOTION_MODELS, default=None,
-                   help="UKF process model [random-walk, or the scenario's]")
-    p.add_argument("--robot", default=None, help=f"robot parameter file [{ROBOT}, or the scenario's]")
+                   help=f"UKF process model [{td.motion_model}, or the scenario's]")
+    p.add_argument("--robot", default=None, help=f"robot parameter file [{td.robot}, or the scenario's]")
     p.add_argument("--tracker", choices=TRACKER_KINDS, default=None,
-                   help="points, or images (rendered stereo images tracked with OpenCV) [points, or the scenario's]")
+                   help=f"points, or images (rendered stereo images tracked with OpenCV) [{td.tracker_kind}, or the "
+                        "scenario's]")
     _add_plant_arg(p, None, "realistic, or the scenario's")
     p.add_argument("--out", metavar="DIR", default="compare-results",
                    help="write compare.md, compare.json, Fig. 5 per motion or scenario and a summary figure per "

@@ -153,13 +153,10 @@ class PredictiveSettings:
         clearance is a hard requirement and ``stretch_bound_m`` a planning preference: going round a vessel and
         back to the target takes lateral displacement, and with the preference's bound the plan cannot turn
         back once past it (its rows only say "do not grow").  The run's safety guard bounds the model's
-        stretch either way.  5 mm (with ``obstacle_margin_m`` 0.4 mm) was chosen on seeds 0–19 of
-        ``sims/scenarios/obstacle.toml`` (1 Hz, UKF on): mean error 0.56 mm, no clearance violation, against
-        1.15 mm and 8 of 20 trials violating with 3 mm and 0.2 mm.
+        stretch either way.  Default 5 mm (how it was chosen: ``docs/notes/2026-12-25-tuned-defaults.md``).
     obstacle_margin_m : float
-        Added to the required clearance of an obstacle in the plan, m (the model's tip error and the
-        linearisation; with 0.2 or 0.3 mm the realistic plant's needle came 0.1–0.2 mm inside the clearance in
-        2–3 of 10 tuning trials at 1 Hz).
+        Added to the required clearance of an obstacle in the plan, m: it covers the model's tip error and the
+        linearisation (default 0.4 mm; see the same note).
     obstacle_weight : float
         Weight of the squared obstacle slack relative to the stage cost's.
     eps_abs, eps_rel : float

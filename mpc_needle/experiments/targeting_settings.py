@@ -186,8 +186,7 @@ class TargetingSettings:
         the n frames averaged, while the estimate's drift over the window is not taken out.  A detection that
         arrives after a later-captured one is not used.  0 (the default, and any run without the UKF): the
         newest detection, held until the next.  The suite's ``breathing-embedded`` and ``obstacle`` files set
-        5 s, chosen on seeds 0–19 and 20–39 of them (1 Hz, UKF on; 10 s did as well, within the noise, and the
-        shorter window is less exposed to the drift).
+        5 s (``docs/notes/2026-12-25-tuned-defaults.md`` says how it was chosen).
     oracle : bool
         The oracle floor of a scenario (issue 28, rule 2): the same controller and guard, given the truth
         instead of what sensing gives.  Every period the estimator's model takes the plant's tissue translation
