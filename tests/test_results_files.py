@@ -88,4 +88,9 @@ def test_a_quick_run_writes_the_table_and_its_provenance(tmp_path):
     rows = [line for line in text.splitlines() if re.match(r"\| [1-5] ", line)]
     assert len(rows) == 5 and all(line.count("(") == 4 for line in rows)
     sidecar = json.loads((tmp_path / "table2.json").read_text())
-    assert sidecar["quick"] and sidecar["seeds"] == "0-9" and sidecar["provenance"]["versions"]["numpy"]
+    assert sidecar["quick"] and sidecar["seeds"] == "0" and sidecar["provenance"]["versions"]["numpy"]
+
+
+def test_the_readme_is_short():
+    """Issue 29: a newcomer reads it in five minutes; the guide has the rest."""
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 250

@@ -9,7 +9,7 @@ the surface normal) on one side of the centre, linearised along the rollout:
 * the tip axis after each block, continued to the centre's depth, while the tip then is more than R above it:
   at least R.  After the last block this looks beyond the horizon; after the earlier ones it keeps the plan from
   leaving the swing round the obstacle to the horizon's end, where, re-planned every period, it begins late
-  (README, "Obstacle");
+  (docs/guide/scenarios.md, "The obstacle");
 * once the tip is past the obstacle, the needle point at the centre's depth after each block (through the
   stretch Jacobian: the shaft moves with the base): at least R.
 

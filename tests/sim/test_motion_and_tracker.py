@@ -151,7 +151,7 @@ def test_phantom_at_the_estimators_stiffness_still_predicts_another_tip(tracking
     mismatch = np.linalg.norm(plant_tip - model_tip)
     assert mismatch > 2e-3 * deflection
     # and what differs is the cut path: the bevel pulls through the open cut piece, one cut segment long
-    # (README, Limitations).  The estimator's needle (1 cm, order 3) with the plant's 0.5 mm cut path gives the
+    # (docs/guide/limitations.md).  The estimator's needle (1 cm, order 3) with the plant's 0.5 mm cut path gives the
     # plant's tip within that 1e-3 bound (measured 2e-5)
     hybrid = NeedleModel(ph.needle, est.tissue, Discretisation(0.01, 3, 0.5e-3), backend="vm")
     hybrid_tip = run_steps(hybrid, "insert:0.05").tip_m[-1]
