@@ -31,7 +31,6 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
 from .errors import ParameterError
 from .estimation.settings import MOTION_MODELS
 from .model.insertion import SCENARIOS, parse_steps, run_steps
@@ -578,7 +577,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="mpc-needle", description="Flexible needle in moving soft tissue: "
                                      "shape prediction, tissue-motion estimation and steering (SI units).")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}",
+    version = sys.modules[__package__].__version__  # the package's, which imports this module
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version}",
                         help="print the version (CHANGELOG.md says what it changed) and exit")
     sub = parser.add_subparsers(dest="command", required=True)
 

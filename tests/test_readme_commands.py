@@ -26,8 +26,9 @@ README = (ROOT / "README.md").read_text()
 #: empty code cache, as in CI (``codegen``: every default layout's generated code, 58 s cold on 2 cores).
 SLOW = ("mpc-needle bench", "mpc-needle compare", "mpc-needle sweep", "mpc-needle soak", "python sims/",
         "mpc-needle codegen")
-#: Examples that run a closed-loop trial and draw it frame by frame (about 20 s): slow too.
-SLOW_WORDS = ("--animate", "--scenario")
+#: Examples that run a closed-loop trial and draw it frame by frame (about 20 s), or the hard plant, whose
+#: generated code (its four layers) only that example builds (200 s with an empty cache, as in CI): slow too.
+SLOW_WORDS = ("--animate", "--scenario", "--plant hard")
 
 
 def _bash_lines() -> list[tuple[int, str]]:
