@@ -361,9 +361,8 @@ def _compare_base(args: argparse.Namespace):
     """The settings every trial of ``compare`` shares (the grid sets controller, UKF, rate, motion and seed)."""
     from .experiments.targeting_settings import TargetingSettings
 
-    base = TargetingSettings()
-    base = dataclasses.replace(base, motion_model=args.motion_model or base.motion_model,
-                               robot=args.robot or base.robot, tracker_kind=args.tracker or base.tracker_kind)
+    given = {"motion_model": args.motion_model, "robot": args.robot, "tracker_kind": args.tracker}
+    base = TargetingSettings(**{k: v for k, v in given.items() if v})  # the options given; the rest its defaults
     return dataclasses.replace(base, phantom=_with_plant(base.phantom, args.plant or "realistic"))
 
 
