@@ -282,10 +282,14 @@ def cmd_track(args: argparse.Namespace) -> int:
 
     if not 1 <= args.seeds <= 1000:
         raise ParameterError("--seeds", args.seeds, "1 <= N <= 1000")
-    if args.recording or args.points:
+    if args.recording or args.points or args.ultrasound:
         return _track_recording(args)
-    if args.save_recording and (args.seeds != 1 or args.tracker != "images"):
-        raise ParameterError("--save-recording", args.save_recording, "one seed with --tracker images")
+    if args.rates is None:
+        defaults = TrackingSettings()
+        args.rates = (defaults.ultrasound.scanner.probe.volume_rate_hz,) if args.tracker == "ultrasound" \
+            else defaults.rates_hz
+    if args.save_recording and (args.seeds != 1 or args.tracker not in ("images", "ultrasound")):
+        raise ParameterError("--save-recording", args.save_recording, "one seed with --tracker images or ultrasound")
     if args.animate and (args.tracker != "images" or not args.animate.lower().endswith(".gif")):
         raise ParameterError("--animate", args.animate, "a .gif file name, with --tracker images")
     base = TrackingSettings(seed=args.seed, rates_hz=args.rates, motion_model=args.motion_model,
@@ -322,8 +326,9 @@ def cmd_track(args: argparse.Namespace) -> int:
     print(format_table(summary, args.rates))
     if base.faults.active:
         print(format_fault_counts(summary, args.rates, args.faults))
-    if "tracker" in summary:
-        print(format_tracker(summary["tracker"]))
+    for key in ("tracker", "ultrasound"):
+        if key in summary:
+            print(format_tracker(summary[key]))
     if args.animate:
         print(f"wrote {args.animate}")
     print(f"wall time {summary['seconds']:.1f} s")
@@ -333,17 +338,24 @@ def cmd_track(args: argparse.Namespace) -> int:
 
 
 def _track_recording(args: argparse.Namespace) -> int:
-    """``track --recording DIR`` / ``--points FILE.csv``: the update cases on recorded data."""
-    from .experiments.replay import replay_points, replay_recording
+    """``track --recording DIR`` / ``--points FILE.csv`` / ``--ultrasound DIR``: the update cases on recorded data."""
+    from .experiments.replay import replay_points, replay_recording, replay_ultrasound
     from .experiments.tracking_result import format_table, format_tracker, summarise
     from .experiments.tracking_settings import TrackingSettings
     from .io.archive import write_json
 
-    if args.recording and args.points:
-        raise ParameterError("--points", args.points, "either --recording DIR or --points FILE.csv, not both")
-    settings = TrackingSettings(rates_hz=args.rates, motion_model=args.motion_model)
-    source = args.recording or args.points
-    result = replay_recording(source, settings) if args.recording else replay_points(source, settings)
+    given = [a for a in (args.recording, args.points, args.ultrasound) if a]
+    if len(given) > 1:
+        raise ParameterError("--recording/--points/--ultrasound", given, "one recorded source, not several")
+    if args.ultrasound:
+        source = args.ultrasound
+        result = replay_ultrasound(source, TrackingSettings(motion_model=args.motion_model), rates_hz=args.rates)
+        args.rates = result.settings.rates_hz
+    else:
+        args.rates = args.rates or TrackingSettings().rates_hz
+        settings = TrackingSettings(rates_hz=args.rates, motion_model=args.motion_model)
+        source = args.recording or args.points
+        result = replay_recording(source, settings) if args.recording else replay_points(source, settings)
     summary = summarise([result])
     if args.out:
         write_json(Path(args.out) / "track.json", {"summary": summary, "settings": result.settings.to_dict()})
@@ -353,7 +365,7 @@ def _track_recording(args: argparse.Namespace) -> int:
     print(f"tracking: recording {source}, {len(result.recording.times_s)} frames, "
           f"UKF {args.motion_model}; errors against the tracked tip")
     print(format_table(summary, args.rates))
-    print(format_tracker(summary["tracker"]))
+    print(format_tracker(summary.get("tracker") or summary["ultrasound"]))
     return 0
 
 
@@ -425,7 +437,8 @@ def cmd_target(args: argparse.Namespace) -> int:
         return 0
     s = settings
     sensing = "the oracle (the plant's truth)" if s.oracle else f"UKF {'on' if s.ukf else 'off'} ({s.motion_model})"
-    print(f"targeting: {s.controller} control, {sensing}, images at "
+    frames = "ultrasound volumes" if s.tracker_kind == "ultrasound" else "images"
+    print(f"targeting: {s.controller} control, {sensing}, {frames} at "
           f"{s.rate_hz:g} Hz, motion {s.motion}, seed {s.seed}; phantom K_T = "
           f"{summary['phantom']['stiffness_n_per_m2']:.0f} N/m²")
     print(f"target {s.target_depth_m * 1e3:.0f} mm deep, {s.target_lateral_m * 1e3:.1f} mm off the initial axis")
@@ -605,8 +618,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motion", choices=PROFILES, default=ts.phantom.motion, help="phantom motion [%(default)s]")
     p.add_argument("--seed", type=int, default=ts.seed, help="seed of the phantom and the camera noise [%(default)s]")
     p.add_argument("--seeds", type=int, default=1, help="run N seeds from --seed and pool the frames [%(default)s]")
-    p.add_argument("--rates", type=_rates, default=ts.rates_hz,
-                   help=f"imaging rates, Hz [{','.join(f'{r:g}' for r in ts.rates_hz)}]")
+    p.add_argument("--rates", type=_rates, default=None,
+                   help=f"imaging rates, Hz [{','.join(f'{r:g}' for r in ts.rates_hz)}; with --tracker ultrasound, "
+                        f"its volume rate, {ts.ultrasound.scanner.probe.volume_rate_hz:g}]")
     p.add_argument("--motion-model", choices=MOTION_MODELS, default=ts.motion_model,
                    help="UKF process model [%(default)s]")
     p.add_argument("--depth", type=_finite_float("--depth"), default=ts.insertion_depth_m,
@@ -615,18 +629,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="inject tracking faults: comma-separated among dropouts, outliers, nonfinite, spurious, "
                         "latency, or all [%(default)s]")
     p.add_argument("--save-recording", metavar="DIR",
-                   help="with --tracker images: write the run as a recording folder (calibration, images, odometry), "
-                        "its truth beside it in DIR.truth.npz")
+                   help="with --tracker images: write the run as a recording folder (calibration, images, odometry); "
+                        "with --tracker ultrasound: odometry and volumes (replayed by --ultrasound DIR); its truth "
+                        "beside it in DIR.truth.npz")
     p.add_argument("--recording", metavar="DIR",
                    help="run the image tracker and the update cases on a recording folder instead of a simulation")
     p.add_argument("--animate", metavar="FILE.gif",
                    help="with --tracker images: a GIF of the tracked images (every 15th frame)")
+    p.add_argument("--ultrasound", metavar="DIR",
+                   help="detect the needle in a recorded sequence of tracked 3-D ultrasound volumes (DIR/volumes/*.mha "
+                        "in the PLUS convention, with poses.csv and recording.toml) and run the update cases on it")
     p.add_argument("--points", metavar="FILE.csv",
                    help="run the update cases on points tracked by another system (t_s,arc_length_m|tip,x_m,y_m,z_m), "
                         "with poses.csv and recording.toml beside the file")
     p.add_argument("--tracker", choices=TRACKER_KINDS, default=ts.tracker_kind,
                    help="points: the plant's points with the filter's noise; images: rendered stereo images tracked "
-                        "with OpenCV, the lab calibration and the model's search region [%(default)s]")
+                        "with OpenCV, the lab calibration and the model's search region; ultrasound: simulated 3-D "
+                        "ultrasound volumes, the needle detected in the model's predicted region [%(default)s]")
     _add_plant_arg(p, "ideal")
     p.add_argument("--out", metavar="DIR", help="write figures (Fig. 3, Fig. 4), .npz time series and JSON")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -2,10 +2,12 @@
 
 Layers, lowest first (see the README's "Architecture")::
 
-    errors  ->  io  ->  model.codegen  ->  model  ->  estimation | vision  ->  control | sim  ->  experiments
+    errors  ->  io  ->  model.codegen  ->  model  ->  estimation | vision | ultrasound  ->  control | sim
+    ->  experiments
     ->  plotting  ->  cli (and the package's lazy public API)
 
-``estimation`` and ``vision`` share a layer: the image tracker takes the estimator's prediction as arrays.
+``estimation``, ``vision`` and ``ultrasound`` share a layer: the image tracker and the volume tracker take the
+estimator's prediction as arrays.
 
 ``control`` and ``sim`` share a layer and may not import each other: a
 controller never sees the simulated world, only the model.  Function-level
@@ -23,7 +25,8 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "mpc_needle"
 
-LAYERS = {"errors": 0, "io": 1, "model.codegen": 2, "model": 3, "estimation": 4, "vision": 4, "control": 5, "sim": 5,
+LAYERS = {"errors": 0, "io": 1, "model.codegen": 2, "model": 3, "estimation": 4, "vision": 4, "ultrasound": 4,
+          "control": 5, "sim": 5,
           "experiments": 6, "plotting": 7, "cli": 8, "__init__": 8, "__main__": 9}
 LAZY_UP = {("experiments", "plotting")}
 

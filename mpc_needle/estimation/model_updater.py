@@ -198,7 +198,8 @@ class ModelUpdater:
         corrected = 0
         length = model.needle.length_m
         for f in frames:
-            reports.append(timeline.receive(f.capture_s, f.points_m, f.arc_lengths_m, arrival_s=t_s)
+            reports.append(timeline.receive(f.capture_s, f.points_m, f.arc_lengths_m, arrival_s=t_s,
+                                            covariances_m2=getattr(f, "covariances_m2", None))
                            if timeline is not None else None)
             if timeline is not None:  # a measured tip goes into the tissue frame of the updated estimate
                 model.tissue_offset = self.estimator.offset

@@ -83,6 +83,7 @@ class _Applied:
     x: np.ndarray  # filter state after this frame
     P: np.ndarray
     report: UpdateReport
+    covariances: np.ndarray | None = None  # the tracker's per-point covariances, m²
 
 
 class MeasurementTimeline:
@@ -144,7 +145,7 @@ class MeasurementTimeline:
             self._base = (old.key, old.t_s, old.x, old.P)
 
     def receive(self, capture_s: float, points_m: np.ndarray | None, arc_lengths_m: np.ndarray | None,
-                arrival_s: float | None = None) -> UpdateReport | None:
+                arrival_s: float | None = None, covariances_m2: np.ndarray | None = None) -> UpdateReport | None:
         """Apply a frame captured at ``capture_s`` (s), whenever it arrives.
 
         Parameters
@@ -157,6 +158,8 @@ class MeasurementTimeline:
             Arrival time, s (default: the last time given to :meth:`record_model`).  The
             live model is taken to be in its state of that time only if it is the last
             recorded one; otherwise every frame is applied to its recorded snapshot.
+        covariances_m2 : ndarray, shape (k, 3, 3), optional
+            The tracker's covariance of each point, m² (default: the filter's isotropic measurement noise).
 
         Returns
         -------
@@ -177,6 +180,7 @@ class MeasurementTimeline:
             self._counts["dropped_late"] += 1
             return None
         pts, arcs = frame_arrays(points_m, arc_lengths_m)  # copies, checked before any state changes
+        covs = None if covariances_m2 is None else np.array(covariances_m2, float)
         at = bisect.bisect(keys, key)
         live = now == self._now_key  # the live model is still as recorded at _now_key
         later = self._applied[at:]
@@ -187,7 +191,8 @@ class MeasurementTimeline:
                 prev = self._applied[-1] if self._applied else None
                 x, P = (prev.x, prev.P) if prev else (self._base[2], self._base[3])
                 self.estimator.set_state(x, P)
-            frames = [(key, capture_s, pts, arcs)] + [(a.key, a.t_s, a.points, a.arcs) for a in later]
+            frames = [(key, capture_s, pts, arcs, covs)] + [(a.key, a.t_s, a.points, a.arcs, a.covariances)
+                                                            for a in later]
             report = self._apply_in_order(frames, live)[0]
         except Exception:  # a frame the filter rejects leaves the timeline and the filter as they were
             self._applied[:] = saved[0]
@@ -209,16 +214,16 @@ class MeasurementTimeline:
         reports = []
         current = None
         try:
-            for key, t_s, pts, arcs in frames:
+            for key, t_s, pts, arcs, covs in frames:
                 if current is None and (key != self._now_key or not live):
                     current = self.model.snapshot()  # to come back to the present afterwards
                 if current is not None:
                     self.model.restore(self._snapshots[key])
                 t_prev = self.time_s
                 dt = self.first_dt_s if t_prev is None else t_s - t_prev
-                rep = self.estimator.step(pts, arcs, dt=dt)
+                rep = self.estimator.step(pts, arcs, dt=dt, covariances_m2=covs)
                 x, P = self.estimator.state()
-                self._applied.append(_Applied(key, t_s, pts, arcs, x, P, rep))
+                self._applied.append(_Applied(key, t_s, pts, arcs, x, P, rep, covs))
                 reports.append(rep)
         finally:
             if current is not None:

@@ -81,6 +81,21 @@ JUMP_MIN_POINTS = 3
 JUMP_COHERENCE = 0.8
 
 
+def _point_covariances(covariances_m2: np.ndarray | None, k: int) -> np.ndarray | None:
+    """A frame's per-point covariances (k, 3, 3) as a new float64 array, checked; None stays None."""
+    if covariances_m2 is None:
+        return None
+    c = np.array(covariances_m2, float)
+    if c.shape != (k, 3, 3) or not np.all(np.isfinite(c)) or not np.allclose(c, np.transpose(c, (0, 2, 1)),
+                                                                               atol=1e-15, rtol=1e-9):
+        raise ParameterError("covariances_m2", getattr(c, "shape", c), f"finite symmetric (k = {k}, 3, 3) (m²)",
+                             "tissue motion estimator")
+    if k and not np.all(np.linalg.eigvalsh(c)[:, 0] > 0):
+        raise ParameterError("covariances_m2", "not positive definite", "positive definite covariances (m²)",
+                             "tissue motion estimator")
+    return c
+
+
 def frame_arrays(points_m: np.ndarray | None, arc_lengths_m: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """A frame's tracked points and arc lengths as new float64 arrays, checked to match.
 
@@ -390,7 +405,7 @@ class TissueMotionEstimator:
         return self.P.copy()
 
     def step(self, points_m: np.ndarray | None, arc_lengths_m: np.ndarray | None,
-             dt: float | None = None) -> UpdateReport:
+             dt: float | None = None, covariances_m2: np.ndarray | None = None) -> UpdateReport:
         """Predict, then update with tracked points.
 
         Parameters
@@ -402,6 +417,9 @@ class TissueMotionEstimator:
             Arc length from the base of each measured point, m.
         dt : float, optional
             Time since the previous step, s (default: the filter's ``dt``).
+        covariances_m2 : ndarray, shape (k, 3, 3), optional
+            The tracker's covariance of each point, m² (an ultrasound detector's, for instance); default: the
+            isotropic ``measurement_std_m``.  Each must be finite, symmetric and positive definite.
 
         Returns
         -------
@@ -411,6 +429,7 @@ class TissueMotionEstimator:
         if not (math.isfinite(dt) and dt > 0):
             raise ParameterError("dt", dt, "a finite time step > 0 (s)")
         pts, arcs = frame_arrays(points_m, arc_lengths_m)  # checked before the filter changes
+        covs = _point_covariances(covariances_m2, len(pts))
         roots = self._root_repairs
         self._predict(dt)
         repaired = self._keep_spd()
@@ -423,6 +442,7 @@ class TissueMotionEstimator:
         self.log.rejected_range += out
         if not in_range.all():
             pts, arcs = pts[in_range], np.clip(arcs[in_range], 0.0, length)
+            covs = None if covs is None else covs[in_range]
         elif len(arcs) and (arcs.min() < 0.0 or arcs.max() > length):
             arcs = np.clip(arcs, 0.0, length)
         if len(pts) == 0:
@@ -434,7 +454,10 @@ class TissueMotionEstimator:
         offsets = self.offset_of(sig)
         s = self.settings
         k = len(pts)
-        R_full = np.eye(3 * k) * s.measurement_std_m ** 2
+        if covs is None:
+            R_full = np.eye(3 * k) * s.measurement_std_m ** 2
+        else:
+            R_full = scipy.linalg.block_diag(*covs)
         zp = S = np.array(np.nan)
         if np.all(np.isfinite(offsets)):  # the model refuses non-finite offsets
             try:

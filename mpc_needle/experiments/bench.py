@@ -57,6 +57,8 @@ TARGETS = {
     "compare_s": "<= 60",
     "plant_trial_ratio": "<= 1.5",
     "image_track_ms": "<= 1.5",
+    "us_detect_ms": "<= 20",
+    "us_region_speedup": ">= 3",
     "forecast_nrms_0.3s": "<= 0.3",
     "forecast_nrms_1s": "<= 0.5",
 }
@@ -99,6 +101,10 @@ ROWS = [
     ("  render + track + triangulate, region", "image_frame_ms", "ms"),
     ("  render + track + triangulate, full frame", "image_frame_full_ms", "ms"),
     ("  speed-up of tracking from the region", "image_region_speedup", "x"),
+    ("ultrasound volume, simulated: 2 Hz sweep, 0.5 mm voxels (the simulation's cost)", "us_volume_ms", "ms"),
+    ("  needle detection in the predicted region", "us_detect_ms", "ms"),
+    ("  needle detection in the whole volume", "us_detect_full_ms", "ms"),
+    ("  speed-up of detection from the region", "us_region_speedup", "x"),
     ("forecast nRMS 0.3 s ahead, breathing, 1 Hz feedback, default motion model", "forecast_nrms_0.3s", ""),
     ("  1 s ahead", "forecast_nrms_1s", ""),
     ("  best linear predictor from the truth's 1 Hz samples, 0.3 s ahead (same run)", "forecast_bound_nrms_0.3s", ""),
@@ -207,6 +213,41 @@ def _image_bench(repeats: int) -> dict:
            "image_track_ms": _median_ms(lambda: pipe.tracker.track(front, side, pred), repeats),
            "image_track_full_ms": _median_ms(lambda: pipe.tracker.track(front, side, None), repeats)}
     out["image_region_speedup"] = out["image_track_full_ms"] / out["image_track_ms"]
+    return out
+
+
+def _ultrasound_bench(repeats: int) -> dict:
+    """The simulated 3-D ultrasound probe on the phantom 8 cm deep (seed 0): simulating one volume
+    (``us_volume_ms``, what the simulation pays) and detecting the needle in it (what a real set-up pays), in the
+    predicted region (a prediction 0.3 mm off, σ = 0.3 mm: a UKF's) and in the whole volume."""
+    from ..sim.phantom import Phantom, PhantomSettings
+    from ..sim.ultrasound_probe import UltrasoundProbe
+    from ..sim.ultrasound_settings import UltrasoundSettings
+    from ..ultrasound.detection import detect_needle
+    from ..ultrasound.region import search_tube
+    from .functions import load_experiment_functions
+    from .tracking_settings import TrackingSettings
+
+    plant = Phantom(PhantomSettings(motion="still", duration_s=20.0), seed=0,
+                    functions=load_experiment_functions(TrackingSettings())[1])
+    p0, R = plant.initial_pose()
+    plant.step(16.0, p0 + 0.08 * R[:, 2], R)
+    L = plant.needle.length_m
+    probe = UltrasoundProbe(UltrasoundSettings(), 0, period_s=1 / 30, surface_point_m=plant.model.surface_point,
+                            surface_normal=plant.model.surface_normal, needle_diameter_m=plant.needle.outer_diameter_m)
+    vol = probe.volume_at(16.0, plant)
+    arcs = np.append(np.arange(L - 0.09, L, 2e-3), L)
+    mean, cov = plant.model.points(arcs) + [3e-4, -2e-4, 1e-4], np.tile(np.eye(3) * 9e-8, (len(arcs), 1, 1))
+
+    def region():
+        return detect_needle(vol, L, mean[-1] - mean[0], search_tube(vol, mean, cov, margin_m=2e-3),
+                             rng=np.random.default_rng(0))
+
+    out = {"us_volume_ms": _median_ms(lambda: probe.volume_at(16.0, plant), max(3, repeats // 10)),
+           "us_detect_ms": _median_ms(region, repeats),
+           "us_detect_full_ms": _median_ms(lambda: detect_needle(vol, L, R[:, 2], rng=np.random.default_rng(0)),
+                                           max(3, repeats // 5))}
+    out["us_region_speedup"] = out["us_detect_full_ms"] / out["us_detect_ms"]
     return out
 
 
@@ -403,6 +444,7 @@ def run_bench(quick: bool = False) -> dict:
     out.update(_track_experiment_s(1 if quick else 3))
     out.update(_control_bench(1 if quick else PLANT_PAIRS))
     out.update(_image_bench(50 if quick else 300))
+    out.update(_ultrasound_bench(10 if quick else 50))
     out.update(_forecast_bench(quick))
     if not quick:
         out["compare_s"] = _compare_s()

@@ -48,6 +48,7 @@ class ComparisonSettings:
     motions, controllers : tuple of str
     ukf : tuple of bool
     rates_hz : tuple of float
+        Imaging rates, Hz (a scenario with ``tracker_kind = "ultrasound"`` runs at its own ``rate_hz`` only).
     workers : int
         Processes of the local pool (1 runs in this process).
     base : TargetingSettings
@@ -99,10 +100,12 @@ class ComparisonSettings:
         """Every trial's settings, in a fixed order."""
         bases = self.suite or tuple(replace(self.base, motion=m) for m in self.motions)
         seeds = range(self.first_seed, self.first_seed + self.seeds)
+        # an ultrasound scenario runs at its own volume rate only (a probe does not sweep volumes at 30 Hz)
+        rates = lambda b: (b.rate_hz,) if b.tracker_kind == "ultrasound" else self.rates_hz  # noqa: E731
         out = [replace(b, controller=c, ukf=u, rate_hz=r, seed=sd)
-               for b, c, u, r, sd in itertools.product(bases, self.controllers, self.ukf, self.rates_hz, seeds)]
+               for b in bases for c, u, r, sd in itertools.product(self.controllers, self.ukf, rates(b), seeds)]
         if self.floors:  # the oracle senses nothing: one configuration per scenario, at the first rate
-            out += [replace(b, controller="predictive", ukf=False, oracle=True, rate_hz=self.rates_hz[0], seed=sd)
+            out += [replace(b, controller="predictive", ukf=False, oracle=True, rate_hz=rates(b)[0], seed=sd)
                     for b, sd in itertools.product(bases, seeds)]
         return out
 

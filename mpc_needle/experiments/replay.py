@@ -28,7 +28,7 @@ from .tracking import carry_tips, run_case
 from .tracking_result import Recording, TrackingResult
 from .tracking_settings import TrackingSettings
 
-__all__ = ["replay_points", "replay_recording"]
+__all__ = ["replay_points", "replay_recording", "replay_ultrasound"]
 
 #: Largest rotation of the base over a recording the tracking experiment accepts, rad (it inserts along the
 #: shaft; the cases take one base rotation).
@@ -121,6 +121,105 @@ def replay_points(path: str | Path, settings: TrackingSettings | None = None, ca
     return TrackingResult(s, None, recording, runs, time.perf_counter() - t0, stats)
 
 
+@one_blas_thread
+def replay_ultrasound(root: str | Path, settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5),
+                      functions: tuple[ModelFunctions, ModelFunctions] | None = None,
+                      rates_hz: tuple[float, ...] | None = None) -> TrackingResult:
+    """Detect the needle in a recorded sequence of tracked ultrasound volumes and run the update cases on it.
+
+    The folder holds ``recording.toml`` and ``poses.csv`` as a camera recording does
+    (:mod:`mpc_needle.vision.recording`; ``frame_rate_hz`` is the poses' rate) and ``volumes/``, the tracked
+    volumes in the PLUS convention (:mod:`mpc_needle.ultrasound.volume_file`).  Each volume's timestamp must be
+    one of the poses' times.  The detector, guided by its own case-5 model at the volume rate as in a simulated
+    run, searches each volume when it arrives (its recorded arrival time, or the end of its sweep).
+
+    Parameters
+    ----------
+    root : path
+    settings : TrackingSettings, optional
+        Rates, motion model, estimator and detector settings (``ultrasound``); the needle, tissue, pose rate and
+        insertion come from the recording, and the volume rate from the volumes' timestamps.
+    cases : iterable of int
+    functions : (ModelFunctions, ModelFunctions), optional
+    rates_hz : tuple of float, optional
+        The update cases' rates, Hz (default: the volume rate).
+
+    Returns
+    -------
+    TrackingResult
+        With the truth unknown, no phantom draw, and the detector's counts (no errors against a truth).
+    """
+    from ..ultrasound.tracker import VolumeTracker
+    from ..ultrasound.volume_file import read_sequence
+    from ..vision.recording import read_poses, read_recording_meta
+
+    t0 = time.perf_counter()
+    root = Path(root)
+    if not root.is_dir():
+        raise ParameterError("recording", str(root), "an existing ultrasound recording folder")
+    meta, surface_point, surface_normal = read_recording_meta(root)
+    times, positions, rotations = read_poses(root, None)
+    volumes = read_sequence(root / "volumes")
+    stamps = np.array([v.capture_s for v in volumes])
+    index = np.searchsorted(times, stamps - 1e-9)
+    for v, i in zip(volumes, index):
+        if i >= len(times) or abs(times[i] - v.capture_s) > 1e-6:
+            raise ParameterError("Seq_Frame0000_Timestamp", v.capture_s, "one of the poses' times (poses.csv)",
+                                 str(root / "volumes"))
+    fps = float(meta["frame_rate_hz"])
+    per = max(1, int(round(float(np.median(np.diff(stamps))) * fps))) if len(stamps) > 1 else int(round(fps))
+    rate = fps / per  # volumes every ``per`` poses
+    base = settings or TrackingSettings()
+    scanner = replace(base.ultrasound.scanner, probe=replace(base.ultrasound.scanner.probe, volume_rate_hz=rate))
+    base = replace(base, tracker_kind="ultrasound", ultrasound=replace(base.ultrasound, scanner=scanner),
+                   rates_hz=tuple(rates_hz) if rates_hz else (rate,))
+    s, R = _settings(base, times, positions, rotations, meta["needle"], meta["tissue"], fps, root / "poses.csv",
+                     kind="ultrasound")
+    est_funs = functions[0] if functions else load_experiment_functions(s)[0]
+    L = load_needle(meta["needle"]).length_m
+    guide = tracker_guide(s, est_funs)
+    tracker = VolumeTracker(s.ultrasound.tracker, L, rotations[0][:, 2], surface_point, surface_normal,
+                            np.random.default_rng(0))
+    queue = FrameQueue()
+    n = len(times)
+    pts_all = [np.zeros((0, 3))] * n
+    arcs_all = [np.zeros(0)] * n
+    covs_all = [np.zeros((0, 3, 3))] * n
+    arrivals = times.copy()
+    meas_tip = np.full((n, 3), np.nan)
+    pending = list(zip(index, volumes))
+    found, ms = 0, []
+    for k in range(n):
+        t = float(times[k])
+        guide.step(t, positions[k], rotations[k], queue.step(t))
+        # a volume exists once its last slice is imaged (as in a simulated run, within half a pose period)
+        while pending and _sweep_end(pending[0][1]) <= t + 0.5 / fps + 1e-9:
+            kc, vol = pending.pop(0)
+            step = tracker.track(vol, predicted_needle(guide, t, prior=True))
+            det = step.detection
+            if step.searched:
+                ms.append(det.ms)
+            if det.found:
+                found += 1
+                pts_all[kc], arcs_all[kc], covs_all[kc] = det.points_m, det.arc_lengths_m, det.covariances_m2
+                meas_tip[kc] = det.tip_m
+            arrivals[kc] = max(vol.arrival_s, t)
+            queue.push(Frame(float(times[kc]), arrivals[kc], pts_all[kc], arcs_all[kc], covs_all[kc]))
+    recording = _recording(times, positions, R, meas_tip, pts_all, arcs_all, arrivals, str(root), covs_all)
+    runs = _cases(recording, s, cases, est_funs)
+    searched = len(ms)
+    stats = {"kind": "ultrasound", "recording": str(root), "volumes": len(volumes), "searched": searched,
+             "found_rate": found / searched if searched else None, "gated": int(tracker.gated),
+             "detect_ms": float(np.median(ms)) if ms else None, "volume_rate_hz": rate}
+    return TrackingResult(s, None, recording, runs, time.perf_counter() - t0, stats)
+
+
+def _sweep_end(volume) -> float:
+    """When a volume's sweep ended, s: its last slice's time plus half a slice period."""
+    ts = volume.slice_times_s
+    return float(ts[-1] + (0.5 * (ts[-1] - ts[0]) / (len(ts) - 1) if len(ts) > 1 else 0.0))
+
+
 def _settings(settings, times, positions, rotations, needle, tissue, rate_hz, poses_file, kind: str = "images"):
     """The tracking settings of a recording (its needle, tissue, frame rate and insertion) and its base rotation,
     which must stay constant."""
@@ -140,7 +239,7 @@ def _settings(settings, times, positions, rotations, needle, tissue, rate_hz, po
     return s, R
 
 
-def _recording(times, positions, R, meas_tip, pts_all, arcs_all, arrivals, source: str) -> Recording:
+def _recording(times, positions, R, meas_tip, pts_all, arcs_all, arrivals, source: str, covs_all=()) -> Recording:
     """A :class:`Recording` without truth; frames without a tracked tip keep the last one (the first, before it)."""
     if not np.any(np.all(np.isfinite(meas_tip), axis=1)):
         raise ParameterError("recording", source, "frames in which the needle tip is tracked")
@@ -148,7 +247,7 @@ def _recording(times, positions, R, meas_tip, pts_all, arcs_all, arrivals, sourc
     unknown = np.full(meas_tip.shape, np.nan)
     t0 = times[0]
     return Recording(times - t0, positions, R, unknown, unknown, meas_tip, tuple(pts_all), tuple(arcs_all),
-                     np.zeros(0, int), (), (), np.asarray(arrivals) - t0)
+                     np.zeros(0, int), (), (), np.asarray(arrivals) - t0, tuple(covs_all))
 
 
 def _cases(recording: Recording, s: TrackingSettings, cases, est_funs) -> dict:

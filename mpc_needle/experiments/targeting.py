@@ -39,6 +39,7 @@ from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom
 from ..sim.random_streams import stream
 from ..sim.robot import Robot
+from ..sim.ultrasound_feed import UltrasoundFeed
 from .blas import one_blas_thread
 from .closed_loop import ClosedLoop, ControlStep, Supervisor
 from .functions import load_experiment_functions
@@ -143,9 +144,17 @@ def build_targeting_loop(settings: TargetingSettings,
         pipeline = ImagePipeline(s.imaging, s.seed, needle_length_m=plant.needle.length_m,
                                  needle_diameter_m=plant.true_needle.outer_diameter_m,
                                  surface_point_m=plant.model.surface_point, surface_normal=normal)
-    feed = CameraFeed(pipeline or s.tracker, "targeting-camera", s.seed, s.faults,
-                      needle_length_m=plant.needle.length_m, surface_point_m=surface_point, surface_normal=normal,
-                      processing_s=(1.0 / s.control_rate_hz if pipeline is not None else 0.0) + s.image_latency_s)
+    if s.tracker_kind == "ultrasound":  # the probe images the plant's own needle and tissue, at the imaging rate
+        scanner = replace(s.ultrasound.scanner, probe=replace(s.ultrasound.scanner.probe, volume_rate_hz=s.rate_hz))
+        pipeline = feed = UltrasoundFeed(replace(s.ultrasound, scanner=scanner, full_volume_every=0), s.seed,
+                                         period_s=1.0 / s.control_rate_hz, needle_length_m=plant.needle.length_m,
+                                         needle_diameter_m=plant.true_needle.outer_diameter_m,
+                                         insertion_axis=plant.initial_pose()[1][:, 2],
+                                         surface_point_m=plant.model.surface_point, surface_normal=normal)
+    else:
+        feed = CameraFeed(pipeline or s.tracker, "targeting-camera", s.seed, s.faults,
+                          needle_length_m=plant.needle.length_m, surface_point_m=surface_point, surface_normal=normal,
+                          processing_s=(1.0 / s.control_rate_hz if pipeline is not None else 0.0) + s.image_latency_s)
     reactive = ReactiveController(s.reactive)
     predictive = s.predictive
     if s.controller == "predictive":  # the MPC plans within it, less its stretch margin
@@ -168,7 +177,8 @@ def build_targeting_loop(settings: TargetingSettings,
                       controller=controller, guard=guard, target_m=target, tip_bias=tip_bias, recorder=recorder,
                       supervisor=supervisor,
                       plans_at_bound=s.controller == "predictive" and controller.planning_bound_m >= s.max_stretch_m,
-                      prediction=(lambda t: predicted_needle(updater, t)) if pipeline is not None else None,
+                      prediction=(lambda t: predicted_needle(updater, t, prior=s.tracker_kind == "ultrasound"))
+                      if pipeline is not None else None,
                       target_truth=(lambda t: plant.displace(target, t)) if s.target_moves else None,
                       target_rng=stream("target-camera", s.seed) if s.target_moves else None,
                       target_noise_m=s.tracker.noise_std_m,
@@ -231,7 +241,7 @@ def run_targeting(settings: TargetingSettings | None = None,
     updater = loop.updater
     estimation = {"timeline": updater.timeline.stats().to_dict() if updater.timeline is not None else {},
                   "estimator_log": updater.estimator.log.counters() if updater.estimator is not None else {}}
-    tracker = loop.feed.tracker.summary() if s.tracker_kind == "images" else {}
+    tracker = loop.feed.tracker.summary() if s.tracker_kind in ("images", "ultrasound") else {}
     return TargetingResult(s, loop.plant.draw, err, depth_err, reached, supervisor.end_reason, series,
                            tuple(recorder.statuses), motion, target, tuple(recorder.cut_paths),
                            time.perf_counter() - t_wall, estimation, tracker, perception_floor(loop, target))

@@ -80,7 +80,8 @@ class TargetingResult:
         The measurement timeline's counters (frames received, rewinds, late drops) and the
         UKF's log counters (rejected points, repairs); empty without the UKF.
     tracker : dict
-        The image tracker's statistics against the plant's truth (``tracker_kind = "images"``), else {}.
+        The image tracker's or the ultrasound detector's statistics against the plant's truth
+        (``tracker_kind = "images"`` or ``"ultrasound"``; the summary's ``"tracker"`` or ``"ultrasound"``), else {}.
     perception_floor_m : float
         At the end, across the surface normal: the error of the controller's estimate of the tip (the model tip
         plus the tip correction) relative to its estimate of the target (its last measurement), m.  Had the
@@ -192,7 +193,7 @@ class TargetingResult:
         if self.settings.faults.active:
             out["faults"] = self.estimation
         if self.tracker:
-            out["tracker"] = self.tracker
+            out["ultrasound" if self.tracker.get("kind") == "ultrasound" else "tracker"] = self.tracker
         return out
 
     # ------------------------------------------------------------------ figures

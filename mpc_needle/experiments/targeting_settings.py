@@ -27,6 +27,7 @@ from ..sim.image_pipeline import ImagingSettings
 from ..sim.motion_profiles import PROFILES
 from ..sim.phantom import PhantomSettings
 from ..sim.tracker import TRACKER_KINDS, StereoTracker
+from ..sim.ultrasound_feed import UltrasoundTracking
 
 __all__ = ["CONTROLLERS", "TARGETING_FIELDS", "TargetingSettings"]
 
@@ -37,7 +38,8 @@ CONTROLLERS = ("reactive", "predictive")
 TARGETING_FIELDS: tuple[Field, ...] = (
     Field("controller", "str", choices=CONTROLLERS, doc="base velocity controller"),
     Field("tracker_kind", "str", choices=TRACKER_KINDS,
-          doc="points: the plant's points with Gaussian noise; images: rendered stereo images tracked with OpenCV"),
+          doc="points: the plant's points with Gaussian noise; images: rendered stereo images tracked with OpenCV; "
+              "ultrasound: simulated 3-D ultrasound volumes at rate_hz, the needle detected in the predicted region"),
     Field("ukf", "bool", doc="update the model's tissue translation with the UKF"),
     Field("rate_hz", "float", minimum=0.0, exclusive_minimum=True, maximum=1000.0, unit="Hz",
           doc="imaging rate; must divide control_rate_hz"),
@@ -156,6 +158,10 @@ class TargetingSettings:
         period after capture.
     imaging : ImagingSettings
         The image pipeline (``tracker_kind = "images"``).
+    ultrasound : UltrasoundTracking
+        The simulated 3-D ultrasound probe and its detector (``tracker_kind = "ultrasound"``); its volume rate is
+        ``rate_hz`` (the probe's own setting is replaced), and a volume arrives half a volume period plus the
+        probe's latency after its capture (the middle of its sweep), which must be within ``max_delay_s``.
     faults : TrackingFaults
         Faults injected into the frames the estimator receives (dropouts,
         outliers, NaN/inf, false detections, latency); none by default.  The
@@ -223,6 +229,7 @@ class TargetingSettings:
     max_delay_s: float = 0.5
     tracker_kind: str = "points"
     imaging: ImagingSettings = field(default_factory=ImagingSettings)
+    ultrasound: UltrasoundTracking = field(default_factory=UltrasoundTracking)
     image_latency_s: float = 0.0
     scenario: str = ""
     obstacle_radius_m: float = 0.0
@@ -246,6 +253,12 @@ class TargetingSettings:
             raise ParameterError("image_latency_s", self.image_latency_s,
                                  f"at most max_delay_s - {processing:.3g} s (the tracker's own processing) = "
                                  f"{self.max_delay_s - processing:.3g} s: later frames are dropped", src)
+        if self.tracker_kind == "ultrasound":
+            late = 0.5 / self.rate_hz + self.ultrasound.scanner.probe.latency_s
+            if late > self.max_delay_s:
+                raise ParameterError("rate_hz", self.rate_hz, f"a volume rate whose half period plus the probe's "
+                                     f"latency ({self.ultrasound.scanner.probe.latency_s:g} s) is within "
+                                     f"max_delay_s = {self.max_delay_s:g} s", src)
         length = load_needle(self.phantom.needle).length_m
         if not self.target_depth_m <= 0.9 * length:
             raise ParameterError("target_depth_m", self.target_depth_m, f"0.01 <= depth <= {0.9 * length:.3g} m "

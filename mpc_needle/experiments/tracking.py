@@ -48,6 +48,8 @@ from ..sim.camera_feed import CameraFeed
 from ..sim.frames import Frame, FrameQueue
 from ..sim.image_pipeline import ImagePipeline
 from ..sim.phantom import Phantom, PhantomDraw
+from ..sim.ultrasound_feed import UltrasoundFeed
+from ..ultrasound.volume_file import write_volume
 from ..vision.recording import RecordingWriter
 from .blas import one_blas_thread
 from .functions import load_experiment_functions
@@ -80,8 +82,9 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
         Generated functions of the estimator discretisation (the image tracker's model; loaded if omitted).
     save_recording : path, optional
         With images: write the run as a recording folder (:mod:`mpc_needle.vision.recording`: calibration,
-        images, odometry poses), and the phantom's truth beside it in ``<folder>.truth.npz``, which a replay
-        never reads.
+        images, odometry poses); with ultrasound: the odometry poses and every volume as a tracked MetaImage
+        file in ``volumes/`` (:mod:`mpc_needle.ultrasound.volume_file`).  The phantom's truth goes beside it in
+        ``<folder>.truth.npz``, which a replay never reads.
     keep_frames_every : int
         With images, keep every n-th tracked stereo frame on the pipeline (for an animation; 0: none).
 
@@ -108,11 +111,13 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
     snaps = _snapshot_frames(s, K)
     true_off, true_tip, meas_tip = (np.zeros((K + 1, 3)) for _ in range(3))
     pts_all, arcs_all, cuts, needles = [], [], [], []
+    covs_all: list = []
     arrivals = times.copy()
     L = plant.needle.length_m
     pipeline = guide = writer = None
-    if save_recording is not None and s.tracker_kind != "images":
-        raise ParameterError("save_recording", str(save_recording), 'a run with tracker_kind = "images"', "track")
+    if save_recording is not None and s.tracker_kind not in ("images", "ultrasound"):
+        raise ParameterError("save_recording", str(save_recording), 'a run with tracker_kind = "images" or '
+                             '"ultrasound"', "track")
     if s.tracker_kind == "images":
         pipeline = ImagePipeline(s.imaging, s.seed, needle_length_m=L,
                                  needle_diameter_m=plant.true_needle.outer_diameter_m,
@@ -124,12 +129,25 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
             writer = RecordingWriter(save_recording, pipeline.calibration.file, needle=s.phantom.needle,
                                      tissue=s.phantom.tissue, frame_rate_hz=fps,
                                      notes=f"simulated: seed {s.seed}, motion {s.phantom.motion}")
-    feed = CameraFeed(pipeline or s.tracker, "tracking-camera", s.seed, s.faults, needle_length_m=L,
-                      surface_point_m=plant.surface_point, surface_normal=plant.surface_normal,
-                      processing_s=1.0 / fps if pipeline is not None else 0.0)
+    if s.tracker_kind == "ultrasound":
+        middle = int(K / fps * s.ultrasound.scanner.probe.volume_rate_hz) // 2  # the volume kept for its figure
+        pipeline = feed = UltrasoundFeed(replace(s.ultrasound, keep_volume=middle), s.seed, period_s=1.0 / fps,
+                                         needle_length_m=L,
+                                         needle_diameter_m=plant.true_needle.outer_diameter_m, insertion_axis=d,
+                                         surface_point_m=plant.model.surface_point,
+                                         surface_normal=plant.model.surface_normal)
+        guide = tracker_guide(s, estimator_functions)
+        if save_recording is not None:
+            writer = RecordingWriter(save_recording, None, needle=s.phantom.needle, tissue=s.phantom.tissue,
+                                     frame_rate_hz=fps, notes=f"simulated ultrasound: seed {s.seed}, motion "
+                                                              f"{s.phantom.motion}")
+    else:
+        feed = CameraFeed(pipeline or s.tracker, "tracking-camera", s.seed, s.faults, needle_length_m=L,
+                          surface_point_m=plant.surface_point, surface_normal=plant.surface_normal,
+                          processing_s=1.0 / fps if pipeline is not None else 0.0)
     try:
         _film(s, plant, feed, guide, writer, times, (positions, odometry), R, snaps, (true_off, true_tip, meas_tip),
-              (pts_all, arcs_all, cuts, needles), arrivals)
+              (pts_all, arcs_all, cuts, needles, covs_all), arrivals)
     except BaseException:
         if writer is not None:
             writer.abort()
@@ -139,7 +157,8 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
         save_arrays(Path(str(save_recording) + ".truth.npz"), {"times_s": times, "true_tips_m": true_tip,
                                                                 "true_offsets_m": true_off})
     rec = Recording(times, odometry, R, true_off, true_tip, carry_tips(meas_tip), tuple(pts_all), tuple(arcs_all),
-                    np.array(sorted(snaps)), tuple(cuts), tuple(needles), arrivals)
+                    np.array(sorted(snaps)), tuple(cuts), tuple(needles), arrivals,
+                    tuple(covs_all) if any(c is not None for c in covs_all) else ())
     return rec, plant.draw, pipeline
 
 
@@ -161,23 +180,39 @@ def _film(s: TrackingSettings, plant: Phantom, feed: CameraFeed, guide: ModelUpd
     the tracker's guide given the odometry, the arrays filled."""
     positions, odometry = poses
     true_off, true_tip, meas_tip = truth
-    pts_all, arcs_all, cuts, needles = measured
+    pts_all, arcs_all, cuts, needles, covs_all = measured
     L = plant.needle.length_m
+    fps = s.frame_rate_hz
     for k in range(len(times)):
         plant.step(times[k], positions[k], R)
         if guide is not None:  # the tracker's own model: updated with the frames so far, it predicts this one
             guide.step(times[k], odometry[k], R, feed.arrivals(times[k]))
-            clean, sent = feed.capture(times[k], plant, True, predicted_needle(guide, times[k]))
-            if writer is not None:
+            prediction = predicted_needle(guide, times[k], prior=isinstance(feed, UltrasoundFeed))
+            clean, sent = feed.capture(times[k], plant, True, prediction)
+            if writer is not None and isinstance(feed, UltrasoundFeed):
+                writer.add_pose(times[k], odometry[k], R)
+                for vol in feed.completed:
+                    write_volume(writer.path(f"volumes/{int(round(vol.capture_s * fps)):06d}.mha"), vol)
+            elif writer is not None:
                 writer.add(times[k], *feed.tracker.last_images, odometry[k], R)
         else:
             shot = feed.step(times[k], plant)
             clean, sent = shot.clean, shot.sent
         true_off[k], true_tip[k] = plant.offset, plant.model.state.tip
         meas_tip[k] = clean.points_m[0] if len(clean.points_m) else np.nan  # filled by carry_tips
-        pts_all.append(sent.points_m)
-        arcs_all.append(sent.arc_lengths_m)
-        arrivals[k] = sent.arrival_s
+        if isinstance(feed, UltrasoundFeed):  # a volume's frame belongs to its capture, the middle of its sweep
+            pts_all.append(np.zeros((0, 3)))
+            arcs_all.append(np.zeros(0))
+            covs_all.append(np.zeros((0, 3, 3)))
+            if sent is not None and sent.capture_s >= 0.0:
+                kc = int(round(sent.capture_s * fps))
+                pts_all[kc], arcs_all[kc], covs_all[kc] = sent.points_m, sent.arc_lengths_m, sent.covariances_m2
+                arrivals[kc] = sent.arrival_s
+        else:
+            pts_all.append(sent.points_m)
+            arcs_all.append(sent.arc_lengths_m)
+            covs_all.append(None)
+            arrivals[k] = sent.arrival_s
         if k in snaps:
             cuts.append(plant.model.cut_path_points()[1])
             needles.append(plant.model.points(np.linspace(0.0, L, 60)))
@@ -243,7 +278,8 @@ def run_case(case: int, rate_hz: float, rec: Recording, settings: TrackingSettin
         t = rec.times_s[k]
         image = k % every == 0
         if image and updater.active:
-            queue.push(Frame(t, rec.arrivals_s[k], rec.points_m[k], rec.arc_lengths_m[k]))
+            queue.push(Frame(t, rec.arrivals_s[k], rec.points_m[k], rec.arc_lengths_m[k],
+                             rec.covariances_m2[k] if rec.covariances_m2 else None))
             index[time_key(t)] = k
         update = updater.step(t, rec.base_positions_m[k], R, queue.step(t), capture=image)
         for frame, report in zip(update.frames, update.reports):
@@ -291,7 +327,7 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
     functions : (ModelFunctions, ModelFunctions), optional
         From :func:`~mpc_needle.experiments.functions.load_experiment_functions` (loaded if omitted).
     save_recording : path, optional
-        Write the run as a recording folder (``tracker_kind = "images"``), see :func:`record`.
+        Write the run as a recording folder (``tracker_kind = "images"`` or ``"ultrasound"``), see :func:`record`.
     keep_frames_every : int
         With images, keep every n-th tracked stereo frame in ``stereo_frames`` (for an animation; 0: none).
 
@@ -327,5 +363,8 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
                 runs[(case, r)] = run_case(case, r, rec, s, est_funs)
     if pipeline is None:
         return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0)
+    if isinstance(pipeline, UltrasoundFeed):
+        return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0, pipeline.summary(),
+                              ultrasound_frame=pipeline.kept)
     return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0, pipeline.summary(), pipeline.kept,
                           tuple(pipeline.kept_frames))

@@ -65,6 +65,9 @@ class Recording:
         The plant needle's points (world) at each snapshot time.
     arrival_times_s : ndarray, shape (K+1,)
         When each frame reaches the estimator, s (its capture time without latency).
+    covariances_m2 : tuple of ndarray
+        The tracker's covariance of each point, (k_i, 3, 3) per frame, m² (an ultrasound detector's); empty: the
+        estimator's isotropic measurement noise.
     """
 
     times_s: np.ndarray
@@ -79,6 +82,7 @@ class Recording:
     true_cut_paths_m: tuple
     true_needles_m: tuple
     arrival_times_s: np.ndarray | None = None
+    covariances_m2: tuple = ()
 
     @property
     def arrivals_s(self) -> np.ndarray:
@@ -156,6 +160,8 @@ class TrackingResult:
         One frame of the image tracker (the middle one), kept for its figure; not saved with the arrays.
     stereo_frames : tuple of StereoFrame
         Frames kept for an animation (``run_tracking(keep_frames_every=n)``); not saved with the arrays.
+    ultrasound_frame : UltrasoundFrame or None
+        The middle volume of an ultrasound run with its detection, kept for its figure; not saved with the arrays.
 
     Examples
     --------
@@ -181,6 +187,7 @@ class TrackingResult:
     tracker: dict = field(default_factory=dict)
     stereo_frame: object | None = None
     stereo_frames: tuple = ()
+    ultrasound_frame: object | None = None
 
     def summary(self) -> dict:
         """The ``--json`` object (Table II of this run, the phantom draw); see :func:`summarise`."""
@@ -263,8 +270,9 @@ def summarise(results: list[TrackingResult]) -> dict:
            "motion": first.settings.phantom.motion, "motion_model": first.settings.motion_model,
            "seconds": round(sum(r.seconds for r in results), 3)}
     if first.tracker:
-        out["tracker"] = first.tracker if len(results) == 1 else {"kind": first.tracker["kind"],
-                                                                   "per_seed": [r.tracker for r in results]}
+        key = "ultrasound" if first.tracker["kind"] == "ultrasound" else "tracker"
+        out[key] = first.tracker if len(results) == 1 else {"kind": first.tracker["kind"],
+                                                             "per_seed": [r.tracker for r in results]}
     return out
 
 
@@ -325,6 +333,10 @@ def save_tracking(results: list[TrackingResult], out_dir: str | Path, figures: b
             from ..plotting.images import plot_stereo_frame
 
             written.append(save_figure(plot_stereo_frame(first.stereo_frame), out / "stereo_frame.png"))
+        if first.ultrasound_frame is not None:
+            from ..plotting.ultrasound import plot_volume
+
+            written.append(save_figure(plot_volume(first.ultrasound_frame), out / "ultrasound_volume.png"))
         written += [save_figure(first.plot(kind="fig4", rate_hz=rate), out / f"fig4_cut_paths_{rate_key(rate)}hz.png")
                     for rate in first.settings.rates_hz]
     return written
@@ -394,6 +406,22 @@ def format_tracker(tracker: dict) -> str:
     runs = tracker.get("per_seed", [tracker])
     lines = []
     for t in runs:
+        if t["kind"] == "ultrasound" and "recording" in t:  # a replay: no truth to compare with
+            lines.append(f"ultrasound volumes of {t['recording']}: {t['volumes']} at {t['volume_rate_hz']:g} Hz, "
+                         f"{t['searched']} searched (the model's needle 1 cm in the tissue), needle found in "
+                         f"{_num(t['found_rate'], '.1f', 100)} % of them, {t['gated']} gated; detection "
+                         f"{_num(t['detect_ms'], '.1f')} ms median")
+            continue
+        if t["kind"] == "ultrasound":
+            lines.append(f"ultrasound: {t['volumes']} volumes at {t['volume_rate_hz']:g} Hz; tip error "
+                         f"{_num(t['tip_error_median_mm'], '.3f')} mm median, {_num(t['tip_error_p95_mm'], '.3f')} "
+                         f"p95, gross failures (> 3 mm) {_num(t['gross_failure_rate'], '.1f', 100)} % in the "
+                         f"predicted region ({_num(t['searched_fraction'], '.1f', 100)} % of the volume, "
+                         f"{_num(t['detect_ms'], '.1f')} ms); whole volume: "
+                         f"{_num(t['tip_error_median_mm_full'], '.3f')} mm, "
+                         f"{_num(t['tip_error_p95_mm_full'], '.3f')} p95, "
+                         f"{_num(t['gross_failure_rate_full'], '.1f', 100)} % ({_num(t['detect_full_ms'], '.1f')} ms)")
+            continue
         if "recording" in t and t["kind"] == "points":  # points tracked elsewhere
             lines.append(f"points from {t['recording']}: {t['frames']} frames, "
                          f"{100 * t['detection_rate']:.1f} % of them with points")

@@ -11,6 +11,7 @@ from ..sim.faults import TrackingFaults
 from ..sim.image_pipeline import ImagingSettings
 from ..sim.phantom import PhantomSettings
 from ..sim.tracker import TRACKER_KINDS, StereoTracker
+from ..sim.ultrasound_feed import UltrasoundTracking
 
 __all__ = ["TrackingSettings"]
 
@@ -49,6 +50,9 @@ class TrackingSettings:
         the tracker's own model, see :func:`~mpc_needle.experiments.tracking.record`).
     imaging : ImagingSettings
         The image pipeline (``tracker_kind = "images"``).
+    ultrasound : UltrasoundTracking
+        The simulated 3-D ultrasound probe and its needle detector (``tracker_kind = "ultrasound"``); its volume
+        rate must divide the frame rate (a volume's capture, the middle of its sweep, is a frame).
     snapshot_times_s : tuple of float
         Instants at which the cut paths are saved (paper Fig. 4), s, given
         for a 20 s insertion in [0, 20] and scaled to the actual duration.
@@ -74,6 +78,7 @@ class TrackingSettings:
     tracker: StereoTracker = field(default_factory=StereoTracker)
     tracker_kind: str = "points"
     imaging: ImagingSettings = field(default_factory=ImagingSettings)
+    ultrasound: UltrasoundTracking = field(default_factory=UltrasoundTracking)
     snapshot_times_s: tuple[float, ...] = (0.5, 6.0, 13.0, 18.0)
     faults: TrackingFaults = field(default_factory=TrackingFaults)
     max_delay_s: float = 0.5
@@ -105,6 +110,11 @@ class TrackingSettings:
                     unit="m (less than the insertion depth)", low_open=True, high_open=True)
         check_choice("motion_model", self.motion_model, MOTION_MODELS, src)
         check_choice("tracker_kind", self.tracker_kind, TRACKER_KINDS, src)
+        if self.tracker_kind == "ultrasound":
+            ratio = self.frame_rate_hz / self.ultrasound.scanner.probe.volume_rate_hz
+            if not abs(ratio - round(ratio)) < 1e-9:
+                raise ParameterError("volume_rate_hz", self.ultrasound.scanner.probe.volume_rate_hz,
+                                     f"a volume rate dividing the frame rate {self.frame_rate_hz:g} Hz", src)
 
     @property
     def frames(self) -> int:

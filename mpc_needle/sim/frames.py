@@ -33,12 +33,16 @@ class Frame:
         Reported needle points, m (world), tip first; may hold outliers, NaN/inf and false detections.
     arc_lengths_m : ndarray, shape (k,)
         Reported arc length from the base of each point, m.
+    covariances_m2 : ndarray, shape (k, 3, 3), or None
+        The tracker's covariance of each point, m² (an ultrasound detector's); None: the estimator's own
+        isotropic measurement noise.
     """
 
     capture_s: float
     arrival_s: float
     points_m: np.ndarray
     arc_lengths_m: np.ndarray
+    covariances_m2: np.ndarray | None = None
 
     def tip(self, length_m: float) -> np.ndarray | None:
         """The measured tip (m), or None if the frame does not hold a finite point at s = L (``length_m``)."""

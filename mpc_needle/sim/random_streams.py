@@ -34,6 +34,9 @@ STREAMS: dict[str, int] = {
     "odometry": 0x0D0,           # odometry noise on the reported base pose
     "target-camera": 0x7A6,      # the measured position of a target that moves with the tissue
     "obstacle-camera": 0x7A7,    # the measured centre of an obstacle in the tissue
+    "ultrasound-scene": 0x05C,   # ultrasound: the tissue's scatterers and the distractors
+    "ultrasound-noise": 0x05D,   # ultrasound: the receiver noise of every slice
+    "ultrasound-detect": 0x05E,  # ultrasound: the needle detector's RANSAC samples
 }
 
 

@@ -19,9 +19,9 @@ import numpy as np
 
 from ..errors import check_range
 
-#: The trackers of the simulations: these points with Gaussian noise, or rendered images
-#: (:mod:`mpc_needle.sim.image_pipeline`).
-TRACKER_KINDS = ("points", "images")
+#: The trackers of the simulations: these points with Gaussian noise, rendered images
+#: (:mod:`mpc_needle.sim.image_pipeline`), or simulated 3-D ultrasound volumes (:mod:`mpc_needle.sim.ultrasound_feed`).
+TRACKER_KINDS = ("points", "images", "ultrasound")
 
 
 @dataclass(frozen=True)

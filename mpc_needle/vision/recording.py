@@ -42,7 +42,7 @@ from .camera import StereoRig
 from .rig_file import load_rig
 
 __all__ = ["ImageRecording", "PointRecording", "RecordingWriter", "load_points", "load_recording",
-           "RECORDING_SCHEMA"]
+           "read_poses", "read_recording_meta", "RECORDING_SCHEMA"]
 
 FRAMES_HEADER = ["capture_s", "left", "right"]
 POSES_HEADER = ["t_s", "x_m", "y_m", "z_m", "qx", "qy", "qz", "qw"]
@@ -170,8 +170,9 @@ def _times(values: list[float], path: Path) -> np.ndarray:
     return t
 
 
-def _poses(root: Path, times: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``poses.csv``: (times, positions, rotation matrices), checked against the frames' ``times`` if given."""
+def read_poses(root: Path, times: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A recording's ``poses.csv``: (times, positions, rotation matrices), checked against the frames' ``times``
+    if given."""
     ppath = root / "poses.csv"
     poses = _rows(ppath, POSES_HEADER)
     if not poses:
@@ -195,8 +196,8 @@ def _poses(root: Path, times: np.ndarray | None) -> tuple[np.ndarray, np.ndarray
     return pt, vals[:, 1:4], Rotation.from_quat(q / norms[:, None]).as_matrix()
 
 
-def _meta(root: Path) -> tuple[dict, np.ndarray, np.ndarray]:
-    """``recording.toml``: (its keys, the surface point, the unit surface normal)."""
+def read_recording_meta(root: Path) -> tuple[dict, np.ndarray, np.ndarray]:
+    """A recording's ``recording.toml``: (its keys, the surface point, the unit surface normal)."""
     meta = load_toml(root / "recording.toml", RECORDING_SCHEMA)
     point = np.asarray(meta.get("surface_point_m", [0.0, 0.0, 0.0]), float)
     normal = np.asarray(meta.get("surface_normal", [0.0, 0.0, 1.0]), float)
@@ -217,7 +218,7 @@ def load_recording(root: str | Path) -> ImageRecording:
     root = Path(root)
     if not root.is_dir():
         raise ParameterError("recording", str(root), "an existing recording folder")
-    meta, point, normal = _meta(root)
+    meta, point, normal = read_recording_meta(root)
     rig, rms = load_rig(root / "calibration.yml")
     fpath = root / "frames.csv"
     frames = _rows(fpath, FRAMES_HEADER)
@@ -232,7 +233,7 @@ def load_recording(root: str | Path) -> ImageRecording:
                 raise ParameterError("image", name, "an existing image file", f"{fpath} row {i + 2}")
             _check_png(p, rig, f"{fpath} row {i + 2}")
             col.append(p)
-    _, positions, rotations = _poses(root, times)
+    _, positions, rotations = read_poses(root, times)
     return ImageRecording(root, rig, rms, times, tuple(left), tuple(right), positions, rotations,
                           meta["needle"], meta["tissue"], float(meta["frame_rate_hz"]), meta.get("notes", ""),
                           point, normal)
@@ -277,8 +278,8 @@ def load_points(path: str | Path, needle_length_m: float | None = None) -> Point
     """
     path = Path(path)
     root = path.parent
-    meta, _, _ = _meta(root)
-    times, positions, rotations = _poses(root, None)
+    meta, _, _ = read_recording_meta(root)
+    times, positions, rotations = read_poses(root, None)
     length = needle_length_m if needle_length_m is not None else load_needle(meta["needle"]).length_m
     rows = _rows(path, POINTS_HEADER)
     per_frame: list[list] = [[] for _ in times]
@@ -314,14 +315,15 @@ class RecordingWriter:
     ----------
     root : path
         The folder to create (it must not exist).
-    calibration_file : path
-        The calibration to copy (a FileStorage YAML file, copied byte for byte).
+    calibration_file : path or None
+        The calibration to copy (a FileStorage YAML file, copied byte for byte); None for a recording without
+        camera images (poses added by :meth:`add_pose`, other files written at :meth:`path`: ultrasound volumes).
     needle, tissue : str
     frame_rate_hz : float
     notes : str
     """
 
-    def __init__(self, root: str | Path, calibration_file: str | Path, *, needle: str, tissue: str,
+    def __init__(self, root: str | Path, calibration_file: str | Path | None, *, needle: str, tissue: str,
                  frame_rate_hz: float, notes: str = "") -> None:
         self.root = Path(root)
         if self.root.exists():
@@ -329,8 +331,11 @@ class RecordingWriter:
         self._tmp = self.root.with_name(self.root.name + ".partial")
         if self._tmp.exists():
             shutil.rmtree(self._tmp)
-        (self._tmp / "images").mkdir(parents=True)
-        shutil.copyfile(calibration_file, self._tmp / "calibration.yml")
+        self._tmp.mkdir(parents=True)
+        self._images = calibration_file is not None
+        if self._images:
+            (self._tmp / "images").mkdir()
+            shutil.copyfile(calibration_file, self._tmp / "calibration.yml")
         text = (f'needle = "{needle}"\ntissue = "{tissue}"\nframe_rate_hz = {float(frame_rate_hz)!r}\n'
                 f'notes = "{notes}"\n')
         (self._tmp / "recording.toml").write_text(text)
@@ -348,9 +353,22 @@ class RecordingWriter:
         self._frames.append([repr(float(t_s)), *names])
         self._poses.append([repr(float(t_s)), *(repr(float(x)) for x in position_m), *(repr(float(x)) for x in q)])
 
+    def add_pose(self, t_s: float, position_m: np.ndarray, rotation: np.ndarray) -> None:
+        """A base pose at time ``t_s`` (s) without images (a recording without cameras)."""
+        q = Rotation.from_matrix(rotation).as_quat()
+        self._poses.append([repr(float(t_s)), *(repr(float(x)) for x in position_m), *(repr(float(x)) for x in q)])
+
+    def path(self, relative: str) -> Path:
+        """Where to write another file of the recording (``relative`` to its folder; parents created)."""
+        out = self._tmp / relative
+        out.parent.mkdir(parents=True, exist_ok=True)
+        return out
+
     def close(self) -> Path:
         """Write the tables and move the folder into place; returns its path."""
-        for name, rows in (("frames.csv", self._frames), ("poses.csv", self._poses)):
+        tables = (("frames.csv", self._frames), ("poses.csv", self._poses)) if self._images else \
+            (("poses.csv", self._poses),)
+        for name, rows in tables:
             with (self._tmp / name).open("w", newline="") as fh:
                 csv.writer(fh).writerows(rows)
         self._tmp.rename(self.root)

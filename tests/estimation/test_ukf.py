@@ -278,3 +278,31 @@ def test_non_finite_state_is_recovered_not_raised(make_chiba):
     assert rep.repaired and np.all(np.isfinite(est.offset))
     assert any("non-finite state" in r for r in est.log.repairs)
     assert np.linalg.norm(est.offset) < 1e-3
+
+
+def test_per_point_covariances_weigh_the_update_as_the_filters_own_noise_does(make_chiba):
+    """A tracker's covariances (an ultrasound detector's): σ² I for every point gives the update of the filter's
+    own isotropic noise to rounding; a point made 100x less certain moves the estimate less; bad ones are
+    refused by field before the filter changes."""
+    offset = [1e-3, -5e-4, 0.0]
+    model, true_pts, arcs = _setup(make_chiba, offset)
+    rng = np.random.default_rng(4)
+    frames = [true_pts + rng.normal(0, SIGMA, true_pts.shape) for _ in range(5)]
+    a, b = TissueMotionEstimator(model), TissueMotionEstimator(model)
+    iso = np.tile(np.eye(3) * SIGMA ** 2, (len(arcs), 1, 1))
+    for f in frames:
+        a.step(f, arcs)
+        b.step(f, arcs, covariances_m2=iso)
+    # the same R, built as a block diagonal instead of a scaled identity: equal to the last bits
+    np.testing.assert_allclose(b.offset, a.offset, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-12, atol=1e-24)
+    c = TissueMotionEstimator(model)
+    c.step(frames[0], arcs, covariances_m2=iso * 1e4)
+    d = TissueMotionEstimator(model)
+    d.step(frames[0], arcs, covariances_m2=iso)
+    assert np.linalg.norm(c.offset) < np.linalg.norm(d.offset)  # from zero towards the offset: less far
+    x0 = c.offset
+    for bad in (iso[:-1], iso * np.nan, -iso):
+        with pytest.raises(ParameterError, match="covariances_m2"):
+            c.step(frames[1], arcs, covariances_m2=bad)
+    np.testing.assert_array_equal(c.offset, x0)
