@@ -290,8 +290,8 @@ def cmd_track(args: argparse.Namespace) -> int:
             else defaults.rates_hz
     if args.save_recording and (args.seeds != 1 or args.tracker not in ("images", "ultrasound")):
         raise ParameterError("--save-recording", args.save_recording, "one seed with --tracker images or ultrasound")
-    if args.animate and (args.tracker != "images" or not args.animate.lower().endswith(".gif")):
-        raise ParameterError("--animate", args.animate, "a .gif file name, with --tracker images")
+    if args.animate and (args.tracker not in ("images", "ultrasound") or not args.animate.lower().endswith(".gif")):
+        raise ParameterError("--animate", args.animate, "a .gif file name, with --tracker images or ultrasound")
     base = TrackingSettings(seed=args.seed, rates_hz=args.rates, motion_model=args.motion_model,
                             insertion_depth_m=args.depth,
                             phantom=_with_plant(PhantomSettings(motion=args.motion), args.plant),
@@ -307,7 +307,11 @@ def cmd_track(args: argparse.Namespace) -> int:
     summary = summarise(results)
     if args.out:
         written = save_tracking(results, args.out)
-    if args.animate:
+    if args.animate and args.tracker == "ultrasound":
+        from .plotting.ultrasound import animate_volumes
+
+        animate_volumes(results[0].stereo_frames, args.animate)
+    elif args.animate:
         from .plotting.images import animate_stereo_frames
 
         animate_stereo_frames(results[0].stereo_frames, args.animate)
@@ -379,14 +383,20 @@ def _compare_base(args: argparse.Namespace):
 
 
 def _suite(args: argparse.Namespace) -> tuple:
-    """The scenarios of ``compare --suite DIR`` (every ``*.toml`` there, by name), with the options given on the
-    command line (plant, tracker, motion model, robot) overriding the files."""
+    """The scenarios of ``compare --suite DIR`` (every ``*.toml`` there, by name; or the files a pattern such as
+    ``DIR/us-*.toml`` names), with the options given on the command line (plant, tracker, motion model, robot)
+    overriding the files."""
     from .experiments.scenario import load_scenario
 
     folder = Path(args.suite)
-    files = sorted(folder.glob("*.toml")) if folder.is_dir() else []
+    if folder.is_dir():
+        files = sorted(folder.glob("*.toml"))
+    else:
+        files = sorted(p for p in folder.parent.glob(folder.name) if p.suffix == ".toml") \
+            if folder.parent.is_dir() else []
     if not files:
-        raise ParameterError("--suite", args.suite, "a directory holding scenario files (*.toml)")
+        raise ParameterError("--suite", args.suite, "a directory holding scenario files (*.toml), or a pattern "
+                             "naming some (DIR/us-*.toml)")
     given = {"tracker_kind": args.tracker, "motion_model": args.motion_model, "robot": args.robot}
     out = []
     for f in files:
@@ -411,6 +421,8 @@ def target_settings(args: argparse.Namespace):
     # ``ideal``, only on request)
     plant = args.plant if args.plant is not None or args.scenario else "realistic"
     base = dataclasses.replace(base, phantom=_with_plant(base.phantom, plant))
+    if args.tracker == "ultrasound" and args.rate is None and not args.scenario:  # the probe's volume rate
+        given["rate_hz"] = base.ultrasound.scanner.probe.volume_rate_hz
     return dataclasses.replace(base, **{k: v for k, v in given.items() if v is not None})
 
 
@@ -543,6 +555,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     spec = load_sweep(args.spec)
     if args.plant is not None:
         spec = spec.with_plant(args.plant)
+    if args.tracker is not None:
+        spec = spec.with_tracker(args.tracker)
     if args.workers is not None and not 1 <= args.workers <= 256:
         raise ParameterError("--workers", args.workers, "1 <= N <= 256")
     if args.bench:
@@ -635,7 +649,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recording", metavar="DIR",
                    help="run the image tracker and the update cases on a recording folder instead of a simulation")
     p.add_argument("--animate", metavar="FILE.gif",
-                   help="with --tracker images: a GIF of the tracked images (every 15th frame)")
+                   help="with --tracker images: a GIF of the tracked images (every 15th frame); with --tracker "
+                        "ultrasound: of every volume's three slices")
     p.add_argument("--ultrasound", metavar="DIR",
                    help="detect the needle in a recorded sequence of tracked 3-D ultrasound volumes (DIR/volumes/*.mha "
                         "in the PLUS convention, with poses.csv and recording.toml) and run the update cases on it")
@@ -668,7 +683,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", metavar="NAMES",
                    help="inject tracking faults into the closed loop, as for track --faults [none]")
     p.add_argument("--tracker", choices=TRACKER_KINDS, help=target_help(
-        "tracker_kind", "points, or images: rendered stereo images tracked with OpenCV in the UKF's predicted "
+        "tracker_kind", "points; images: rendered stereo images tracked with OpenCV in the UKF's predicted "
+                        "region; ultrasound: simulated 3-D volumes at --rate (2 Hz), the needle detected in that "
                         "region"))
     _add_plant_arg(p, None, "the scenario's, or realistic as for compare")
     p.add_argument("--oracle", action="store_true",
@@ -710,7 +726,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="configurations with the UKF update on, off, or both [%(default)s]")
     p.add_argument("--suite", metavar="DIR",
                    help="run every scenario file (*.toml) of DIR instead of --motions, each with its own motion, "
-                        "plant, tracker and target (e.g. sims/scenarios)")
+                        "plant, tracker and target (e.g. sims/scenarios), or the files a quoted pattern names "
+                        "('sims/scenarios/us-*.toml')")
     p.add_argument("--floors", action="store_true",
                    help="also run the predictive controller as the oracle (target --oracle) per scenario and seed, "
                         "and judge each scenario by rule 2 against the larger of its oracle and perception floors")
@@ -718,8 +735,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"UKF process model [{td.motion_model}, or the scenario's]")
     p.add_argument("--robot", default=None, help=f"robot parameter file [{td.robot}, or the scenario's]")
     p.add_argument("--tracker", choices=TRACKER_KINDS, default=None,
-                   help=f"points, or images (rendered stereo images tracked with OpenCV) [{td.tracker_kind}, or the "
-                        "scenario's]")
+                   help=f"points, images (rendered stereo images tracked with OpenCV) or ultrasound (3-D volumes; "
+                        f"its scenarios run at their own rate) [{td.tracker_kind}, or the scenario's]")
     _add_plant_arg(p, None, "realistic, or the scenario's")
     p.add_argument("--out", metavar="DIR", default="compare-results",
                    help="write compare.md, compare.json, Fig. 5 per motion or scenario and a summary figure per "
@@ -735,6 +752,9 @@ def build_parser() -> argparse.ArgumentParser:
     eng.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask scheduler (tcp://host:port)")
     eng.add_argument("--dask-local", type=int, metavar="N", help="start a Dask LocalCluster of N workers")
     _add_plant_arg(p, None, "the file's plant grid or [plant] table, or ideal")
+    p.add_argument("--tracker", choices=TRACKER_KINDS, default=None,
+                   help="every trial's tracker: points, images or ultrasound (its volume rate the trial's rate_hz) "
+                        "[the file's]")
     p.add_argument("--out", metavar="DIR", help="results directory [sweep-<name>]")
     p.add_argument("--resume", action="store_true", help="continue a sweep, skipping finished trials")
     p.add_argument("--series", action="store_true", help="also save each trial's time series (.npz)")

@@ -48,7 +48,8 @@ class ComparisonSettings:
     motions, controllers : tuple of str
     ukf : tuple of bool
     rates_hz : tuple of float
-        Imaging rates, Hz (a scenario with ``tracker_kind = "ultrasound"`` runs at its own ``rate_hz`` only).
+        Imaging rates, Hz (under ``tracker_kind = "ultrasound"`` the volume rate only: a scenario's own
+        ``rate_hz``, else the probe's ``volume_rate_hz``).
     workers : int
         Processes of the local pool (1 runs in this process).
     base : TargetingSettings
@@ -100,8 +101,13 @@ class ComparisonSettings:
         """Every trial's settings, in a fixed order."""
         bases = self.suite or tuple(replace(self.base, motion=m) for m in self.motions)
         seeds = range(self.first_seed, self.first_seed + self.seeds)
-        # an ultrasound scenario runs at its own volume rate only (a probe does not sweep volumes at 30 Hz)
-        rates = lambda b: (b.rate_hz,) if b.tracker_kind == "ultrasound" else self.rates_hz  # noqa: E731
+        # under ultrasound one rate only, the volume rate (a probe does not sweep volumes at 30 Hz): a scenario's
+        # own, else the probe's
+        def rates(b: TargetingSettings) -> tuple[float, ...]:
+            if b.tracker_kind != "ultrasound":
+                return self.rates_hz
+            return (b.rate_hz if self.suite else b.ultrasound.scanner.probe.volume_rate_hz,)
+
         out = [replace(b, controller=c, ukf=u, rate_hz=r, seed=sd)
                for b in bases for c, u, r, sd in itertools.product(self.controllers, self.ukf, rates(b), seeds)]
         if self.floors:  # the oracle senses nothing: one configuration per scenario, at the first rate

@@ -37,13 +37,14 @@ import itertools
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from ..errors import ParameterError
+from ..errors import ParameterError, check_choice
 from ..io.archive import content_id
 from ..io.schema import Field, Table, load_toml, toml_file
 from ..model.params import load_tissue
 from ..model.robot_params import load_robot
 from ..sim.phantom import PHANTOM_FIELDS, PhantomSettings
 from ..sim.plant_settings import PLANT_FIELDS, PLANT_NAMES, plant_from_table, plant_preset
+from ..sim.tracker import TRACKER_KINDS
 from .targeting_settings import TARGETING_FIELDS, TargetingSettings
 
 #: Grid keys and how each sets a trial (all lists in the file).
@@ -133,6 +134,14 @@ class SweepSpec:
         plant_preset(name)
         grid = tuple((k, v) for k, v in self.grid if k != "plant") + (("plant", (name,)),)
         return replace(self, grid=grid, plant=())
+
+    def with_tracker(self, kind: str) -> "SweepSpec":
+        """This sweep with every trial's ``tracker_kind`` set to ``kind`` (a ``tracker_kind`` grid and its
+        ``[fixed]`` value are replaced)."""
+        check_choice("tracker_kind", kind, TRACKER_KINDS, self.source)
+        grid = tuple((k, v) for k, v in self.grid if k != "tracker_kind")
+        fixed = tuple((k, v) for k, v in self.fixed if k != "tracker_kind") + (("tracker_kind", kind),)
+        return replace(self, grid=grid, fixed=fixed)
 
     def trials(self) -> list[Trial]:
         """Every trial in a fixed order (grid in file order, then seed)."""

@@ -131,7 +131,9 @@ def record(settings: TrackingSettings, plant_functions: ModelFunctions | None = 
                                      notes=f"simulated: seed {s.seed}, motion {s.phantom.motion}")
     if s.tracker_kind == "ultrasound":
         middle = int(K / fps * s.ultrasound.scanner.probe.volume_rate_hz) // 2  # the volume kept for its figure
-        pipeline = feed = UltrasoundFeed(replace(s.ultrasound, keep_volume=middle), s.seed, period_s=1.0 / fps,
+        every = 1 if keep_frames_every else 0  # an animation: every volume (2 Hz)
+        pipeline = feed = UltrasoundFeed(replace(s.ultrasound, keep_volume=middle, keep_every=every), s.seed,
+                                         period_s=1.0 / fps,
                                          needle_length_m=L,
                                          needle_diameter_m=plant.true_needle.outer_diameter_m, insertion_axis=d,
                                          surface_point_m=plant.model.surface_point,
@@ -329,7 +331,8 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
     save_recording : path, optional
         Write the run as a recording folder (``tracker_kind = "images"`` or ``"ultrasound"``), see :func:`record`.
     keep_frames_every : int
-        With images, keep every n-th tracked stereo frame in ``stereo_frames`` (for an animation; 0: none).
+        With images, keep every n-th tracked stereo frame in ``stereo_frames`` (for an animation; 0: none); with
+        ultrasound, any n keeps every volume there (UltrasoundFrame).
 
     Returns
     -------
@@ -365,6 +368,6 @@ def run_tracking(settings: TrackingSettings | None = None, cases=(1, 2, 3, 4, 5)
         return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0)
     if isinstance(pipeline, UltrasoundFeed):
         return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0, pipeline.summary(),
-                              ultrasound_frame=pipeline.kept)
+                              ultrasound_frame=pipeline.kept, stereo_frames=tuple(pipeline.kept_frames))
     return TrackingResult(s, draw, rec, runs, time.perf_counter() - t0, pipeline.summary(), pipeline.kept,
                           tuple(pipeline.kept_frames))

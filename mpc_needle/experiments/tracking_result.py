@@ -158,8 +158,9 @@ class TrackingResult:
         The image tracker's statistics against the plant's truth (``tracker_kind = "images"``), else {}.
     stereo_frame : StereoFrame or None
         One frame of the image tracker (the middle one), kept for its figure; not saved with the arrays.
-    stereo_frames : tuple of StereoFrame
-        Frames kept for an animation (``run_tracking(keep_frames_every=n)``); not saved with the arrays.
+    stereo_frames : tuple of StereoFrame (or of UltrasoundFrame)
+        Frames kept for an animation (``run_tracking(keep_frames_every=n)``; under ultrasound, every volume);
+        not saved with the arrays.
     ultrasound_frame : UltrasoundFrame or None
         The middle volume of an ultrasound run with its detection, kept for its figure; not saved with the arrays.
 

@@ -12,7 +12,7 @@ from matplotlib.figure import Figure
 from ..sim.ultrasound_feed import UltrasoundFrame
 from .axes import figure_axes
 
-__all__ = ["plot_volume"]
+__all__ = ["animate_volumes", "plot_volume"]
 
 #: The three slices: (title, the array axis held fixed, the volume's (depth, lateral, elevation) axes as (x, y))
 _VIEWS = (("along the beam and the needle (elevation fixed)", 0, (1, 0)),
@@ -66,5 +66,24 @@ def plot_volume(frame: UltrasoundFrame, ax: Sequence[Axes] | None = None) -> Fig
         a.set_ylabel(f"{_NAMES[ya]} (mm)")
         a.set_title(f"volume {frame.index}: {title}", fontsize=9)
     axes[0].legend(loc="upper right", fontsize=7)
-    fig.tight_layout()
     return fig
+
+
+def animate_volumes(frames: Sequence[UltrasoundFrame], path: str, fps: int = 2) -> str:
+    """Save a GIF of tracked volumes, each drawn as :func:`plot_volume` (Pillow writer, one frame per volume at
+    the probe's 2 Hz by default); returns the path."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    if not frames:
+        raise ValueError("no volumes to animate")
+    fig = Figure(figsize=(12.0, 9.0), layout="constrained")
+    axes = list(fig.subplots(3, 1))
+
+    def draw(i: int):
+        for a in axes:
+            a.clear()
+        plot_volume(frames[i], ax=axes)
+        return []
+
+    FuncAnimation(fig, draw, frames=len(frames), blit=False).save(path, writer=PillowWriter(fps=fps))
+    return path

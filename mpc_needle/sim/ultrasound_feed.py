@@ -50,16 +50,20 @@ class UltrasoundTracking:
         Every n-th volume is also searched whole, the baseline (0: never; its result is never sent).
     keep_volume : int or None
         Keep this volume (index) with its detections, to be drawn.
+    keep_every : int
+        Also keep every n-th volume in :attr:`UltrasoundFeed.kept_frames` (0: none), for an animation.
     """
 
     scanner: UltrasoundSettings = field(default_factory=UltrasoundSettings)
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
     full_volume_every: int = 1
     keep_volume: int | None = None
+    keep_every: int = 0
 
     def __post_init__(self) -> None:
         src = "ultrasound tracking"
         check_range("full_volume_every", self.full_volume_every, 0, 100000, src, integer=True)
+        check_range("keep_every", self.keep_every, 0, 100000, src, integer=True)
         if self.keep_volume is not None:
             check_range("keep_volume", self.keep_volume, 0, 10 ** 9, src, integer=True)
 
@@ -96,13 +100,13 @@ def _stats(errors: list[float], found: list[bool]) -> dict:
     those volumes, and the share of gross failures among all (> 3 mm off, or not found); None if not measured."""
     if not found:
         return {"tip_error_median_mm": None, "tip_error_p95_mm": None, "gross_failure_rate": None, "found_rate": None,
-                "volumes": 0}
+                "volumes": 0, "tip_errors_mm": []}
     e = np.array(errors, float)
     hit = np.array(found, bool)
     return {"tip_error_median_mm": float(1e3 * np.median(e[hit])) if hit.any() else None,
             "tip_error_p95_mm": float(1e3 * np.percentile(e[hit], 95)) if hit.any() else None,
             "gross_failure_rate": float(np.mean(~hit | (e > GROSS_FAILURE_M))), "found_rate": float(hit.mean()),
-            "volumes": int(len(e))}
+            "volumes": int(len(e)), "tip_errors_mm": [round(1e3 * x, 4) if f else None for x, f in zip(e, hit)]}
 
 
 class UltrasoundFeed:
@@ -150,6 +154,7 @@ class UltrasoundFeed:
         self._ms_full: list[float] = []
         self._searched: list[float] = []
         self.kept: UltrasoundFrame | None = None
+        self.kept_frames: list[UltrasoundFrame] = []
         self.completed: list[Volume] = []  # the volumes the last step completed (to be saved, e.g.)
         self.volume_ms: list[float] = []  # simulation time per volume, ms
         self._sweep_s = 0.0
@@ -166,7 +171,7 @@ class UltrasoundFeed:
         key = int(round(t_s * 1e6))
         self._tips[key] = np.asarray(phantom.model.state.tip, float).copy()
         self._inserted[key] = float(phantom.model.state.inserted_length_m)
-        if self.settings.keep_volume is not None:
+        if self.settings.keep_volume is not None or self.settings.keep_every:
             L = self.length_m
             inserted = float(phantom.model.state.inserted_length_m)
             self._needles[key] = phantom.model.points(np.linspace(L - inserted, L, 40))
@@ -214,11 +219,16 @@ class UltrasoundFeed:
                 self._err_full.append(float(np.linalg.norm(full.tip_m - truth)) if full.found else np.inf)
                 self._found_full.append(full.found)
                 self._ms_full.append(full.ms)
-        if s.keep_volume is not None and self._count == s.keep_volume:
-            self.kept = UltrasoundFrame(self._count, vol, det, None if prediction is None else prediction[0],
-                                        None if tube is None else tube.centre_m,
-                                        None if tube is None else tube.radius_m,
-                                        self._needles.get(key, np.zeros((0, 3))))
+        keep = s.keep_volume is not None and self._count == s.keep_volume
+        every = s.keep_every and self._count % s.keep_every == 0
+        if keep or every:
+            frame = UltrasoundFrame(self._count, vol, det, None if prediction is None else prediction[0],
+                                    None if tube is None else tube.centre_m, None if tube is None else tube.radius_m,
+                                    self._needles.get(key, np.zeros((0, 3))))
+            if keep:
+                self.kept = frame
+            if every:
+                self.kept_frames.append(frame)
         self._count += 1
         return Frame(vol.capture_s, vol.arrival_s, det.points_m, det.arc_lengths_m, det.covariances_m2)
 
@@ -226,7 +236,9 @@ class UltrasoundFeed:
         """The ``"ultrasound"`` object of ``track --json``: with the predicted region, the tip errors of the volumes
         where a needle was found (median, 95th percentile, mm), the share found, and the share of gross failures
         (> 3 mm off, or not found) among all; the same with the suffix ``_full`` for the whole-volume baseline;
-        the times to detect (median, ms), the searched share of the volume, the volumes counted, the detections
+        every volume's tip error (mm, null where nothing was found: ``tip_errors_mm`` and ``tip_errors_mm_full``,
+        to pool over runs); the times to detect (median, ms), the searched share of the volume, the volumes
+        counted, the detections
         not sent because their tip was inconsistent with the prediction (``gated``; they count as not found) and
         the simulation's time per volume (ms).  Volumes captured before the run, or before 1 cm of the needle was
         in the tissue, are not counted."""
@@ -236,11 +248,11 @@ class UltrasoundFeed:
         return {"kind": "ultrasound",
                 "tip_error_median_mm": reg["tip_error_median_mm"], "tip_error_p95_mm": reg["tip_error_p95_mm"],
                 "gross_failure_rate": reg["gross_failure_rate"], "found_rate": reg["found_rate"],
-                "volumes": reg["volumes"], "gated": int(self.tracker_.gated),
+                "volumes": reg["volumes"], "gated": int(self.tracker_.gated), "tip_errors_mm": reg["tip_errors_mm"],
                 "tip_error_median_mm_full": full["tip_error_median_mm"],
                 "tip_error_p95_mm_full": full["tip_error_p95_mm"],
                 "gross_failure_rate_full": full["gross_failure_rate"], "found_rate_full": full["found_rate"],
-                "volumes_full": full["volumes"],
+                "volumes_full": full["volumes"], "tip_errors_mm_full": full["tip_errors_mm"],
                 "detect_ms": med(self._ms), "detect_full_ms": med(self._ms_full),
                 "searched_fraction": med(self._searched), "volume_ms": med(self.volume_ms),
                 "volume_rate_hz": float(self.settings.scanner.probe.volume_rate_hz),

@@ -130,8 +130,14 @@ class VolumeTracker:
     def inside_m(self, mean_points_m: np.ndarray) -> float:
         """Length of the predicted needle ``mean_points_m`` (m, 3) below the tissue surface, m."""
         p, n = self.surface
-        seg = np.linalg.norm(np.diff(mean_points_m, axis=0), axis=1)
-        return float(np.sum(seg[(mean_points_m[1:] - p) @ n > 0.0]))
+        pts = np.asarray(mean_points_m, float)
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        d = (pts - p) @ n  # depth below the surface
+        a, b = d[:-1], d[1:]
+        # the share of each segment below the surface (a crossing one: up to the crossing)
+        share = np.where((a > 0) & (b > 0), 1.0, np.where((a > 0) ^ (b > 0),
+                                                           np.maximum(a, b) / np.maximum(np.abs(a - b), 1e-15), 0.0))
+        return float(np.sum(seg * share))
 
     def track(self, volume: Volume, prediction: tuple[np.ndarray, np.ndarray] | None) -> TrackStep:
         """Detect the needle in ``volume`` around ``prediction`` (the predicted needle points, base side to tip,

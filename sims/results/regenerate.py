@@ -30,6 +30,8 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
+
 from mpc_needle.experiments.comparison import ComparisonResult, suite_summary
 from mpc_needle.io.provenance import git_revision, provenance
 
@@ -37,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[2]
 SPEC = Path(__file__).with_name("results.toml")
 DOCS_RESULTS = ROOT / "docs" / "results"
 README = ROOT / "README.md"
-KINDS = ("table2", "comparison", "bench", "sweep", "figures")
+KINDS = ("table2", "comparison", "bench", "sweep", "figures", "ultrasound")
 KEYS = {"name", "title", "kind", "seeds", "command", "quick", "quick_seeds", "figures"}
 #: A README block that holds ``docs/results/<name>.md``: its content is rewritten by :func:`update_readme`.
 BLOCK = re.compile(r"(<!-- BEGIN results/(?P<name>[a-z0-9-]+)\.md -->\n)(?P<body>.*?)"
@@ -127,7 +129,35 @@ def _figures(out: Path, stdout: str) -> tuple[str, str | None, dict]:
     return "", None, {}
 
 
-FORMATTERS = {"table2": _table2, "comparison": _comparison, "bench": _bench, "sweep": _sweep, "figures": _figures}
+def _ultrasound(out: Path, stdout: str) -> tuple[str, str | None, dict]:
+    """Ultrasound tracking runs (one ``track`` output folder per motion): the tip errors pooled over every volume
+    of every seed, with the predicted region and in the whole volume, against the targets of issue 30."""
+    rows = ["| motion | search | volumes | tip error median (mm) | p95 (mm) | gross failures (> 3 mm or none) "
+            "| detection (ms, median of the seeds' medians) |", "|---|---|---|---|---|---|---|"]
+    data = {}
+    for doc in sorted(out.rglob("track.json")):
+        summary = json.loads(doc.read_text())["summary"]
+        runs = summary["ultrasound"].get("per_seed", [summary["ultrasound"]])
+        motion = summary["motion"]
+        for suffix, label in (("", "predicted region"), ("_full", "whole volume")):
+            errs = [e for r in runs for e in r["tip_errors_mm" + suffix]]
+            found = np.array([e for e in errs if e is not None], float)
+            gross = sum(e is None or e > 3.0 for e in errs) / len(errs) if errs else float("nan")
+            ms = np.median([r["detect" + suffix + "_ms"] for r in runs])
+            med, p95 = (np.median(found), np.percentile(found, 95)) if len(found) else (float("nan"),) * 2
+            rows.append(f"| {motion} | {label} | {len(errs)} | {med:.3f} | {p95:.3f} | {100 * gross:.1f} % "
+                        f"| {ms:.1f} |")
+            data[f"{motion}{suffix}"] = {"volumes": len(errs), "median_mm": float(med), "p95_mm": float(p95),
+                                         "gross_failure_rate": gross, "detect_ms": float(ms)}
+    note = ("\n\nTip errors of the volumes where a needle was found, against the plant's tip at the volume's "
+            "capture (the middle of its sweep); a gross failure is a tip more than 3 mm off or no needle found.  "
+            "Targets (issue 30): with the region a median <= 0.5 mm and a p95 <= 1.5 mm, gross failures <= 1 % "
+            "and 5x fewer than in the whole volume, where >= 2 % fail; detection <= 20 ms.")
+    return "\n".join(rows) + note, None, {"ultrasound": data}
+
+
+FORMATTERS = {"table2": _table2, "comparison": _comparison, "bench": _bench, "sweep": _sweep, "figures": _figures,
+              "ultrasound": _ultrasound}
 
 
 def regenerate(result: dict, dest: Path, quick: bool = False, reuse: Path | None = None) -> list[Path]:
@@ -148,10 +178,12 @@ def regenerate(result: dict, dest: Path, quick: bool = False, reuse: Path | None
         if reuse is None:
             out = Path(tmp) / "out"
             out.mkdir()
-            proc = subprocess.run(_argv(command, out), cwd=ROOT, capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise RuntimeError(f"{name}: {command!r} exited with {proc.returncode}:\n{proc.stderr[-3000:]}")
-            stdout, kept = proc.stdout, None
+            stdout, kept = "", None
+            for part in command.split(" && "):  # commands run one after the other, each into {out}
+                proc = subprocess.run(_argv(part, out), cwd=ROOT, capture_output=True, text=True)
+                if proc.returncode != 0:
+                    raise RuntimeError(f"{name}: {part!r} exited with {proc.returncode}:\n{proc.stderr[-3000:]}")
+                stdout += proc.stdout
         else:
             out, stdout = reuse, ""
             newest = max(p.stat().st_mtime for p in reuse.rglob("*") if p.is_file())

@@ -93,3 +93,28 @@ def test_the_volume_figure_draws_three_slices(run_and_recording):
     assert plot_volume(res.ultrasound_frame, ax=axes) is fig
     assert all(a.images for a in axes)
     plt.close(fig)
+
+
+def test_track_animates_the_volumes(tmp_path, tracking_functions):
+    from PIL import Image
+
+    gif = tmp_path / "us.gif"
+    assert main(["track", "--tracker", "ultrasound", "--depth", "0.02", "--animate", str(gif), "--quiet"]) == 0
+    with Image.open(gif) as im:
+        assert im.n_frames >= 5  # one per volume of the 4 s insertion at 2 Hz
+
+
+def test_the_suite_takes_a_pattern_and_a_sweep_a_tracker():
+    import argparse
+    from pathlib import Path
+
+    from mpc_needle.cli import _suite
+    from mpc_needle.experiments.sweep_spec import load_sweep
+
+    root = Path(__file__).resolve().parents[2]
+    args = argparse.Namespace(suite=str(root / "sims/scenarios/us-*.toml"), tracker=None, motion_model=None,
+                              robot=None, plant=None)
+    assert sorted(s.scenario for s in _suite(args)) == ["us-free-breathing", "us-paper-targeting"]
+    assert all(s.tracker_kind == "ultrasound" and s.rate_hz == 2.0 for s in _suite(args))
+    spec = load_sweep(root / "sims/sweep-smoke.toml").with_tracker("ultrasound")
+    assert {t.settings.tracker_kind for t in spec.trials()} == {"ultrasound"}

@@ -72,6 +72,9 @@ def test_the_tracker_waits_for_the_needle_and_gates_a_tip_the_prediction_rules_o
     vol = probe(distractors=DistractorSettings(vessels=0, interfaces=0, lines=0)).volume_at(0.0, needle)
     tracker = VolumeTracker(TrackerSettings(), L, [0, 0, 1], *SURFACE, np.random.default_rng(0))
     short = StraightNeedle([0.0, 0.0, 0.005], inserted_m=0.005)
+    # the predicted needle's length below the surface, to the crossing (its points are 2 mm apart, from 1 cm
+    # above the surface)
+    assert tracker.inside_m(_prediction(short, shift=(0, 0, 0))[0]) == pytest.approx(0.005, abs=1e-12)
     step = tracker.track(vol, _prediction(short))  # the model has 5 mm in the tissue: not searched yet
     assert not step.searched and not step.detection.found
     step = tracker.track(vol, _prediction(needle))
