@@ -28,6 +28,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,6 +39,10 @@ from .model.needle_model import NeedleModel
 from .model.params import KT_MAX, Discretisation, TissueParams, available, load_needle, load_tissue
 from .sim.motion_profiles import PROFILES
 from .sim.tracker import TRACKER_KINDS
+
+if TYPE_CHECKING:  # the settings classes are imported when the parser is built
+    from .experiments.targeting_settings import TargetingSettings
+    from .experiments.tracking_settings import TrackingSettings
 
 DEFAULT_NEEDLE = "chiba-22g"
 DEFAULT_TISSUE = "gelatin-phantom"
@@ -503,9 +508,11 @@ def cmd_soak(args: argparse.Namespace) -> int:
     from .sim.faults import faults_from_names
 
     faults = faults_from_names(args.faults)
-    # explicit options win, then --faults dropouts, then 5 s every 60 s
-    every = args.dropout_every if args.dropout_every is not None else (faults.dropout_every_s or 60.0)
-    length = args.dropout if args.dropout is not None else (faults.dropout_s or 5.0)
+    # explicit options win, then --faults dropouts, then SoakSettings' (5 s every 60 s)
+    default = SoakSettings().faults
+    every = args.dropout_every if args.dropout_every is not None else \
+        (faults.dropout_every_s or default.dropout_every_s)
+    length = args.dropout if args.dropout is not None else (faults.dropout_s or default.dropout_s)
     faults = dataclasses.replace(faults, dropout_every_s=every, dropout_s=length)
     settings = SoakSettings(duration_s=args.duration, seed=args.seed, motion_model=args.motion_model, faults=faults)
     settings = dataclasses.replace(settings, phantom=_with_plant(settings.phantom, args.plant))
@@ -592,22 +599,8 @@ def _setting_help(settings, fields, name: str, text: str | None = None) -> str:
     return f"{text or field.doc}{', ' + field.unit if field.unit else ''} [{shown}]"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .experiments.targeting_settings import CONTROLLERS, TARGETING_FIELDS, TargetingSettings
-    from .experiments.tracking_settings import TrackingSettings
-
-    td, ts = TargetingSettings(), TrackingSettings()
-
-    def target_help(name: str, text: str | None = None) -> str:
-        return _setting_help(td, TARGETING_FIELDS, name, text)
-
-    parser = argparse.ArgumentParser(prog="mpc-needle", description="Flexible needle in moving soft tissue: "
-                                     "shape prediction, tissue-motion estimation and steering (SI units).")
-    version = sys.modules[__package__].__version__  # the package's, which imports this module
-    parser.add_argument("--version", action="version", version=f"%(prog)s {version}",
-                        help="print the version (CHANGELOG.md says what it changed) and exit")
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_shape_command(sub: argparse._SubParsersAction) -> None:
+    """The ``shape`` command's options."""
     p = sub.add_parser("shape", help="predict the needle shape for a scripted base motion")
     _add_model_args(p)
     p.add_argument("--steps", default=SCENARIOS[2],
@@ -617,17 +610,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_shape)
 
+
+def _add_codegen_command(sub: argparse._SubParsersAction) -> None:
+    """The ``codegen`` command's options."""
     p = sub.add_parser("codegen", help="generate and compile the model functions into the cache")
     p.add_argument("--needle", action="append", help="needle(s) to build for [all shipped needles]")
     _add_discretisation_args(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_codegen)
 
+
+def _add_bench_command(sub: argparse._SubParsersAction) -> None:
+    """The ``bench`` command's options."""
     p = sub.add_parser("bench", help="benchmark the model (medians)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     p.set_defaults(func=cmd_bench)
 
+
+def _add_track_command(sub: argparse._SubParsersAction, ts: TrackingSettings) -> None:
+    """The ``track`` command's options."""
     p = sub.add_parser("track", help="tissue-motion tracking experiment (paper Section III-B, Table II)")
     p.add_argument("--motion", choices=PROFILES, default=ts.phantom.motion, help="phantom motion [%(default)s]")
     p.add_argument("--seed", type=int, default=ts.seed, help="seed of the phantom and the camera noise [%(default)s]")
@@ -667,6 +669,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_track)
 
+
+def _add_target_command(sub: argparse._SubParsersAction, td: TargetingSettings) -> None:
+    """The ``target`` command's options (their defaults and ranges from ``TARGETING_FIELDS``)."""
+    from .experiments.targeting_settings import CONTROLLERS, TARGETING_FIELDS
+
+    def target_help(name: str, text: str | None = None) -> str:
+        return _setting_help(td, TARGETING_FIELDS, name, text)
+
     p = sub.add_parser("target", help="closed-loop targeting run (paper Section III-C, and MPC)",
                        description="Options given override the --scenario file; the others take its values "
                                    "(or the defaults in brackets).")
@@ -695,14 +705,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_target)
 
+
+def _add_soak_command(sub: argparse._SubParsersAction) -> None:
+    """The ``soak`` command's options (their defaults from ``SoakSettings``)."""
+    from .experiments.soak_settings import SoakSettings
+
+    sd = SoakSettings()
     p = sub.add_parser("soak", help="hours of tracking in breathing tissue with periodic dropouts (reliability)")
-    p.add_argument("--duration", type=_finite_float("--duration"), default=3600.0,
+    p.add_argument("--duration", type=_finite_float("--duration"), default=sd.duration_s,
                    help="simulated time, s [%(default)s]")
-    p.add_argument("--seed", type=int, default=0, help="seed [%(default)s]")
-    p.add_argument("--motion-model", choices=MOTION_MODELS, default="periodic", help="UKF process model [%(default)s]")
+    p.add_argument("--seed", type=int, default=sd.seed, help="seed [%(default)s]")
+    p.add_argument("--motion-model", choices=MOTION_MODELS, default=sd.motion_model,
+                   help="UKF process model [%(default)s]")
     p.add_argument("--dropout-every", type=_finite_float("--dropout-every"),
-                   help="a tracking dropout starts every this many s [60]")
-    p.add_argument("--dropout", type=_finite_float("--dropout"), help="dropout length, s [5]")
+                   help=f"a tracking dropout starts every this many s [{sd.faults.dropout_every_s:g}]")
+    p.add_argument("--dropout", type=_finite_float("--dropout"), help=f"dropout length, s [{sd.faults.dropout_s:g}]")
     p.add_argument("--faults", default="none", metavar="NAMES",
                    help="further faults, as for track --faults [%(default)s]")
     _add_plant_arg(p, "ideal")
@@ -711,17 +728,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_soak)
 
+
+def _add_report_command(sub: argparse._SubParsersAction) -> None:
+    """The ``report`` command's options."""
     p = sub.add_parser("report", help="Markdown report with tables and figures from saved results")
     p.add_argument("dir", help="a directory written by track, target, compare or sweep (--out)")
     p.set_defaults(func=cmd_report)
 
+
+def _add_compare_command(sub: argparse._SubParsersAction, td: TargetingSettings) -> None:
+    """The ``compare`` command's options (their defaults from ``ComparisonSettings``)."""
+    from .experiments.comparison_settings import ComparisonSettings
+
+    cd = ComparisonSettings()
     p = sub.add_parser("compare", help="reactive vs predictive, UKF on/off, 30/1 Hz, per motion (the main job)")
-    p.add_argument("--seeds", type=int, default=2, help="seeds per configuration [%(default)s]")
-    p.add_argument("--first-seed", type=int, default=0,
+    p.add_argument("--seeds", type=int, default=cd.seeds, help="seeds per configuration [%(default)s]")
+    p.add_argument("--first-seed", type=int, default=cd.first_seed,
                    help="the first seed (seeds first .. first + seeds - 1) [%(default)s]")
-    p.add_argument("--motions", default=",".join(PROFILES), help="motion profiles [%(default)s]")
-    p.add_argument("--rates", default="30,1", help="imaging rates, Hz [%(default)s]")
-    p.add_argument("--workers", type=int, default=2, help="processes [%(default)s]")
+    p.add_argument("--motions", default=",".join(cd.motions), help="motion profiles [%(default)s]")
+    p.add_argument("--rates", default=",".join(f"{r:g}" for r in cd.rates_hz), help="imaging rates, Hz [%(default)s]")
+    p.add_argument("--workers", type=int, default=cd.workers, help="processes [%(default)s]")
     p.add_argument("--ukf", choices=("both", "on", "off"), default="both",
                    help="configurations with the UKF update on, off, or both [%(default)s]")
     p.add_argument("--suite", metavar="DIR",
@@ -745,6 +771,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
 
+
+def _add_sweep_command(sub: argparse._SubParsersAction) -> None:
+    """The ``sweep`` command's options."""
     p = sub.add_parser("sweep", help="a grid of seeded targeting trials from a TOML file")
     p.add_argument("spec", help="sweep file (see sims/sweep-smoke.toml)")
     p.add_argument("--workers", type=int, help="local process pool size [CPU count]")
@@ -764,6 +793,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_sweep)
 
+
+def _add_fit_kt_command(sub: argparse._SubParsersAction) -> None:
+    """The ``fit-kt`` command's options."""
     p = sub.add_parser("fit-kt", help="fit K_T to a measured tip deflection curve")
     _add_model_args(p)
     p.add_argument("--steps", default=SCENARIOS[1], help="base motion of the insertion [%(default)s]")
@@ -776,6 +808,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_fit_kt)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``mpc-needle`` parser: one sub-command per ``_add_<name>_command``."""
+    from .experiments.targeting_settings import TargetingSettings
+    from .experiments.tracking_settings import TrackingSettings
+
+    td, ts = TargetingSettings(), TrackingSettings()
+    parser = argparse.ArgumentParser(prog="mpc-needle", description="Flexible needle in moving soft tissue: "
+                                     "shape prediction, tissue-motion estimation and steering (SI units).")
+    version = sys.modules[__package__].__version__  # the package's, which imports this module
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version}",
+                        help="print the version (CHANGELOG.md says what it changed) and exit")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_shape_command(sub)
+    _add_codegen_command(sub)
+    _add_bench_command(sub)
+    _add_track_command(sub, ts)
+    _add_target_command(sub, td)
+    _add_soak_command(sub)
+    _add_report_command(sub)
+    _add_compare_command(sub, td)
+    _add_sweep_command(sub)
+    _add_fit_kt_command(sub)
     for command in sub.choices.values():  # option name -> its flag, for reporting library errors
         command.set_defaults(command_options={flag.lstrip("-"): flag for flag in _option_flags(command)})
     parser.subcommands = dict(sub.choices)  # name -> its parser

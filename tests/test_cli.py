@@ -151,3 +151,21 @@ def test_version_is_the_installed_distributions_and_the_changelogs_latest(capsys
     assert version("mpc-needle") == mpc_needle.__version__
     changelog = (Path(__file__).resolve().parents[1] / "CHANGELOG.md").read_text()
     assert re.search(r"^## \[?(\d+\.\d+\.\d+)", changelog, re.M)[1] == mpc_needle.__version__
+
+
+def test_compare_and_soak_defaults_are_their_settings_defaults():
+    """The help's defaults are read from the settings classes, not retyped."""
+    from mpc_needle.cli import build_parser
+    from mpc_needle.experiments.comparison_settings import ComparisonSettings
+    from mpc_needle.experiments.soak_settings import SoakSettings
+
+    sub = build_parser().subcommands
+    cd, sd = ComparisonSettings(), SoakSettings()
+    compare = sub["compare"]
+    assert (compare.get_default("seeds"), compare.get_default("first_seed"), compare.get_default("workers")) == \
+        (cd.seeds, cd.first_seed, cd.workers)
+    assert tuple(float(r) for r in compare.get_default("rates").split(",")) == cd.rates_hz
+    assert tuple(compare.get_default("motions").split(",")) == cd.motions
+    soak = sub["soak"]
+    assert (soak.get_default("duration"), soak.get_default("motion_model")) == (sd.duration_s, sd.motion_model)
+    assert f"[{sd.faults.dropout_every_s:g}]" in soak.format_help().replace("\n", " ")

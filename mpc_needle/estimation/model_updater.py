@@ -40,9 +40,9 @@ from .ukf import TissueMotionEstimator, UpdateReport
 __all__ = ["ModelUpdater", "ModelUpdate", "TIP_GATE_M"]
 
 #: Without a filter to gate it (case 3), a measured tip farther than this from the model tip (m) is
-#: taken for a false detection and does not move the cut-path end.  1 cm is above the largest clean
-#: case-3 tip error (8.1 mm, manual motion, seeds 0-9), so clean runs are unchanged; an outlier
-#: landing within 1 cm of the model tip is still accepted.
+#: taken for a false detection and does not move the cut-path end.  It lies above the clean runs' case-3 tip
+#: errors, so they are unchanged; an outlier landing within it of the model tip is still accepted
+#: (docs/notes/2026-12-25-tuned-defaults.md gives the measurement).
 TIP_GATE_M = 0.01
 
 

@@ -13,7 +13,7 @@ m).  The normalised RMS error is
 over the frames after ``warmup_s``: 1 for a model that predicts nothing (holding the translation), below 1 for
 one that predicts the motion (respiratory predictors reach about 0.14 at 320 ms on clinical traces, with the
 latest sample as the baseline, as here).  Increments, not positions, are compared: the estimated translation also
-absorbs the model's mismatch with the plant (a bias of 1-2.5 mm in the realistic plant's breathing, seeds 0-1),
+absorbs the model's mismatch with the plant (a bias of a millimetre or two in the realistic plant's breathing),
 which no motion model can forecast and which would swamp both terms.
 
 The same run also gives a reference for what a forecast from samples at the feedback rate can reach,

@@ -73,8 +73,8 @@ import numpy as np
 from .kernel import kernel_source
 from .layout import ShapeLayout
 
-#: Compiler flags; part of the cache key.  -O1: the generated straight-line code
-#: runs as fast as with -O2 (measured on the order-5 layout) and compiles 4× faster.
+#: Compiler flags; part of the cache key.  -O1: the generated straight-line code runs as fast as with -O2
+#: and compiles several times faster (docs/notes/2026-12-25-tuned-defaults.md).
 #: No fused multiply-adds (-ffp-contract=off): the kernel's arithmetic is the Python
 #: reference's, operation for operation, on every architecture.
 CFLAGS = ("-O1", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off")
