@@ -112,3 +112,16 @@ def check_seed(value: object, source: str | None = None) -> None:
     """Raise :class:`ParameterError` unless ``value`` is a seed numpy accepts: an integer in [0, 2^63)."""
     if isinstance(value, bool) or not isinstance(value, Integral) or not 0 <= value < 2 ** 63:
         raise ParameterError("seed", value, "an integer >= 0", source)
+
+
+def prediction_arrays(mean_points_m, covariances_m2, source: str):
+    """A predicted needle's points (m, 3) and their covariances (m, 3, 3) as float arrays, checked: at least two
+    points, one covariance each, all finite; else a :class:`ParameterError` on ``prediction``."""
+    import numpy as np
+
+    mean = np.asarray(mean_points_m, float).reshape(-1, 3)
+    cov = np.asarray(covariances_m2, float).reshape(-1, 3, 3)
+    if len(mean) < 2 or len(cov) != len(mean) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        raise ParameterError("prediction", (mean.shape, cov.shape), "finite points (m >= 2, 3) and covariances "
+                             "(m, 3, 3)", source)
+    return mean, cov

@@ -43,3 +43,23 @@ def figure_axes(ax: Axes | Sequence[Axes] | None, count: int, figsize: tuple[flo
     if len(axes) != count:
         raise ValueError(f"expected {count} axes, got {len(axes)}")
     return axes[0].figure, axes
+
+
+def animate(frames: Sequence, path: str, draw, count: int, figsize: tuple[float, float], fps: int) -> str:
+    """Save a GIF (Pillow writer) of ``frames``, each drawn by ``draw(frame, ax=axes)`` on ``count`` stacked axes
+    of one figure; returns the path."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    if not frames:
+        raise ValueError("no frames to animate")
+    fig = Figure(figsize=figsize, layout="constrained")
+    axes = list(fig.subplots(count, 1))
+
+    def one(i: int):
+        for a in axes:
+            a.clear()
+        draw(frames[i], ax=axes)
+        return []
+
+    FuncAnimation(fig, one, frames=len(frames), blit=False).save(path, writer=PillowWriter(fps=fps))
+    return path

@@ -9,7 +9,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from ..sim.image_pipeline import StereoFrame
-from .axes import figure_axes
+from .axes import animate, figure_axes
 
 __all__ = ["animate_stereo_frames", "plot_stereo_frame"]
 
@@ -57,18 +57,4 @@ def plot_stereo_frame(frame: StereoFrame, ax: Sequence[Axes] | None = None) -> F
 def animate_stereo_frames(frames: Sequence[StereoFrame], path: str, fps: int = 8) -> str:
     """Save a GIF of tracked stereo frames, each drawn as :func:`plot_stereo_frame` (Pillow writer); returns the
     path."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
-    if not frames:
-        raise ValueError("no frames to animate")
-    fig = Figure(figsize=(10.0, 6.0), layout="constrained")
-    axes = list(fig.subplots(2, 1))
-
-    def draw(i: int):
-        for a in axes:
-            a.clear()
-        plot_stereo_frame(frames[i], ax=axes)
-        return []
-
-    FuncAnimation(fig, draw, frames=len(frames), blit=False).save(path, writer=PillowWriter(fps=fps))
-    return path
+    return animate(frames, path, plot_stereo_frame, 2, (10.0, 6.0), fps)

@@ -10,7 +10,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from ..sim.ultrasound_feed import UltrasoundFrame
-from .axes import figure_axes
+from .axes import animate, figure_axes
 
 __all__ = ["animate_volumes", "plot_volume"]
 
@@ -72,18 +72,4 @@ def plot_volume(frame: UltrasoundFrame, ax: Sequence[Axes] | None = None) -> Fig
 def animate_volumes(frames: Sequence[UltrasoundFrame], path: str, fps: int = 2) -> str:
     """Save a GIF of tracked volumes, each drawn as :func:`plot_volume` (Pillow writer, one frame per volume at
     the probe's 2 Hz by default); returns the path."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
-    if not frames:
-        raise ValueError("no volumes to animate")
-    fig = Figure(figsize=(12.0, 9.0), layout="constrained")
-    axes = list(fig.subplots(3, 1))
-
-    def draw(i: int):
-        for a in axes:
-            a.clear()
-        plot_volume(frames[i], ax=axes)
-        return []
-
-    FuncAnimation(fig, draw, frames=len(frames), blit=False).save(path, writer=PillowWriter(fps=fps))
-    return path
+    return animate(frames, path, plot_volume, 3, (12.0, 9.0), fps)

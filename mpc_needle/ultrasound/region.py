@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ParameterError, check_range
+from ..errors import check_range, prediction_arrays
 from .volume import Volume
 
 __all__ = ["SearchTube", "search_tube"]
@@ -65,11 +65,7 @@ def search_tube(volume: Volume, mean_points_m: np.ndarray, covariances_m2: np.nd
     """
     check_range("k_sigma", k_sigma, 0.0, 20.0, "ultrasound search region")
     check_range("margin_m", margin_m, 0.0, 0.05, "ultrasound search region", unit="m")
-    mean = np.asarray(mean_points_m, float).reshape(-1, 3)
-    cov = np.asarray(covariances_m2, float).reshape(-1, 3, 3)
-    if len(mean) < 2 or len(cov) != len(mean) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
-        raise ParameterError("prediction", (mean.shape, cov.shape), "finite points (m >= 2, 3) and covariances "
-                             "(m, 3, 3)", "ultrasound search region")
+    mean, cov = prediction_arrays(mean_points_m, covariances_m2, "ultrasound search region")
     t = np.gradient(mean, axis=0)
     t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
     P = np.eye(3)[None] - t[:, :, None] * t[:, None, :]  # projector across the needle

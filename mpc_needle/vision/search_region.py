@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import ParameterError, check_range
+from ..errors import check_range, prediction_arrays
 from .camera import PinholeCamera
 from .needle_detector import SearchBand
 
@@ -38,11 +38,7 @@ def search_band(camera: PinholeCamera, mean_points_m: np.ndarray, covariances_m2
     """
     check_range("k_sigma", k_sigma, 0.0, 20.0, "search region")
     check_range("margin_px", margin_px, 0.0, 200.0, "search region", unit="px")
-    mean = np.asarray(mean_points_m, float).reshape(-1, 3)
-    cov = np.asarray(covariances_m2, float).reshape(-1, 3, 3)
-    if len(mean) < 2 or len(cov) != len(mean) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
-        raise ParameterError("prediction", (mean.shape, cov.shape), "finite points (m >= 2, 3) and covariances "
-                             "(m, 3, 3)", "search region")
+    mean, cov = prediction_arrays(mean_points_m, covariances_m2, "search region")
     uv = camera.project(mean)
     J = camera.project_jacobian(mean)
     C = J @ cov @ np.transpose(J, (0, 2, 1))  # (m, 2, 2) px²
