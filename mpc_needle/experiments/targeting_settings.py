@@ -254,6 +254,8 @@ class TargetingSettings:
                                  f"at most max_delay_s - {processing:.3g} s (the tracker's own processing) = "
                                  f"{self.max_delay_s - processing:.3g} s: later frames are dropped", src)
         if self.tracker_kind == "ultrasound":
+            if self.faults.active:  # the fault injector corrupts camera frames; a volume has its own failures
+                raise ParameterError("faults", "active", 'none with tracker_kind = "ultrasound"', src)
             late = 0.5 / self.rate_hz + self.ultrasound.scanner.probe.latency_s
             if late > self.max_delay_s:
                 raise ParameterError("rate_hz", self.rate_hz, f"a volume rate whose half period plus the probe's "

@@ -111,6 +111,8 @@ class TrackingSettings:
         check_choice("motion_model", self.motion_model, MOTION_MODELS, src)
         check_choice("tracker_kind", self.tracker_kind, TRACKER_KINDS, src)
         if self.tracker_kind == "ultrasound":
+            if self.faults.active:  # the fault injector corrupts camera frames; a volume has its own failures
+                raise ParameterError("faults", "active", 'none with tracker_kind = "ultrasound"', src)
             ratio = self.frame_rate_hz / self.ultrasound.scanner.probe.volume_rate_hz
             if not abs(ratio - round(ratio)) < 1e-9:
                 raise ParameterError("volume_rate_hz", self.ultrasound.scanner.probe.volume_rate_hz,

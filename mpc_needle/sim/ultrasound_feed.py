@@ -138,7 +138,7 @@ class UltrasoundFeed:
         self.probe = UltrasoundProbe(settings.scanner, seed, period_s=period_s, surface_point_m=surface_point_m,
                                      surface_normal=surface_normal, needle_diameter_m=needle_diameter_m)
         self.length_m = float(needle_length_m)
-        self.tracker_ = VolumeTracker(settings.tracker, needle_length_m, insertion_axis, surface_point_m,
+        self.volume_tracker = VolumeTracker(settings.tracker, needle_length_m, insertion_axis, surface_point_m,
                                       surface_normal, stream("ultrasound-detect", seed))
         self.queue = FrameQueue()
         self._tips: dict[int, np.ndarray] = {}  # step time (µs) -> the plant's tip then
@@ -203,7 +203,7 @@ class UltrasoundFeed:
 
     def _detect(self, vol: Volume, prediction) -> Frame:
         s = self.settings
-        step = self.tracker_.track(vol, prediction)
+        step = self.volume_tracker.track(vol, prediction)
         det, tube = step.detection, step.tube
         key = int(round(vol.capture_s * 1e6))
         truth = self._tips.get(key)
@@ -215,7 +215,7 @@ class UltrasoundFeed:
                 self._ms.append(det.ms)
                 self._searched.append(det.searched_fraction)
             if every and self._count % every == 0:
-                full = self.tracker_.detect_whole(vol)
+                full = self.volume_tracker.detect_whole(vol)
                 self._err_full.append(float(np.linalg.norm(full.tip_m - truth)) if full.found else np.inf)
                 self._found_full.append(full.found)
                 self._ms_full.append(full.ms)
@@ -248,7 +248,8 @@ class UltrasoundFeed:
         return {"kind": "ultrasound",
                 "tip_error_median_mm": reg["tip_error_median_mm"], "tip_error_p95_mm": reg["tip_error_p95_mm"],
                 "gross_failure_rate": reg["gross_failure_rate"], "found_rate": reg["found_rate"],
-                "volumes": reg["volumes"], "gated": int(self.tracker_.gated), "tip_errors_mm": reg["tip_errors_mm"],
+                "volumes": reg["volumes"], "gated": int(self.volume_tracker.gated),
+                "tip_errors_mm": reg["tip_errors_mm"],
                 "tip_error_median_mm_full": full["tip_error_median_mm"],
                 "tip_error_p95_mm_full": full["tip_error_p95_mm"],
                 "gross_failure_rate_full": full["gross_failure_rate"], "found_rate_full": full["found_rate"],

@@ -75,12 +75,19 @@ def test_a_targeting_run_under_ultrasound_reports_its_detector(tracking_function
     assert run.end_reason == "target depth reached"
 
 
-def test_a_volume_rate_too_slow_for_the_delay_bound_is_refused_by_field():
+def test_a_volume_rate_too_slow_for_the_delay_bound_and_camera_faults_are_refused_by_field():
     from mpc_needle.errors import ParameterError
     from mpc_needle.experiments.targeting_settings import TargetingSettings
+    from mpc_needle.experiments.tracking_settings import TrackingSettings
+    from mpc_needle.sim.faults import faults_from_names
 
     with pytest.raises(ParameterError, match="rate_hz"):  # half a 1 s sweep + 0.1 s > max_delay_s = 0.5 s
         TargetingSettings(tracker_kind="ultrasound", rate_hz=1.0)
+    dropouts = faults_from_names("dropouts")  # camera faults are refused, not silently dropped
+    with pytest.raises(ParameterError, match="faults"):
+        TargetingSettings(tracker_kind="ultrasound", rate_hz=2.0, faults=dropouts)
+    with pytest.raises(ParameterError, match="faults"):
+        TrackingSettings(tracker_kind="ultrasound", faults=dropouts)
 
 
 def test_the_volume_figure_draws_three_slices(run_and_recording):

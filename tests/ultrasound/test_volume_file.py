@@ -55,6 +55,7 @@ def test_the_plus_transform_places_the_image_in_the_world(tmp_path):
     ijk = np.array([2.0, 3.0, 1.0])
     expected = 1e-3 * (R @ (np.array([1.0, 0.0, 0.0]) + 0.5 * ijk) + T[:3, 3])
     np.testing.assert_allclose(v.world(ijk), expected, atol=1e-15)
+    # the header's "2.0" parsed: exact (no slice times or arrival given: every slice and the arrival at it)
     assert v.capture_s == 2.0 and np.all(v.slice_times_s == 2.0) and v.arrival_s == 2.0
 
 
