@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import check_range
+from ..estimation.timeline import time_key
 from ..ultrasound.detection import NeedleDetection
 from ..ultrasound.tracker import MIN_VISIBLE_M, TrackerSettings, VolumeTracker
 from ..ultrasound.volume import Volume
@@ -139,11 +140,10 @@ class UltrasoundFeed:
                                      surface_normal=surface_normal, needle_diameter_m=needle_diameter_m)
         self.length_m = float(needle_length_m)
         self.volume_tracker = VolumeTracker(settings.tracker, needle_length_m, insertion_axis, surface_point_m,
-                                      surface_normal, stream("ultrasound-detect", seed))
+                                            surface_normal, stream("ultrasound-detect", seed))
         self.queue = FrameQueue()
-        self._tips: dict[int, np.ndarray] = {}  # step time (µs) -> the plant's tip then
-        self._inserted: dict[int, float] = {}  # step time (µs) -> the inserted length then, m
-        self._needles: dict[int, np.ndarray] = {}
+        # step time (time_key) -> the plant then: its tip (m), inserted length (m), and needle points if kept
+        self._truth: dict[int, tuple[np.ndarray, float, np.ndarray | None]] = {}
         self._last = Frame(0.0, 0.0, np.zeros((0, 3)), np.zeros(0))
         self._count = 0
         self._err: list[float] = []
@@ -168,18 +168,16 @@ class UltrasoundFeed:
 
     def capture(self, t_s: float, phantom, image: bool = True, prediction=None) -> tuple[Frame, Frame | None]:
         """Sweep and detect (as :meth:`step`) without handing out arrivals: (the last detection, the sent frame)."""
-        key = int(round(t_s * 1e6))
-        self._tips[key] = np.asarray(phantom.model.state.tip, float).copy()
-        self._inserted[key] = float(phantom.model.state.inserted_length_m)
+        key = time_key(t_s)
+        state = phantom.model.state
+        inserted = float(state.inserted_length_m)
+        needle = None
         if self.settings.keep_volume is not None or self.settings.keep_every:
-            L = self.length_m
-            inserted = float(phantom.model.state.inserted_length_m)
-            self._needles[key] = phantom.model.points(np.linspace(L - inserted, L, 40))
-        horizon = key - int(2e6 * self.probe.volume_period_s) - 1
-        for old in [k for k in self._tips if k < horizon]:
-            del self._tips[old]
-            del self._inserted[old]
-            self._needles.pop(old, None)
+            needle = phantom.model.points(np.linspace(self.length_m - inserted, self.length_m, 40))
+        self._truth[key] = (np.asarray(state.tip, float).copy(), inserted, needle)
+        horizon = key - time_key(2.0 * self.probe.volume_period_s) - 1
+        for old in [k for k in self._truth if k < horizon]:
+            del self._truth[old]
         t0 = time.perf_counter()
         volumes = self.probe.sweep(t_s, phantom)
         self.completed = volumes
@@ -205,29 +203,27 @@ class UltrasoundFeed:
         s = self.settings
         step = self.volume_tracker.track(vol, prediction)
         det, tube = step.detection, step.tube
-        key = int(round(vol.capture_s * 1e6))
-        truth = self._tips.get(key)
-        every = s.full_volume_every
-        if truth is not None and self._inserted.get(key, 0.0) >= MIN_VISIBLE_M:  # the truth, for the statistics
+        truth, inserted, needle = self._truth.get(time_key(vol.capture_s), (None, 0.0, None))
+        if truth is not None and inserted >= MIN_VISIBLE_M:  # the truth, for the statistics
             self._err.append(float(np.linalg.norm(det.tip_m - truth)) if det.found else np.inf)
             self._found.append(det.found)
             if step.searched:
                 self._ms.append(det.ms)
                 self._searched.append(det.searched_fraction)
-            if every and self._count % every == 0:
+            if s.full_volume_every and self._count % s.full_volume_every == 0:
                 full = self.volume_tracker.detect_whole(vol)
                 self._err_full.append(float(np.linalg.norm(full.tip_m - truth)) if full.found else np.inf)
                 self._found_full.append(full.found)
                 self._ms_full.append(full.ms)
         keep = s.keep_volume is not None and self._count == s.keep_volume
-        every = s.keep_every and self._count % s.keep_every == 0
-        if keep or every:
+        animated = s.keep_every and self._count % s.keep_every == 0
+        if keep or animated:
             frame = UltrasoundFrame(self._count, vol, det, None if prediction is None else prediction[0],
                                     None if tube is None else tube.centre_m, None if tube is None else tube.radius_m,
-                                    self._needles.get(key, np.zeros((0, 3))))
+                                    np.zeros((0, 3)) if needle is None else needle)
             if keep:
                 self.kept = frame
-            if every:
+            if animated:
                 self.kept_frames.append(frame)
         self._count += 1
         return Frame(vol.capture_s, vol.arrival_s, det.points_m, det.arc_lengths_m, det.covariances_m2)
@@ -238,10 +234,9 @@ class UltrasoundFeed:
         (> 3 mm off, or not found) among all; the same with the suffix ``_full`` for the whole-volume baseline;
         every volume's tip error (mm, null where nothing was found: ``tip_errors_mm`` and ``tip_errors_mm_full``,
         to pool over runs); the times to detect (median, ms), the searched share of the volume, the volumes
-        counted, the detections
-        not sent because their tip was inconsistent with the prediction (``gated``; they count as not found) and
-        the simulation's time per volume (ms).  Volumes captured before the run, or before 1 cm of the needle was
-        in the tissue, are not counted."""
+        counted, the detections not sent because their tip was inconsistent with the prediction (``gated``; they
+        count as not found) and the simulation's time per volume (ms).  Volumes captured before the run, or
+        before 1 cm of the needle was in the tissue, are not counted."""
         reg = _stats(self._err, self._found)
         full = _stats(self._err_full, self._found_full)
         med = lambda v: float(np.median(v)) if v else None  # noqa: E731

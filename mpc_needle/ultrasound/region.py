@@ -34,17 +34,15 @@ class SearchTube:
         The tube's centreline, world, m: the predicted needle, extended beyond the tip.
     radius_m : ndarray, shape (m,)
         Its radius at each centreline point, m.
+    fraction : float
+        Share of the volume's voxels in the tube.
     """
 
     box: tuple[slice, slice, slice]
     mask: np.ndarray
     centre_m: np.ndarray
     radius_m: np.ndarray
-
-    @property
-    def fraction(self) -> float:
-        """Share of the volume's voxels searched (set by :func:`search_tube`)."""
-        return float(self._fraction)  # type: ignore[attr-defined]
+    fraction: float
 
 
 def search_tube(volume: Volume, mean_points_m: np.ndarray, covariances_m2: np.ndarray, *, k_sigma: float = 3.0,
@@ -103,6 +101,4 @@ def search_tube(volume: Volume, mean_points_m: np.ndarray, covariances_m2: np.nd
     mask = inside.reshape(K.shape)
     if not mask.any():
         return None
-    tube = SearchTube(box, mask, centre, radius)
-    object.__setattr__(tube, "_fraction", mask.sum() / volume.data.size)
-    return tube
+    return SearchTube(box, mask, centre, radius, float(mask.sum() / volume.data.size))
